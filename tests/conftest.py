@@ -1,0 +1,24 @@
+"""Shared test fixtures: where the real photographs of ../shared/real are (or a skip)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _shared_real() -> Path:
+    env = os.environ.get("MEASURE_SHARED_REAL")
+    return Path(env) if env else REPO.parent / "shared" / "real"
+
+
+@pytest.fixture(scope="session")
+def real_dir() -> Path:
+    """The folder of real photographs; skips the test where it is absent (a clone elsewhere)."""
+    d = _shared_real()
+    if not (d / "README.md").is_file():
+        pytest.skip(f"real photographs not found at {d} (set MEASURE_SHARED_REAL)")
+    return d
