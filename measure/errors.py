@@ -50,3 +50,7 @@ class ResponseError(StageError):
 
 class IlluminationError(StageError):
     """Relative illumination cannot be separated from the wall with the images given."""
+
+
+class PointsError(MeasureError):
+    """A point list (stars at known azimuth and altitude) is missing, malformed or too short."""
