@@ -26,6 +26,7 @@ See docs/conventions.md for pixel coordinates and docs/architecture.md for the f
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import io
 import logging
@@ -398,7 +399,7 @@ def _exif_from_bytes(data: bytes, label: str) -> dict[str, Any]:
     logging.getLogger("exifread").setLevel(logging.ERROR)
     try:
         tags = exifread.process_file(io.BytesIO(data), details=False)
-    except Exception as exc:  # noqa: BLE001 - a third-party parser on untrusted bytes
+    except Exception as exc:  # a third-party parser on untrusted bytes may raise anything
         _LOG.debug("%s: EXIF not parsed (%s)", label, exc)
         return out
 
@@ -432,10 +433,8 @@ def _exif_from_bytes(data: bytes, label: str) -> dict[str, Any]:
                                       str(model) if model is not None else "")
     ori = first("Image Orientation")
     if ori is not None and getattr(ori, "values", None):
-        try:
+        with contextlib.suppress(TypeError, ValueError):
             out["orientation"] = int(ori.values[0])
-        except (TypeError, ValueError):
-            pass
     return out
 
 
