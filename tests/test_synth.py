@@ -1,0 +1,263 @@
+"""Tests of the synthetic session renderer (measure.synth): analytic truth vs its images."""
+
+from __future__ import annotations
+
+import json
+import math
+import tomllib
+
+import exifread
+import numpy as np
+import pytest
+import rawpy
+from numpy.testing import assert_allclose
+
+from measure import synth as S
+from measure.errors import MeasureError
+from measure.model import direction_from_azimuth_elevation
+
+EDGE_TOL_PX = 0.05        # the brief: analytic edges vs a simple independent estimator
+FALLOFF_TOL = 2e-3        # rendered uniform wall / on-axis vs F(θ)
+UNIFORM = ((0.0, 1.0), (95.0, 1.0))
+
+
+def _strip_camera(**kw):
+    """A wide, low frame through the horizon: fast to render, all edges on a few rows."""
+    base = dict(width_px=1000, height_px=24, pixel_pitch_mm=0.0236, noise=False,
+                supersample=4, blur_sigma_px=0.7, capture="tiff16")
+    base.update(kw)
+    return S.Camera(**base)
+
+
+def _half_level_edges(row, x_guess):
+    """Independent estimator: half-level crossing (local min/max of ±4 px) with linear
+    interpolation between the two samples that straddle it, nearest to each guess."""
+    xs = np.arange(row.size)
+    out = []
+    for x0 in x_guess:
+        i = int(np.floor(x0))
+        lo, hi = max(0, i - 3), min(row.size, i + 5)
+        seg, sx = row[lo:hi], xs[lo:hi]
+        d = seg - (seg.min() + seg.max()) / 2
+        idx = np.nonzero(np.sign(d[:-1]) != np.sign(d[1:]))[0]
+        if idx.size == 0:
+            out.append(np.nan)
+            continue
+        cross = sx[idx] + d[idx] / (d[idx] - d[idx + 1])
+        out.append(cross[np.argmin(np.abs(cross - x0))])
+    return np.array(out)
+
+
+def _row_through(img, y):
+    """Linear interpolation of the image row at sub-pixel y (rows are numpy axis 0)."""
+    i = int(np.floor(y))
+    w = y - i
+    return (1 - w) * img[i] + w * img[i + 1]
+
+
+def _measured_vs_truth(lens, camera, scene, *, pan_deg=0.0, max_theta_deg=88.0):
+    img = S.render_linear("mapping", lens, camera, scene, pan_deg=pan_deg,
+                          channels=("green",))["green"]
+    et = S.edge_truth(lens, camera, scene, pan_deg=pan_deg)
+    et = et[et["visible"] & (et["theta_deg"] < max_theta_deg)]
+    _cx, cy = camera.centre_px
+    row = _row_through(img, cy)
+    found = _half_level_edges(row, et["x_px"].to_numpy())
+    return found, et
+
+
+@pytest.fixture(scope="module")
+def nikon8():
+    return S.Lens(illumination_knots=S.PAPER_LENSES["nikon-8mm"][1].illumination_knots)
+
+
+def test_edges_agree_with_rendered_image(nikon8):
+    cam = _strip_camera()
+    found, et = _measured_vs_truth(nikon8, cam, S.Scene())
+    assert len(et) > 60
+    assert_allclose(found, et["x_px"], rtol=0, atol=EDGE_TOL_PX)
+    # radii from the centre, signed along the line, as the truth states them
+    assert_allclose(found - cam.centre_px[0], et["s_px"], rtol=0, atol=EDGE_TOL_PX)
+    assert_allclose(np.abs(et["s_px"]), et["r_px"], rtol=0, atol=1e-9)
+
+
+def test_pupil_offset_changes_field_angles(nikon8):
+    d_mm = 40.0
+    scene = S.Scene(pupil_offset_mm=d_mm)
+    et = S.edge_truth(nikon8, _strip_camera(), scene)
+    R = scene.radius_m * 1000
+    phi = np.radians(et["phi_deg"])
+    expect = np.degrees(np.arctan2(np.abs(R * np.sin(phi)), R * np.cos(phi) - d_mm))
+    assert_allclose(et["theta_deg"], expect, rtol=0, atol=1e-9)
+    # and the rendered image (the ray-cylinder intersection) agrees with it
+    found, et = _measured_vs_truth(nikon8, _strip_camera(), scene)
+    assert_allclose(found, et["x_px"], rtol=0, atol=EDGE_TOL_PX)
+    # a pupil ahead of the centre sees rim points at larger field angles
+    et0 = S.edge_truth(nikon8, _strip_camera(), S.Scene())
+    assert (S.edge_truth(nikon8, _strip_camera(), scene)["theta_deg"].abs().max()
+            > et0["theta_deg"].max())
+
+
+def test_centre_offset_and_pan_move_the_edges(nikon8):
+    cam = _strip_camera(centre_offset_px=(7.3, 0.25))
+    found, et = _measured_vs_truth(nikon8, cam, S.Scene(), pan_deg=10.0)
+    assert_allclose(found, et["x_px"], rtol=0, atol=EDGE_TOL_PX)
+    # a pan of +10° moves the world point at azimuth 0 to φ = −10°: image right (x > centre)
+    et_pan = S.edge_truth(nikon8, cam, S.Scene(phase_deg=0.0), pan_deg=10.0)
+    row = et_pan[et_pan["k"] == 0].iloc[0]
+    assert row["phi_deg"] == pytest.approx(-10.0) and row["x_px"] > cam.centre_px[0]
+
+
+def test_roll_follows_the_conventions(nikon8):
+    roll = 4.0
+    cam = S.Camera(width_px=400, height_px=300, pixel_pitch_mm=0.06, roll_deg=roll,
+                   centre_offset_px=(3.0, -2.0), noise=False, capture="tiff16")
+    et = S.edge_truth(nikon8, cam, S.Scene())
+    et = et[et["visible"]]
+    model = S.camera_model(nikon8, cam)
+    # the model's projection of the rim directions (level frame) gives the same points
+    d = direction_from_azimuth_elevation(np.radians(et["phi_deg"]), 0.0)
+    xy = model.project(d)
+    assert_allclose(xy[:, 0], et["x_px"], atol=1e-6)
+    assert_allclose(xy[:, 1], et["y_px"], atol=1e-6)
+    # the tape line is rotated by +roll (clockwise on screen: +x side goes down, y grows)
+    right = et[et["s_px"] > 50].iloc[-1]
+    ang = math.degrees(math.atan2(right["y_px"] - cam.centre_px[1],
+                                  right["x_px"] - cam.centre_px[0]))
+    assert ang == pytest.approx(roll, abs=1e-9)
+    # rendered: the tape (bright/dark pattern) lies on that line, not on the frame's row
+    img = S.render_linear("mapping", nikon8, cam, S.Scene(), channels=("green",))["green"]
+    x, y = round(right["x_px"] - 3), right["y_px"]
+    col = img[:, x]
+    tape_rows = np.nonzero(np.abs(np.diff(col)) > 0.05)[0]
+    assert abs(np.mean(tape_rows) + 0.5 - y) < 2.0
+
+
+def test_uniform_wall_gives_relative_illumination():
+    lens = S.Lens(illumination_knots=((0, 1.0), (40, 0.97), (70, 0.8), (85, 0.6), (95, 0.5)),
+                  field_stop_deg=91.0)
+    cam = S.Camera(width_px=240, height_px=160, pixel_pitch_mm=0.1, noise=False,
+                   capture="tiff16", blur_sigma_px=0.7)
+    img = S.render_linear("wall", lens, cam, S.Scene(wall_unevenness=0.0),
+                          channels=("green",))["green"]
+    model = S.camera_model(lens, cam)
+    yy, xx = np.mgrid[0:cam.height_px, 0:cam.width_px]        # numpy (row, col) = (y, x)
+    theta = model.field_angle(xx, yy)
+    inside = np.isfinite(theta) & (np.degrees(theta) < 88.0)
+    axis = img[inside & (np.degrees(theta) < 2.0)].mean()
+    rel = img / axis
+    assert_allclose(rel[inside], lens.relative_illumination(theta[inside]), atol=FALLOFF_TOL)
+    assert np.all(img[np.degrees(np.nan_to_num(theta, nan=np.pi)) > 96.0] == 0.0)
+
+
+def test_relative_illumination_is_smooth_and_monotone():
+    lens = S.PAPER_LENSES["sigma-8mm-1998"][0]
+    th = np.radians(np.linspace(0, lens.field_stop_deg, 500))
+    F = lens.relative_illumination(th)
+    assert F[0] == pytest.approx(1.0) and np.all(np.diff(F) <= 1e-12)
+    for a, v in lens.illumination_knots:
+        assert float(lens.relative_illumination(math.radians(a))) == pytest.approx(v)
+
+
+def test_exposure_truth_powers_of_two():
+    true = [S.true_exposure_s(t) for t in S.NOMINAL_SHUTTER_S]
+    assert true == [2.0 ** -k for k in range(1, 9)]
+    assert S.true_exposure_s(1 / 15) == 1 / 16 and S.true_exposure_s(1 / 125) == 1 / 128
+
+
+@pytest.fixture(scope="module")
+def dng_session(tmp_path_factory):
+    out = tmp_path_factory.mktemp("dng") / "s"
+    cam = S.Camera(width_px=200, height_px=132, pixel_pitch_mm=0.118, capture="dng",
+                   raw_bits=14, black_level=512)
+    S.make_session(out, lens=S.Lens(), camera=cam, scene=S.Scene(), bracket=False,
+                   mapping_pans_deg=(0.0,), illumination_pans_deg=(0.0,), seed=3)
+    return out, cam
+
+
+def test_dng_reads_back_exactly(tmp_path):
+    cam = S.Camera(width_px=120, height_px=80, pixel_pitch_mm=0.2, capture="dng",
+                   raw_bits=14, black_level=600)
+    lin = S.render_linear("wall", S.Lens(), cam, S.Scene())
+    mosaic = S.capture(lin, cam, exposure_s=1 / 64, rng=np.random.default_rng(1))
+    mosaic[0, 0] = cam.white_level                   # a saturated site survives too
+    path = tmp_path / "x.dng"
+    S.write_dng(path, mosaic, black_level=cam.black_level, white_level=cam.white_level,
+                exposure_s=1 / 60, f_number=5.6)
+    with rawpy.imread(str(path)) as raw:
+        assert np.array_equal(raw.raw_image_visible, mosaic)
+        assert list(raw.black_level_per_channel) == [600] * 4
+        assert raw.white_level == cam.white_level
+        assert raw.raw_pattern.tolist() == [[0, 1], [3, 2]]        # R G / G B
+        assert raw.color_desc == b"RGBG"
+
+
+def _exif_exposure(path):
+    with open(path, "rb") as fh:
+        tags = exifread.process_file(fh, details=False)
+    for key in ("EXIF ExposureTime", "Image ExposureTime"):
+        if key in tags:
+            v = tags[key].values[0]
+            fn = tags.get("EXIF FNumber") or tags.get("Image FNumber")
+            return float(v.num) / float(v.den), float(fn.values[0].num) / fn.values[0].den
+    raise KeyError(f"no ExposureTime in {path}")
+
+
+def test_exif_exposure_jpeg_and_dng(tmp_path, dng_session):
+    rgb = np.full((16, 24, 3), 100, np.uint8)
+    S.write_jpeg(tmp_path / "a.jpg", rgb, exposure_s=1 / 15, f_number=8.0)
+    assert _exif_exposure(tmp_path / "a.jpg") == (pytest.approx(1 / 15), pytest.approx(8.0))
+    out, _ = dng_session
+    t_nom = tomllib.loads((out / "session.toml").read_text())["mapping"][0]["exposure_s"]
+    assert _exif_exposure(out / "mapping/m00.dng") == (pytest.approx(t_nom), pytest.approx(5.6))
+
+
+def test_session_manifest_and_truth(dng_session):
+    out, cam = dng_session
+    man = tomllib.loads((out / "session.toml").read_text())
+    assert man["schema"] == 1 and man["protocol"] == "kumler-bauer-2000"
+    assert man["camera"]["pixel_pitch_mm"] == cam.pixel_pitch_mm
+    assert man["camera"]["kind"] == "digital"
+    assert man["lens"]["f_number"] == 5.6 and man["setup"]["pupil_offset_mm"] == 0.0
+    assert man["illumination"][0]["rotation_deg"] == 0.0
+    t = json.loads((out / "truth.json").read_text())
+    assert t["mapping"]["alpha"] == 0.46
+    assert t["mapping"]["compression_90"]["square"] == pytest.approx(
+        S.compression_square(S.Lens()))
+    assert set(t["illumination"]["relative"]) == {"80", "88", "90", "100"}
+    assert t["illumination"]["relative"]["100"] is None
+    img = {i["file"]: i for i in t["images"]}
+    m = img["mapping/m00.dng"]
+    assert m["exposure_s"] == S.true_exposure_s(m["exposure_nominal_s"])
+    assert len(m["edges"]["s_px"]) > 50 and t["response"] is None
+
+
+def test_paper_lenses_reproduce_table_4_2():
+    published = {"coastal-4.88mm": (11.4, 0.46), "nikon-8mm": (17.3, 0.46),
+                 "peleng-8mm": (23.8, 0.34), "sigma-8mm-1998": (14.9, 0.54),
+                 "sigma-ex-8mm-1999": (14.7, 0.54)}
+    assert len(S.PAPER_LENSES) == 7
+    assert sum(len(v) for v in S.PAPER_LENSES.values()) == 12      # the rows of table 4.1
+    for key, (c, a) in published.items():
+        lens = S.PAPER_LENSES[key][0]
+        assert lens.c_mm == pytest.approx(c) and lens.alpha == a
+    for key, sq in (("coastal-7.45mm", 1.08), ("nikon-6mm", 1.02)):
+        lens = S.PAPER_LENSES[key][0]
+        assert lens.alpha < 0 and lens.c_mm is None
+        assert S.compression_square(lens) == pytest.approx(sq, abs=1e-9)
+
+
+@pytest.mark.parametrize("kw, match", [
+    (dict(capture="png"), "capture"), (dict(pixel_pitch_mm=0.0), "pixel_pitch_mm"),
+    (dict(raw_bits=10), "raw_bits"), (dict(width_px=101, capture="dng"), "even"),
+])
+def test_bad_camera_options(kw, match):
+    with pytest.raises(MeasureError, match=match):
+        S.Camera(**kw)
+
+
+def test_bad_lens_options():
+    with pytest.raises(MeasureError, match="illumination_knots"):
+        S.Lens(illumination_knots=((10.0, 0.9), (20.0, 0.8)))
+    with pytest.raises(MeasureError, match="monotonic branch"):
+        S.Lens(alpha=1.2, field_stop_deg=90.0)
