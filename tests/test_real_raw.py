@@ -1,0 +1,76 @@
+"""Raw ingest on files real cameras wrote (../shared/real/raw; skipped where absent)."""
+
+from __future__ import annotations
+
+import hashlib
+
+import numpy as np
+import pytest
+
+from measure.errors import ImageError
+from measure.ingest import read_exif, read_image
+
+pytestmark = pytest.mark.real
+
+
+def _sha(p):
+    return hashlib.sha256(p.read_bytes()).hexdigest()
+
+
+def _check_plausible(im, raw_path):
+    import rawpy
+
+    black = np.asarray(im.black_level)
+    print(f"{im.file}: {im.width_px}×{im.height_px} px, CFA {im.cfa_pattern}, black "
+          f"{black.tolist()}, white {im.white_level:g} ({im.bits} bits), notes {im.notes}")
+    assert np.all(black >= 0) and np.all(black < 0.25 * im.white_level)
+    assert 255 <= im.white_level <= 65535
+    with rawpy.imread(str(raw_path)) as raw:
+        # the CFA layout used agrees with LibRaw's colour of every visible site
+        colours = raw.raw_colors_visible[:2, :2]
+        desc = raw.color_desc.decode()
+        assert "".join(desc[c] for c in colours.ravel()) == im.cfa_pattern
+        codes = raw.raw_image_visible
+        assert codes.max() <= im.white_level  # nothing above the white level used
+    for name, p in im.planes.items():
+        assert p.data.dtype == np.float32 and p.step_px == 2.0
+        assert p.data.shape == (im.height_px // 2, im.width_px // 2)
+        med = float(np.median(p.data[p.valid_mask()]))
+        assert 0.0 < med < 1.0, name
+        assert float(p.data.max()) <= 1.0 + 1e-6
+
+
+def test_blackmagic_dng(real_dir):
+    f = real_dir / "raw" / "Blackmagic.dng"
+    before = _sha(f)
+    im = read_image(f, channels=("red", "green", "blue"))
+    assert _sha(f) == before == im.sha256
+    assert (im.width_px, im.height_px) == (4128, 2176)
+    assert im.black_level == (512.0,) * 4  # the README's black level
+    # WhiteLevel says 65535, but the file's linearisation table tops out at 65472:
+    # saturated sites sit at 65472 and must be masked
+    assert im.white_level == 65472
+    _check_plausible(im, f)
+    assert im.exposure_source == "none"  # the README: no exposure EXIF
+
+
+def test_kodak_kdc(real_dir):
+    f = real_dir / "raw" / "RAW_KODAK_DC50.KDC"
+    before = _sha(f)
+    im = read_image(f, channels=("red", "green", "blue"))
+    assert _sha(f) == before
+    assert (im.width_px, im.height_px) == (768, 512)
+    _check_plausible(im, f)
+    exif = read_exif(f)
+    print(f"{f.name}: EXIF {exif}")
+    assert exif["exposure_s"] == pytest.approx(87 / 20000)
+    assert exif["f_number"] == pytest.approx(6.2)
+    assert im.exposure_source == "exif"
+
+
+def test_nikon_scanner_nef_is_not_bayer(real_dir):
+    f = real_dir / "raw" / "Nikon_uncompressed.nef"
+    before = _sha(f)
+    with pytest.raises(ImageError, match=r"^Nikon_uncompressed\.nef: not Bayer raw data \("):
+        read_image(f)
+    assert _sha(f) == before
