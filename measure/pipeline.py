@@ -1,0 +1,756 @@
+"""The orchestrator: composes the stages, caches them, writes the outputs atomically.
+
+It holds no measurement logic: every number comes from a stage module. What it decides:
+
+* which stages a session needs (a stage runs only when its inputs are present and its
+  result is needed; every skip names its reason in ``results.json``);
+* the stage cache in the output folder (never in the session): a stage's result is keyed
+  by the content hashes of its input files, its settings, the results it depends on and
+  the code's version, so an unchanged re-run decodes nothing, and changing one
+  illumination image re-runs only the illumination and the report;
+* the images each stage needs, decoded once, in parallel, and only the planes it uses.
+
+Raw detection is by file extension (``RASTER_SUFFIXES`` are not raw; anything else is
+handed to LibRaw), so that a cached run decides without decoding anything.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime as _dt
+import hashlib
+import math
+import os
+import pickle
+import sys
+import time
+from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from measure import __version__
+from measure.errors import ImageError, MeasureError, StageError
+from measure.results import (SCHEMA, atomic_write_bytes, atomic_write_csv, atomic_write_json,
+                             atomic_write_text, dumps_json)
+
+RASTER_SUFFIXES = {".jpg", ".jpeg", ".png", ".tif", ".tiff"}
+STAGES = ("ingest", "response", "mapping", "illumination", "report")
+CACHE_DIR = ".cache"
+
+
+# --------------------------------------------------------------------------- results
+
+
+@dataclass(frozen=True)
+class RunResult:
+    """What :func:`run` returns: the results document and every stage's own result.
+
+    ``response``, ``mapping``, ``illumination`` and ``points`` are the stage dataclasses
+    (None where the stage did not run); ``edges`` and ``illumination_curve`` are the
+    pandas tables behind ``edges.csv`` and ``illumination.csv``.
+    """
+
+    session: Any
+    out_dir: Path
+    results: dict
+    stages: dict
+    response: Any = None
+    mapping: Any = None
+    illumination: Any = None
+    points: Any = None
+    exit_code: int = 0
+    error_line: str | None = None
+    timings_s: dict = field(default_factory=dict)
+    notes: tuple = ()
+
+    @property
+    def edges(self):
+        return getattr(self.mapping, "edges", None)
+
+    @property
+    def illumination_curve(self):
+        return getattr(self.illumination, "table", None)
+
+
+# --------------------------------------------------------------------------- the cache
+
+
+def _code_version() -> str:
+    """Hash of the package's source: any code change invalidates every cached stage."""
+    h = hashlib.sha256(__version__.encode())
+    root = Path(__file__).resolve().parent
+    for p in sorted(root.rglob("*.py")):
+        h.update(p.relative_to(root).as_posix().encode())
+        h.update(p.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+class StageCache:
+    """Pickled stage results under ``OUT/.cache/``, keyed by content.
+
+    A corrupt or unreadable entry is dropped and recomputed (with a note); ``enabled=False``
+    (``--no-cache``) neither reads nor writes.
+    """
+
+    def __init__(self, folder: Path, *, enabled: bool):
+        self.folder = folder
+        self.enabled = enabled
+        self.notes: list[str] = []
+        self._version = _code_version()
+
+    def key(self, stage: str, *parts) -> str:
+        text = repr((stage, self._version, parts))
+        return hashlib.sha256(text.encode()).hexdigest()[:24]
+
+    def _path(self, stage: str, key: str) -> Path:
+        return self.folder / f"{stage}-{key}.pkl"
+
+    def load(self, stage: str, key: str):
+        """(True, value) on a hit, (False, None) otherwise."""
+        if not self.enabled:
+            return False, None
+        p = self._path(stage, key)
+        if not p.is_file():
+            return False, None
+        try:
+            with open(p, "rb") as fh:
+                return True, pickle.load(fh)
+        except Exception as exc:  # noqa: BLE001 - any unpickling failure means "recompute"
+            self.notes.append(f"cache entry {p.name} was unreadable ({type(exc).__name__}); "
+                              f"recomputed {stage}")
+            try:
+                p.unlink()
+            except OSError:
+                pass
+            return False, None
+
+    def store(self, stage: str, key: str, value) -> None:
+        if not self.enabled:
+            return
+        try:
+            data = pickle.dumps(value, protocol=pickle.HIGHEST_PROTOCOL)
+        except Exception as exc:  # noqa: BLE001 - an unpicklable result is just not cached
+            self.notes.append(f"{stage} result not cached ({type(exc).__name__})")
+            return
+        for old in self.folder.glob(f"{stage}-*.pkl"):
+            if old.name != self._path(stage, key).name:
+                try:
+                    old.unlink()
+                except OSError:
+                    pass
+        atomic_write_bytes(self._path(stage, key), data)
+
+
+# --------------------------------------------------------------------------- images
+
+
+class ImageStore:
+    """Decodes each image once, in parallel across the cores, only the planes asked for."""
+
+    def __init__(self, *, workers: int | None = None, progress=None):
+        self._decoded: dict[tuple[Path, tuple[str, ...]], Any] = {}
+        self._hashes: dict[Path, str] = {}
+        self._size: tuple[int, int, str] | None = None
+        self.workers = workers or min(4, os.cpu_count() or 1)
+        self.progress = progress
+
+    def sha256(self, path: Path) -> str:
+        if path not in self._hashes:
+            self._hashes[path] = file_sha256(path)
+        return self._hashes[path]
+
+    def load(self, shots: Sequence, channels: tuple[str, ...], *, label: str) -> list:
+        from measure import ingest
+
+        todo = [s for s in shots if (s.path, channels) not in self._decoded]
+
+        def one(s):
+            return ingest.read_image(s.path, name=s.file, channels=channels,
+                                     exposure_s=s.exposure_s)
+
+        if todo:
+            bar = self.progress(total=len(todo), desc=f"decode {label}") if self.progress else None
+            with ThreadPoolExecutor(max_workers=self.workers) as pool:
+                for s, img in zip(todo, pool.map(one, todo)):
+                    self._decoded[(s.path, channels)] = img
+                    self._hashes.setdefault(s.path, img.sha256)
+                    self._check_size(img)
+                    if bar is not None:
+                        bar.update(1)
+            if bar is not None:
+                bar.close()
+        return [self._decoded[(s.path, channels)] for s in shots]
+
+    def _check_size(self, img) -> None:
+        size = (img.width_px, img.height_px)
+        if self._size is None:
+            self._size = (*size, img.file)
+        elif size != self._size[:2]:
+            raise ImageError(f"{img.file}: {size[0]}×{size[1]} px, but {self._size[2]} is "
+                             f"{self._size[0]}×{self._size[1]} px (every image of a session "
+                             "must have the same size)")
+
+
+def is_raw(path: Path) -> bool:
+    return path.suffix.lower() not in RASTER_SUFFIXES
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def _linear_plane(img, channel: str, curve, *, per_second: bool):
+    """The plane of ``img`` in linear relative exposure (float32; NaN where unusable)."""
+    plane = img.planes[channel]
+    if img.linear:
+        data = plane.data.astype(np.float32, copy=True)
+    else:
+        data = curve.linearize(plane.data, channel if channel in curve.exposure else "green")
+        data = np.asarray(data, dtype=np.float32)
+    if plane.valid is not None:
+        data = np.where(plane.valid, data, np.float32(np.nan))
+    if per_second and img.exposure_s:
+        data /= np.float32(img.exposure_s)
+    return dataclasses.replace(plane, data=data, valid=np.isfinite(data))
+
+
+def _status_of(exc: BaseException) -> str:
+    return f"failed: {exc}"
+
+
+def _angle_key(a: float) -> str:
+    return f"{a:g}"
+
+
+# --------------------------------------------------------------------------- stages
+
+
+def _response_stage(ctx) -> tuple[str, Any, dict | None]:
+    """(status, ResponseCurve or None, results block or None)."""
+    from measure import response as resp
+
+    s = ctx.session
+    shots = [*s.mapping, *s.illumination]
+    needs = any(not is_raw(x.path) for x in shots)
+    method = ctx.options.get("response_method") or resp.DEFAULT_METHOD
+
+    if s.bracket and all(is_raw(b.path) for b in s.bracket):
+        key = ctx.cache.key("linearity", [ctx.images.sha256(b.path) for b in s.bracket],
+                            [b.exposure_s for b in s.bracket])
+        hit, check = ctx.cache.load("linearity", key)
+        if not hit:
+            imgs = ctx.images.load(s.bracket, ("green",), label="bracket")
+            planes = [im.planes["green"] for im in imgs]
+            check = resp.check_linearity([p.data for p in planes],
+                                         [im.exposure_s for im in imgs],
+                                         [p.valid for p in planes])
+            ctx.cache.store("linearity", key, check)
+        block = {"linear": True, "method": "raw",
+                 "linearity_max_deviation": float(check.max_deviation)}
+        return "skipped: raw files are linear", None, block
+
+    if s.bracket:
+        exposures = [b.exposure_s for b in s.bracket]
+        key = ctx.cache.key("response", [ctx.images.sha256(b.path) for b in s.bracket],
+                            exposures, method)
+        hit, curve = ctx.cache.load("response", key)
+        status = "cached" if hit else "ran"
+        if not hit:
+            curve = _solve_bracket(ctx, s.bracket, method)
+            ctx.cache.store("response", key, curve)
+        return status, curve, _response_block(curve, source=None)
+
+    if s.reuse_response is not None:
+        src = s.reuse_response
+        if src.is_file():
+            key = ctx.cache.key("response", ctx.images.sha256(src), "csv")
+            hit, curve = ctx.cache.load("response", key)
+            if not hit:
+                curve = resp.read_response_csv(src)
+                ctx.cache.store("response", key, curve)
+        else:
+            from measure.session import load_session
+
+            other = load_session(src)
+            if not other.bracket:
+                raise StageError(f"session.toml: reuse.response = {src} has no [[bracket]]")
+            exposures = [b.exposure_s for b in other.bracket]
+            key = ctx.cache.key("response", [ctx.images.sha256(b.path) for b in other.bracket],
+                                exposures, method)
+            hit, curve = ctx.cache.load("response", key)
+            if not hit:
+                curve = _solve_bracket(ctx, other.bracket, method)
+                ctx.cache.store("response", key, curve)
+        return ("cached" if hit else "ran"), curve, _response_block(curve, source=str(src))
+
+    if needs:
+        first = next(x for x in shots if not is_raw(x.path))
+        raise StageError(f"session.toml: {first.file} is not raw and needs a camera response: "
+                         "add [[bracket]] images or reuse.response")
+    return ("skipped: raw files are linear" if shots else "skipped: no bracket images"), None, (
+        {"linear": True, "method": "raw"} if shots else None)
+
+
+def _solve_bracket(ctx, bracket, method):
+    from measure import response as resp
+
+    imgs = ctx.images.load(bracket, ("green", "red", "blue"), label="bracket")
+    frames = {ch: [im.planes[ch].data for im in imgs] for ch in ("green", "red", "blue")}
+    missing = [im.file for im in imgs if im.exposure_s is None]
+    if missing:
+        raise StageError(f"session.toml: [[bracket]] {missing[0]} has no exposure_s and its "
+                         "file has no EXIF exposure time")
+    return resp.solve_response(frames, [im.exposure_s for im in imgs], bits=imgs[0].bits,
+                               method=method, names=[im.file for im in imgs])
+
+
+def _response_block(curve, *, source) -> dict:
+    block = {"linear": False, "method": curve.method, "curve": "response.csv",
+             "exposures_nominal_s": list(curve.exposures_nominal_s),
+             "exposures_refined_s": list(curve.exposures_refined_s)}
+    if getattr(curve, "residual_rms", None) is not None and math.isfinite(curve.residual_rms):
+        block["residual_rms"] = float(curve.residual_rms)
+    if source:
+        block["reused_from"] = source
+    if getattr(curve, "notes", None):
+        block["notes"] = list(curve.notes)
+    return block
+
+
+@dataclass(frozen=True)
+class MappingOutcome:
+    """The mapping a session uses: this session's fit, a points fit, or a reused one."""
+
+    block: dict
+    cameras: tuple  # CameraModel per mapping image
+    posterior: Any = None
+    source: str = "tape"
+
+    @property
+    def edges(self):
+        return getattr(self.posterior, "edges", None)
+
+    @property
+    def camera(self):
+        """One camera for the other stages: the median centre and roll of all images."""
+        from measure.model import CameraModel
+
+        c = self.cameras
+        return CameraModel(float(np.median([m.centre_x_px for m in c])),
+                           float(np.median([m.centre_y_px for m in c])),
+                           float(np.median([m.roll_rad for m in c])),
+                           float(c[0].f_px), float(c[0].alpha))
+
+
+def _camera_entries(cameras, shots) -> list[dict]:
+    return [{"image": sh.file, "centre_x_px": float(m.centre_x_px),
+             "centre_y_px": float(m.centre_y_px), "roll_deg": math.degrees(m.roll_rad)}
+            for m, sh in zip(cameras, shots)]
+
+
+def _fit_tape(ctx, session, curve) -> MappingOutcome:
+    from measure import edges as edg
+    from measure import fit, geometry
+
+    channels = ("green", "red", "blue")
+    imgs = ctx.images.load(session.mapping, channels, label="mapping")
+    sets = {ch: [] for ch in channels}
+    for im in imgs:
+        green = _linear_plane(im, "green", curve, per_second=False)
+        geo = geometry.find_geometry(green, width_px=im.width_px, height_px=im.height_px,
+                                     image=im.file)
+        sets["green"].append(edg.find_edges(green, geo, image=im.file, channel="green"))
+        for ch in ("red", "blue"):
+            try:
+                plane = _linear_plane(im, ch, curve, per_second=False)
+                sets[ch].append(edg.find_edges(plane, geo, image=im.file, channel=ch))
+            except MeasureError:
+                sets[ch].append(None)
+    p = session.protocol
+    post = fit.fit_mapping(
+        sets["green"], pixel_pitch_mm=session.pixel_pitch_mm,
+        table_radius_mm=p.table_diameter_m * 500.0, square_deg=p.square_deg,
+        pupil_offset_mm=session.pupil_offset_mm,
+        rotations_deg=[sh.rotation_deg for sh in session.mapping], seed=ctx.options["seed"],
+        angles_deg=tuple(a for a in p.report_angles_deg if a <= p.compression_angle_deg),
+        red_sets=sets["red"] if all(sets["red"]) else None,
+        blue_sets=sets["blue"] if all(sets["blue"]) else None)
+    block = dict(post.block)
+    block.setdefault("cameras", _camera_entries(post.cameras, session.mapping))
+    return MappingOutcome(block=block, cameras=tuple(post.cameras), posterior=post)
+
+
+def _mapping_key(ctx, session) -> str:
+    return ctx.cache.key("mapping", [ctx.images.sha256(sh.path) for sh in session.mapping],
+                         [sh.rotation_deg for sh in session.mapping], session.pixel_pitch_mm,
+                         session.pupil_offset_mm, dataclasses.astuple(session.protocol)[2:],
+                         ctx.response_key, ctx.options["seed"])
+
+
+def _mapping_stage(ctx) -> tuple[str, MappingOutcome | None]:
+    s = ctx.session
+    if s.mapping:
+        key = _mapping_key(ctx, s)
+        hit, out = ctx.cache.load("mapping", key)
+        if not hit:
+            out = _fit_tape(ctx, s, ctx.response)
+            ctx.cache.store("mapping", key, out)
+        return ("cached" if hit else "ran"), out
+    if getattr(s, "points", ()):
+        return _points_stage(ctx)
+    if s.reuse_mapping is not None:
+        return _reused_mapping(ctx, s.reuse_mapping)
+    return "skipped: no mapping images", None
+
+
+def _points_stage(ctx) -> tuple[str, MappingOutcome]:
+    from measure import points as pts
+    from measure.model import CameraModel
+
+    s = ctx.session
+    spec = s.points[0]
+    key = ctx.cache.key("points", ctx.images.sha256(spec.path), s.pixel_pitch_mm,
+                        ctx.options["seed"])
+    hit, out = ctx.cache.load("points", key)
+    if not hit:
+        table = pts.read_points_csv(spec.path)
+        size = {}
+        if getattr(spec, "image_path", None) is not None:
+            img = ctx.images.load([_PseudoShot(spec.image, spec.image_path)], ("green",),
+                                  label="points")[0]
+            size = {"width_px": img.width_px, "height_px": img.height_px}
+        post = pts.fit_points(table, pixel_pitch_mm=s.pixel_pitch_mm, seed=ctx.options["seed"],
+                              **size)
+        b = post.block
+        cam = CameraModel(b["centre_x_px"]["value"], b["centre_y_px"]["value"], 0.0,
+                          b["focal_length_mm"]["value"] / s.pixel_pitch_mm, b["alpha"]["value"])
+        out = MappingOutcome(block=dict(b), cameras=(cam,), posterior=post, source="points")
+        ctx.cache.store("points", key, out)
+    return ("cached" if hit else "ran"), out
+
+
+@dataclass(frozen=True)
+class _PseudoShot:
+    file: str
+    path: Path
+    exposure_s: float | None = None
+
+
+def _reused_mapping(ctx, src: Path) -> tuple[str, MappingOutcome]:
+    import json
+
+    from measure.model import CameraModel
+
+    pitch = ctx.session.pixel_pitch_mm
+    if src.is_file():
+        try:
+            doc = json.loads(src.read_text())
+            block = doc["mapping"]
+            f_px = block["focal_length_mm"]["value"] / pitch
+            alpha = block["alpha"]["value"]
+            cams = tuple(CameraModel(c["centre_x_px"], c["centre_y_px"],
+                                     math.radians(c["roll_deg"]), f_px, alpha)
+                         for c in block["cameras"])
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise StageError(f"{src}: not a results.json with a mapping and its cameras "
+                             f"({type(exc).__name__}: {exc})") from None
+        if not cams:
+            raise StageError(f"{src}: mapping.cameras is empty")
+        block = dict(block, reused_from=str(src))
+        return "ran", MappingOutcome(block=block, cameras=cams, source="reused")
+    from measure.session import load_session
+
+    other = load_session(src)
+    if not other.mapping:
+        raise StageError(f"session.toml: reuse.mapping = {src} has no [[mapping]] images")
+    sub = _Context(other, ctx.cache, ctx.images, ctx.options, ctx.progress)
+    sub.response, sub.response_key = ctx.response, ctx.response_key
+    if any(not is_raw(sh.path) for sh in other.mapping) and ctx.response is None:
+        _, curve, _ = _response_stage(sub)
+        sub.response = curve
+    key = _mapping_key(ctx, other)
+    hit, out = ctx.cache.load("mapping", key)
+    if not hit:
+        out = _fit_tape(sub, other, sub.response)
+        ctx.cache.store("mapping", key, out)
+    out = dataclasses.replace(out, block=dict(out.block, reused_from=str(src)), source="reused")
+    return "ran", out
+
+
+def _illumination_stage(ctx) -> tuple[str, Any]:
+    from measure import illumination as ill
+
+    s = ctx.session
+    if not s.illumination:
+        return "skipped: no illumination images", None
+    if ctx.mapping is None:
+        raise StageError("session.toml: illumination needs the image geometry: add [[mapping]] "
+                         "images or reuse.mapping")
+    cam = ctx.mapping.camera
+    opts = (bool(ctx.options["allow_uncorrected"]), ctx.options["seed"])
+    key = ctx.cache.key("illumination", [ctx.images.sha256(sh.path) for sh in s.illumination],
+                        [sh.rotation_deg for sh in s.illumination],
+                        [sh.exposure_s for sh in s.illumination],
+                        dataclasses.astuple(cam), s.protocol.report_angles_deg,
+                        ctx.response_key, opts)
+    hit, prof = ctx.cache.load("illumination", key)
+    if not hit:
+        imgs = ctx.images.load(s.illumination, ("green",), label="illumination")
+        planes = [_linear_plane(im, "green", ctx.response, per_second=True) for im in imgs]
+        prof = ill.fit_illumination(
+            planes, [math.radians(sh.rotation_deg) for sh in s.illumination], cam,
+            angles_deg=tuple(s.protocol.report_angles_deg), allow_uncorrected=opts[0],
+            seed=opts[1])
+        ctx.cache.store("illumination", key, prof)
+    return ("cached" if hit else "ran"), prof
+
+
+# --------------------------------------------------------------------------- the run
+
+
+@dataclass
+class _Context:
+    session: Any
+    cache: StageCache
+    images: ImageStore
+    options: dict
+    progress: Any = None
+    response: Any = None
+    response_key: str = ""
+    mapping: MappingOutcome | None = None
+
+
+def default_out_dir(session) -> Path:
+    return Path("reports") / session.name
+
+
+def _progress_factory(quiet: bool):
+    if quiet:
+        return None
+    from tqdm import tqdm
+
+    return lambda **kw: tqdm(leave=False, file=sys.stderr, **kw)
+
+
+def run(session, out=None, *, use_cache: bool = True, quiet: bool = True,
+        allow_uncorrected: bool = False, response_method: str | None = None,
+        seed: int = 0) -> RunResult:
+    """Measure one session folder and write its outputs.
+
+    Parameters
+    ----------
+    session : str or Path or Session
+        The session folder (holding ``session.toml``), or a loaded Session.
+    out : str or Path, optional
+        Output folder; default ``reports/<name>/``.
+    use_cache : bool
+        Reuse stage results cached in ``OUT/.cache`` (keyed by content and code version).
+    quiet : bool
+        No progress bars.
+
+    Returns
+    -------
+    RunResult
+        ``results`` (the results.json dict), ``stages``, and the stage results
+        (``response``, ``mapping``, ``illumination``; ``edges`` and
+        ``illumination_curve`` as pandas tables). ``exit_code`` is 0 when every stage
+        the session asks for succeeded; ``error_line`` names the first failure.
+
+    Raises
+    ------
+    MeasureError
+        When the session itself cannot be loaded (bad manifest): nothing is written.
+    """
+    from measure.session import Session, load_session
+
+    t_start = time.perf_counter()
+    s = session if isinstance(session, Session) else load_session(Path(session))
+    out_dir = Path(out) if out is not None else default_out_dir(s)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if _inside(out_dir, s.root):
+        raise MeasureError(f"--out {out_dir}: the output folder must not be inside the session "
+                           f"folder {s.root} (sessions are never written)")
+    cache = StageCache(out_dir / CACHE_DIR, enabled=use_cache)
+    progress = _progress_factory(quiet)
+    ctx = _Context(s, cache, ImageStore(progress=progress),
+                   {"allow_uncorrected": allow_uncorrected, "response_method": response_method,
+                    "seed": seed}, progress)
+    stages: dict[str, str] = {}
+    timings: dict[str, float] = {}
+    errors: list[str] = []
+    results: dict[str, Any] = {"schema": SCHEMA}
+
+    def attempt(name, fn):
+        t0 = time.perf_counter()
+        try:
+            return fn()
+        except MeasureError as exc:
+            stages[name] = _status_of(exc)
+            errors.append(str(exc))
+            return None
+        finally:
+            timings[name] = time.perf_counter() - t0
+
+    # ingest: hashes of every file now (cheap); decoding happens lazily inside each stage
+    def ingest():
+        for sh in [*s.bracket, *s.mapping, *s.illumination]:
+            ctx.images.sha256(sh.path)
+        stages["ingest"] = "ran"
+    attempt("ingest", ingest)
+
+    def response():
+        status, curve, block = _response_stage(ctx)
+        stages["response"] = status
+        ctx.response = curve
+        ctx.response_key = cache.key("response-result", block) if block else ""
+        if block is not None:
+            results["response"] = block
+        return curve
+    if "ingest" not in stages or stages["ingest"] == "ran":
+        attempt("response", response)
+    response_failed = stages.get("response", "").startswith("failed")
+
+    def mapping():
+        if response_failed and any(not is_raw(sh.path) for sh in s.mapping):
+            stages["mapping"] = "skipped: needs the camera response, which failed"
+            return None
+        status, outcome = _mapping_stage(ctx)
+        stages["mapping"] = status
+        ctx.mapping = outcome
+        if outcome is not None:
+            results["mapping"] = outcome.block
+        return outcome
+    attempt("mapping", mapping)
+
+    def illumination():
+        if response_failed and any(not is_raw(sh.path) for sh in s.illumination):
+            stages["illumination"] = "skipped: needs the camera response, which failed"
+            return None
+        if s.illumination and stages.get("mapping", "").startswith("failed"):
+            stages["illumination"] = "skipped: needs the mapping, which failed"
+            return None
+        status, prof = _illumination_stage(ctx)
+        stages["illumination"] = status
+        if prof is not None:
+            results["illumination"] = prof.block
+        return prof
+    prof = attempt("illumination", illumination)
+
+    results = {"schema": SCHEMA, "session": _session_block(s, ctx), "stages": stages,
+               **{k: v for k, v in results.items() if k != "schema"}}
+    stages.setdefault("report", "pending")
+    notes = tuple(cache.notes)
+
+    _write_tables(out_dir, ctx, prof, results)
+
+    def report():
+        html = _render_report(ctx, results, prof, stages, notes)
+        atomic_write_text(out_dir / "report.html", html)
+        stages["report"] = "ran"
+    attempt("report", report)
+
+    results["stages"] = dict(stages)
+    timings["total"] = time.perf_counter() - t_start
+    results["timings_s"] = {k: round(v, 4) for k, v in timings.items()}
+    if notes:
+        results["notes"] = list(notes)
+    try:
+        dumps_json(results)
+    except ValueError as exc:  # a stage let a NaN through: refuse to write it
+        raise StageError(f"results.json not written: {exc}") from None
+    atomic_write_json(out_dir / "results.json", results)
+
+    error_line = errors[0] if errors else None
+    return RunResult(session=s, out_dir=out_dir, results=results, stages=dict(stages),
+                     response=ctx.response, mapping=ctx.mapping, illumination=prof,
+                     points=getattr(ctx.mapping, "posterior", None)
+                     if getattr(ctx.mapping, "source", "") == "points" else None,
+                     exit_code=1 if errors else 0, error_line=error_line, timings_s=timings,
+                     notes=notes)
+
+
+def _inside(path: Path, root: Path) -> bool:
+    try:
+        path.resolve().relative_to(root.resolve())
+        return True
+    except ValueError:
+        return False
+
+
+def _session_block(s, ctx) -> dict:
+    files = [{"file": sh.file, "kind": sh.kind, "sha256": ctx.images.sha256(sh.path),
+              "exposure_s": sh.exposure_s, "rotation_deg": sh.rotation_deg}
+             for sh in [*s.bracket, *s.mapping, *s.illumination]]
+    return {"name": s.name, "lens": s.lens_model, "camera": s.camera_model,
+            "f_number": s.f_number, "pixel_pitch_mm": s.pixel_pitch_mm,
+            "camera_kind": s.camera_kind, "protocol": s.protocol.name,
+            "pupil_offset_mm": s.pupil_offset_mm, "files": files,
+            "measure_version": __version__,
+            "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")}
+
+
+def _write_tables(out_dir: Path, ctx, prof, results) -> None:
+    from measure import response as resp
+
+    if ctx.response is not None:
+        resp.write_response_csv(out_dir / "response.csv", ctx.response)
+    if ctx.mapping is not None and ctx.mapping.edges is not None:
+        atomic_write_csv(out_dir / "edges.csv", ctx.mapping.edges)
+    if ctx.mapping is not None and ctx.mapping.source == "points":
+        atomic_write_csv(out_dir / "points.csv", ctx.mapping.posterior.table)
+    if prof is not None:
+        atomic_write_csv(out_dir / "illumination.csv", prof.table)
+
+
+def _render_report(ctx, results, prof, stages, notes) -> str:
+    from measure import report
+
+    return report.render_report(results, report.inputs_from_run(
+        session=ctx.session, response=ctx.response, mapping=ctx.mapping, illumination=prof,
+        images=ctx.images, notes=notes))
+
+
+# --------------------------------------------------------------------------- summary
+
+
+def _fmt(e, pct=False, digits=4) -> str:
+    if not e:
+        return "—"
+    k = 100.0 if pct else 1.0
+    v, (lo, hi) = e["value"] * k, e["ci95"]
+    return f"{v:.{digits}g} [{lo * k:.{digits}g}, {hi * k:.{digits}g}]"
+
+
+def summary(result: RunResult) -> str:
+    """A one-screen summary of a run for the terminal."""
+    r = result.results
+    lines = [f"measure {__version__} — session {r['session']['name']} → {result.out_dir}", ""]
+    lines += [f"  {k:<13} {v}" for k, v in r["stages"].items()]
+    m = r.get("mapping")
+    if m:
+        lines += ["", "  mapping (median [95 % interval])",
+                  f"    focal length  {_fmt(m.get('focal_length_mm'))} mm",
+                  f"    alpha         {_fmt(m.get('alpha'))}",
+                  f"    c             {_fmt(m.get('c_mm'))} mm",
+                  f"    compression90 {_fmt((m.get('compression_90') or {}).get('square'), True)} %"]
+    il = r.get("illumination")
+    if il:
+        lines += ["", f"  relative illumination (reach {il.get('reach_deg', float('nan')):.1f}°)"]
+        for a, e in (il.get("relative") or {}).items():
+            lines.append(f"    {a:>5}°  {_fmt(e, True, 3)} %")
+    lines += ["", f"  total {result.timings_s.get('total', 0):.2f} s; report: "
+              f"{result.out_dir / 'report.html'}"]
+    if result.error_line:
+        lines.append(f"  error: {result.error_line}")
+    return "\n".join(lines)
