@@ -31,6 +31,7 @@ import hashlib
 import io
 import logging
 import math
+import threading
 from collections import Counter
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
@@ -151,7 +152,7 @@ class Image:
         The exposure time used: the manifest's where given, else EXIF's.
     exposure_source : {"manifest", "exif", "none"}
     f_number : float or None
-        EXIF f-number (None where the file has none).
+        The f-number used: the manifest's where given, else EXIF's (None: neither).
     black_level : tuple of float or None
         Raw: black level per CFA colour index (LibRaw order of ``color_desc``).
     white_level : float or None
@@ -164,6 +165,11 @@ class Image:
         EXIF exposure time, whether or not it was used.
     cfa_pattern : str or None
         Raw: the 2×2 CFA layout read row by row, e.g. "RGGB".
+    metadata : dict
+        Raw: per-channel white levels, LibRaw's own white level, ``color_desc``.
+    f_number_source : {"manifest", "exif", "none"}
+    exif_f_number : float or None
+        EXIF f-number, whether or not it was used.
     """
 
     file: str
@@ -186,6 +192,8 @@ class Image:
     exif_exposure_s: float | None = None
     cfa_pattern: str | None = None
     metadata: dict[str, Any] = field(default_factory=dict)
+    f_number_source: str = "none"
+    exif_f_number: float | None = None
 
     @property
     def size_px(self) -> tuple[int, int]:
@@ -206,7 +214,7 @@ class Image:
 
 def read_image(path: str | Path, *, name: str | None = None,
                channels: Sequence[str] = ("green",),
-               exposure_s: float | None = None) -> Image:
+               exposure_s: float | None = None, f_number: float | None = None) -> Image:
     """Decode one image file into an :class:`Image`.
 
     Parameters
@@ -222,6 +230,8 @@ def read_image(path: str | Path, *, name: str | None = None,
     exposure_s : float, optional
         The manifest's exposure time in seconds; it wins over EXIF (a note is recorded
         where they disagree by more than 5 %).
+    f_number : float, optional
+        The manifest's f-number (``lens.f_number``); it wins over EXIF likewise.
 
     Returns
     -------
@@ -236,23 +246,24 @@ def read_image(path: str | Path, *, name: str | None = None,
     path = Path(path)
     label = name if name is not None else path.name
     wanted = _check_channels(channels, label)
-    if exposure_s is not None:
-        if isinstance(exposure_s, bool) or not isinstance(exposure_s, (int, float)) \
-                or not math.isfinite(exposure_s) or exposure_s <= 0:
-            raise ImageError(f"{label}: exposure_s must be a number > 0 (got {exposure_s!r})")
-        exposure_s = float(exposure_s)
+    exposure_s = _positive_or_none(exposure_s, "exposure_s", label)
+    f_number = _positive_or_none(f_number, "f_number", label)
     data = _read_bytes(path, label)
-    digest = hashlib.sha256(data).hexdigest()
     kind = _sniff(data, path)
-    if kind == "raw":
-        fields = _decode_raw(data, label, wanted)
-    elif kind == "tiff":
-        fields = _decode_tiff(data, label, wanted)
-    elif kind in ("jpeg", "png"):
-        fields = _decode_cv2(data, label, wanted, kind)
-    else:
+    if kind == "unknown":
         raise ImageError(f"{label}: not an image (unrecognised file signature "
                          f"{data[:8]!r})")
+    # hashlib and the decoders release the GIL: hash while decoding (the decode floor)
+    hasher = _Sha256Thread(data) if len(data) > _THREAD_HASH_BYTES else None
+    try:
+        if kind == "raw":
+            fields = _decode_raw(data, label, wanted)
+        elif kind == "tiff":
+            fields = _decode_tiff(data, label, wanted)
+        else:
+            fields = _decode_cv2(data, label, wanted, kind)
+    finally:
+        digest = hasher.result() if hasher is not None else hashlib.sha256(data).hexdigest()
     exif = _exif_from_bytes(data, label)
     if kind == "raw":  # LibRaw's values where the EXIF (or exifread) has none
         libraw = fields.pop("_exif")
@@ -271,14 +282,25 @@ def read_image(path: str | Path, *, name: str | None = None,
         used, source = exif_exposure, "exif"
     else:
         used, source = None, "none"
+    exif_f = exif.get("f_number")
+    if f_number is not None:
+        used_f, f_source = f_number, "manifest"
+        if exif_f is not None and abs(exif_f / f_number - 1) > EXPOSURE_DISAGREEMENT:
+            notes.append(f"{label}: manifest f_number {f_number:g} used; EXIF says "
+                         f"f/{exif_f:g}")
+    elif exif_f is not None:
+        used_f, f_source = exif_f, "exif"
+    else:
+        used_f, f_source = None, "none"
     orientation = exif.get("orientation")
     if orientation not in (None, 1):
         notes.append(f"{label}: EXIF orientation {orientation} ignored; geometry is in the "
                      "frame as stored")
     return Image(file=label, path=path.resolve(), sha256=digest, format=kind,
-                 exposure_s=used, exposure_source=source, f_number=exif.get("f_number"),
+                 exposure_s=used, exposure_source=source, f_number=used_f,
                  notes=tuple(notes), camera_model=exif.get("camera_model"),
-                 exif_exposure_s=exif_exposure, **fields)
+                 exif_exposure_s=exif_exposure, f_number_source=f_source,
+                 exif_f_number=exif_f, **fields)
 
 
 def read_exif(path: str | Path) -> dict[str, Any]:
@@ -325,6 +347,35 @@ def check_same_size(images: Iterable[Image]) -> tuple[int, int]:
 
 
 # --------------------------------------------------------------------------- helpers
+
+
+_THREAD_HASH_BYTES = 4 << 20  # files above 4 MB are hashed in a thread while decoding
+
+
+class _Sha256Thread(threading.Thread):
+    """sha256 of ``data`` computed in a background thread (hashlib releases the GIL)."""
+
+    def __init__(self, data: bytes):
+        super().__init__(name="measure-ingest-sha256", daemon=True)
+        self._data = data
+        self._digest = ""
+        self.start()
+
+    def run(self) -> None:
+        self._digest = hashlib.sha256(self._data).hexdigest()
+
+    def result(self) -> str:
+        self.join()
+        return self._digest
+
+
+def _positive_or_none(value, key: str, label: str) -> float | None:
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)) \
+            or not math.isfinite(value) or value <= 0:
+        raise ImageError(f"{label}: {key} must be a number > 0 (got {value!r})")
+    return float(value)
 
 
 def _check_channels(channels: Sequence[str], label: str) -> tuple[str, ...]:
@@ -532,11 +583,20 @@ def _decode_raw(data: bytes, label: str, wanted: tuple[str, ...]) -> dict[str, A
             letter = ch[0].upper()
             if letter == "G":
                 (r1, c1, i1), (r2, c2, i2) = sites["G"]
-                g1, v1 = site_plane(r1, c1, i1)
-                g2, v2 = site_plane(r2, c2, i2)
-                g1 += g2
-                g1 *= np.float32(0.5)
-                valid = v1 & v2
+                a1 = visible[r1:2 * hb:2, c1:2 * wb:2]
+                a2 = visible[r2:2 * hb:2, c2:2 * wb:2]
+                if black[i1] == black[i2] and white[i1] == white[i2]:
+                    # the usual case, one float conversion: (a1 + a2 − 2·black) / 2(white − black)
+                    g1 = np.add(a1, a2, dtype=np.float32)
+                    g1 -= np.float32(2 * black[i1])
+                    g1 *= np.float32(0.5 / (white[i1] - black[i1]))
+                    valid = np.maximum(a1, a2) < white[i1]
+                else:
+                    g1, v1 = site_plane(r1, c1, i1)
+                    g2, v2 = site_plane(r2, c2, i2)
+                    g1 += g2
+                    g1 *= np.float32(0.5)
+                    valid = v1 & v2
                 planes[ch] = Plane(_readonly(g1), _readonly(valid) if not valid.all() else None,
                                    x0_px=(c1 + c2) / 2, y0_px=(r1 + r2) / 2, step_px=2.0)
             else:

@@ -23,7 +23,8 @@ FLOAT32_REL = 2e-7     # float32 rounding of (code - black) / (white - black)
 
 
 def write_test_dng(path: Path, mosaic: np.ndarray, *, black: int, white: int, cfa: str,
-                   exposure_s: float | None = None, f_number: float | None = None) -> None:
+                   exposure_s: float | None = None, f_number: float | None = None,
+                   black_pattern: tuple[int, int, int, int] | None = None) -> None:
     """A minimal Bayer DNG (independent of measure.synth): CFA photometric, DNG tags."""
     colours = {"R": 0, "G": 1, "B": 2}
     tags = [
@@ -33,7 +34,8 @@ def write_test_dng(path: Path, mosaic: np.ndarray, *, black: int, white: int, cf
         (50706, "B", 4, (1, 4, 0, 0), True),
         (50707, "B", 4, (1, 1, 0, 0), True),
         (50708, "s", 0, "Test camera", True),
-        (50714, "I", 1, black, True),
+        (50713, "H", 2, (2, 2) if black_pattern else (1, 1), True),
+        (50714, "I", 4, black_pattern, True) if black_pattern else (50714, "I", 1, black, True),
         (50717, "I", 1, white, True),
         (50721, "2i", 9, (1, 1, 0, 1, 0, 1, 0, 1, 1, 1, 0, 1, 0, 1, 0, 1, 1, 1), True),
         (50728, "2I", 3, (1, 1, 1, 1, 1, 1), True),
@@ -130,6 +132,28 @@ def test_dng_planes_without_demosaicing(tmp_path, mosaic, cfa):
     assert im.f_number == pytest.approx(5.6)
     with pytest.raises(ValueError):
         g.data[0, 0] = 0  # planes are read-only
+
+
+def test_dng_black_level_per_site(tmp_path, mosaic):
+    """BlackLevelRepeatDim 2×2: a black level per CFA site, each green its own."""
+    f = tmp_path / "pb.dng"
+    blacks = {"R": 500, "G1": 510, "G2": 520, "B": 530}
+    tags_black = (500, 510, 520, 530)  # row by row for RGGB: R, G(0,1), G(1,0), B
+    write_test_dng(f, mosaic, black=0, white=4095, cfa="RGGB", black_pattern=tags_black)
+    im = read_image(f, channels=("red", "green", "blue"))
+    m = mosaic.astype(np.float64)
+
+    def lin(r, c, black):
+        return (m[r::2, c::2] - black) / (4095 - black)
+
+    np.testing.assert_allclose(im.planes["red"].data, lin(0, 0, blacks["R"]), rtol=FLOAT32_REL,
+                               atol=1e-7)
+    np.testing.assert_allclose(im.planes["blue"].data, lin(1, 1, blacks["B"]),
+                               rtol=FLOAT32_REL, atol=1e-7)
+    np.testing.assert_allclose(im.planes["green"].data,
+                               0.5 * (lin(0, 1, blacks["G1"]) + lin(1, 0, blacks["G2"])),
+                               rtol=FLOAT32_REL, atol=1e-7)
+    assert sorted(im.black_level) == [500.0, 510.0, 520.0, 530.0]
 
 
 def test_dng_only_requested_planes(tmp_path, mosaic):
@@ -264,6 +288,12 @@ def test_jpeg_exif_exposure_and_precedence(tmp_path):
     far = read_image(f, name="bracket/b03.jpg", exposure_s=1 / 60)
     assert far.exposure_s == 1 / 60
     assert any(n.startswith("bracket/b03.jpg: manifest exposure_s") for n in far.notes)
+    assert im.f_number == pytest.approx(5.6) and im.f_number_source == "exif"
+    lens = read_image(f, name="bracket/b03.jpg", f_number=8.0)
+    assert lens.f_number == 8.0 and lens.f_number_source == "manifest"
+    assert lens.exif_f_number == pytest.approx(5.6)
+    assert any("manifest f_number 8 used; EXIF says f/5.6" in n for n in lens.notes)
+    assert not any("f_number" in n for n in read_image(f, f_number=5.6).notes)
 
 
 def test_jpeg_without_exif(tmp_path):
