@@ -335,23 +335,6 @@ def _black_coverage(u, width):
     return (_black_integral(u + w / 2) - _black_integral(u - w / 2)) / w
 
 
-def _gradient_mag(a, wrap: bool = False):
-    """|∇a| per sample (central differences; wrapped angles if ``wrap``), shape of a."""
-    gy = np.empty_like(a)
-    gx = np.empty_like(a)
-    d = np.diff(a, axis=1)
-    if wrap:
-        d = _wrap_rad(d)
-    gx[:, 1:-1] = (d[:, 1:] + d[:, :-1]) / 2
-    gx[:, 0], gx[:, -1] = d[:, 0], d[:, -1]
-    d = np.diff(a, axis=0)
-    if wrap:
-        d = _wrap_rad(d)
-    gy[1:-1] = (d[1:] + d[:-1]) / 2
-    gy[0], gy[-1] = d[0], d[-1]
-    return np.hypot(gx, gy)
-
-
 class _WallField:
     """The wall's smooth lighting: 1 + U·w(v) over world unit vectors v, |w| ≤ 1."""
 
@@ -371,20 +354,29 @@ class _WallField:
         self.glare = scene.glare
 
     def __call__(self, v):  # v shape (..., 3) world (forward0, left0, up)
-        w = np.zeros(v.shape[:-1])
-        for k, ph, a in zip(self.k, self.phase, self.amp, strict=True):
-            w += a * np.cos(v @ k * 2.0 + ph)
+        w = np.cos(v @ (2.0 * self.k.T) + self.phase) @ self.amp
         out = 1.0 + self.u * w
         for g in self.glare_dirs if self.glare > 0 else ():
             out += self.glare * np.exp(-(1 - v @ g) / 0.002)
-        for s in self.specks:
-            out *= 1 - 0.6 * np.exp(-(1 - v @ s) / 2e-5)
+        for sp in self.specks:
+            out *= 1 - 0.6 * np.exp(-(1 - v @ sp) / 2e-5)
         return out
 
 
-def _level_to_fwd_left_up(d):
-    """Level camera frame (X right, Y down, Z forward) → (forward, left, up)."""
-    return d[..., 2], -d[..., 0], -d[..., 1]
+_Z_MARGIN_MM = 12.0   # tape AA is computed within h + this (≫ a sub-sample's extent in z)
+
+
+def _fwd_left_up(model: CameraModel, x, y, theta=None):
+    """(forward, left, up) components of the level-frame unit directions of sensor points
+    (X right, Y down, Z forward → forward = Z, left = −X, up = −Y); same as
+    ``model.directions`` but reusing θ where it is known."""
+    ux, uy = model.unrolled_offsets(x, y)
+    rr = np.hypot(ux, uy)
+    if theta is None:
+        theta = theta_from_radius(rr, model.f_px, model.alpha)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        k = np.where(rr > 0, np.sin(theta) / np.where(rr > 0, rr, 1.0), 0.0)
+    return np.cos(theta), -k * ux, -k * uy
 
 
 def _world_vectors(fwd, left, up, pan_rad):
@@ -393,32 +385,51 @@ def _world_vectors(fwd, left, up, pan_rad):
     return np.stack([c * fwd - s * left, s * fwd + c * left, up], axis=-1)
 
 
-def _render_band(kind, lens, camera, scene, model, y_sub, x_sub, pan_rad, wall):
-    """Irradiance (before blur) on a grid of sub-sample centres, shape (len(y), len(x))."""
-    xx, yy = np.meshgrid(x_sub, y_sub)
+def _render_samples(kind, lens, scene, model, xs, ys, pan_rad, wall, sample_px):
+    """Irradiance at flat arrays of sample centres (xs, ys) (sensor px), each sample a box
+    of side ``sample_px``; also returns which samples lie near a hard boundary.
+
+    Anti-aliasing widths are the size of one sample in the coordinate of each boundary:
+    analytic for the field stop (dθ = sample/r′(θ)), central differences of the
+    ray-cylinder hit for the tape (on the samples near the tape only).
+
+    Returns
+    -------
+    E : ndarray, shape of xs
+    near : ndarray of bool, shape of xs
+        Within a few samples of the field stop or of the tape.
+    """
+    out = np.zeros(xs.shape)
+    near_out = np.zeros(xs.shape, bool)
     with np.errstate(invalid="ignore"):
-        theta = model.field_angle(xx, yy)
-    valid = np.isfinite(theta)
-    theta_f = np.where(valid, theta, np.pi)
-    d = model.directions(xx, yy)
-    fwd, left, up = _level_to_fwd_left_up(d)
-    # field stop, anti-aliased in θ (sub-sample box, width |∇θ| per sub-sample)
-    dth = _gradient_mag(theta_f)
-    stop = _box_coverage(-np.inf, lens.field_stop_deg * DEG, theta_f, dth) * valid
-    # relative illumination, possibly decentred
-    if lens.falloff_decentre_px != (0.0, 0.0) and any(lens.falloff_decentre_px):
+        theta_all = model.field_angle(xs, ys)
+    stop_rad = lens.field_stop_deg * DEG
+    fin = np.isfinite(theta_all)
+    dth_all = np.full(xs.shape, np.inf)
+    dth_all[fin] = sample_px / (np.abs(radius_derivative(theta_all[fin], model.f_px,
+                                                         model.alpha)) + 1e-300)
+    near_out[~fin] = True
+    near_out[fin] = np.abs(theta_all[fin] - stop_rad) < 3 * dth_all[fin]
+    sel = fin & (theta_all - dth_all < stop_rad)
+    if not sel.any():
+        return out, near_out
+    xs, ys, theta, dth = xs[sel], ys[sel], theta_all[sel], dth_all[sel]
+    stop = _box_coverage(-np.inf, stop_rad, theta, dth)
+    fwd, left, up = _fwd_left_up(model, xs, ys, theta)
+    if any(lens.falloff_decentre_px):
         m2 = replace(model, centre_x_px=model.centre_x_px + lens.falloff_decentre_px[0],
                      centre_y_px=model.centre_y_px + lens.falloff_decentre_px[1])
         with np.errstate(invalid="ignore"):
-            th_f = m2.field_angle(xx, yy)
+            th_f = m2.field_angle(xs, ys)
+        th_f = np.where(np.isfinite(th_f), th_f, stop_rad)
     else:
         th_f = theta
-    falloff = lens.relative_illumination(np.where(np.isfinite(th_f), th_f, lens.field_stop_deg
-                                                  * DEG))
-    falloff = np.nan_to_num(falloff, nan=0.0)
+    falloff = np.nan_to_num(lens.relative_illumination(th_f), nan=0.0)
     aperture = (_REFERENCE_F_NUMBER / lens.f_number) ** 2
     if kind == "mapping":
-        radiance = _tape_radiance(scene, fwd, left, up, pan_rad, wall)
+        radiance, near_tape = _tape_radiance(scene, model, xs, ys, fwd, left, up, pan_rad,
+                                             wall, sample_px)
+        near_out[np.flatnonzero(sel)[near_tape]] = True
     elif kind == "wall":
         v = _world_vectors(fwd, left, up, pan_rad)
         radiance = scene.light_level * scene.wall_reflectance * wall(v)
@@ -427,12 +438,13 @@ def _render_band(kind, lens, camera, scene, model, y_sub, x_sub, pan_rad, wall):
         radiance = _bracket_radiance(scene, v, wall)
     else:
         raise SynthError(f"kind must be mapping, wall or bracket (got {kind!r})")
-    return radiance * falloff * stop * aperture
+    out[sel] = radiance * falloff * stop * aperture
+    return out, near_out
 
 
-def _tape_radiance(scene, fwd, left, up, pan_rad, wall):
-    """Radiance seen along (forward, left, up) from the pupil at (d, 0, 0): the ray meets
-    the rim cylinder of radius R about the table centre (exact for any pupil offset)."""
+def _rim_hit(scene, fwd, left, up, pan_rad):
+    """World table azimuth ψ (rad) and height z (mm) where rays from the pupil at
+    (d, 0, 0) (forward, left, up; metres) meet the rim cylinder of radius R."""
     R = scene.radius_m
     dd = scene.pupil_offset_mm / 1000.0
     a = fwd * fwd + left * left
@@ -440,29 +452,58 @@ def _tape_radiance(scene, fwd, left, up, pan_rad, wall):
         t = (-dd * fwd + np.sqrt(dd * dd * fwd * fwd - a * (dd * dd - R * R))) / a
     t = np.where(a > 1e-15, t, 1e6)
     z_mm = t * up * 1000.0
-    psi = _wrap_rad(np.arctan2(t * left, dd + t * fwd) + pan_rad)  # world table azimuth
-    u = (psi / DEG - scene.phase_deg) / scene.square_deg            # in squares
-    du = _gradient_mag(psi, wrap=True) / DEG / scene.square_deg
-    dz = _gradient_mag(z_mm)
+    psi = np.arctan2(t * left, dd + t * fwd) + pan_rad
+    return psi, z_mm
+
+
+def _tape_radiance(scene, model, xs, ys, fwd, left, up, pan_rad, wall, sample_px):
+    """Radiance seen along (forward, left, up) of sub-samples at sensor points (xs, ys):
+    the ray meets the rim cylinder about the table centre (exact for any pupil offset);
+    there the checker tape (|z| ≤ h), the room above it, the table's edge below it."""
+    psi, z_mm = _rim_hit(scene, fwd, left, up, pan_rad)
     h = scene.tape_height_mm / 2
-    cov_tape = _box_coverage(-h, h, z_mm, dz)
-    cov_above = _box_coverage(h, np.inf, z_mm, dz)
-    cov_below = 1.0 - cov_tape - cov_above
-    black = _black_coverage(u, du)
-    tape = scene.black_reflectance * black + scene.white_reflectance * (1 - black)
-    v = _world_vectors(fwd, left, up, pan_rad)
-    room = scene.room_reflectance * wall(v) * (1 + 0.3 * np.cos(40 * v[..., 0])
-                                                * np.cos(37 * v[..., 2]))
-    return scene.light_level * (cov_tape * tape + cov_above * room
-                                + cov_below * scene.table_reflectance)
+    out = np.where(z_mm > 0, 0.0, scene.table_reflectance)
+    near = np.abs(z_mm) < h + _Z_MARGIN_MM
+    if near.any():
+        xn, yn, pn, zn = xs[near], ys[near], psi[near], z_mm[near]
+        step = 0.5 * sample_px
+        diffs = []
+        for dx, dy in ((step, 0.0), (0.0, step)):
+            pp, zp = _rim_hit(scene, *_fwd_left_up(model, xn + dx, yn + dy), pan_rad)
+            pm, zm = _rim_hit(scene, *_fwd_left_up(model, xn - dx, yn - dy), pan_rad)
+            diffs.append((_wrap_rad(pp - pm), zp - zm))
+        du = np.hypot(diffs[0][0], diffs[1][0]) / DEG / scene.square_deg
+        dz = np.hypot(diffs[0][1], diffs[1][1])
+        u = (_wrap_rad(pn) / DEG - scene.phase_deg) / scene.square_deg   # in squares
+        cov_tape = _box_coverage(-h, h, zn, dz)
+        cov_above = _box_coverage(h, np.inf, zn, dz)
+        cov_below = 1.0 - cov_tape - cov_above
+        black = _black_coverage(u, du)
+        tape = scene.black_reflectance * black + scene.white_reflectance * (1 - black)
+        out[near] = cov_tape * tape + cov_below * scene.table_reflectance
+        above = np.where(near, 0.0, (z_mm > 0).astype(float))
+        above[near] = cov_above
+    else:
+        above = (z_mm > 0).astype(float)
+    ia = above > 0
+    if ia.any():
+        v = _world_vectors(fwd[ia], left[ia], up[ia], pan_rad)
+        room = scene.room_reflectance * wall(v) * (1 + 0.3 * np.cos(40 * v[..., 0])
+                                                    * np.cos(37 * v[..., 2]))
+        out[ia] += above[ia] * room
+    near_tape = np.zeros(xs.shape, bool)
+    if near.any():   # a boundary within 3 samples (only those need supersampling)
+        nt = np.abs(np.abs(zn) - h) < 3 * dz + 1e-9
+        nt |= np.abs(zn) < h + 3 * dz            # the checker edges: the whole tape
+        near_tape[near] = nt
+    return scene.light_level * out, near_tape
 
 
 def _bracket_radiance(scene, v, wall):
     """A wide smooth range: the wall times a gradient of 9 stops across the world's
-    left-right plus a step wedge of 1/2-stop steps in elevation."""
+    left-right (smooth, so no hard edge needs anti-aliasing) and 1.5 stops up-down."""
     horiz = v[..., 1]                                         # −1 (right) … +1 (left)
-    elev = np.arcsin(np.clip(v[..., 2], -1, 1))
-    stops = -4.5 * (1 - horiz) + 0.5 * np.floor(np.clip(elev / DEG, -60, 59.99) / 20.0)
+    stops = -4.5 * (1 - horiz) + 0.75 * v[..., 2]
     return 2.0 * scene.light_level * wall(v) * np.exp2(stops)
 
 
@@ -500,23 +541,54 @@ def render_linear(kind: str, lens: Lens, camera: Camera, scene: Scene, *, pan_de
     H, W = camera.height_px, camera.width_px
     wall = _WallField(scene)
     pan = pan_deg * DEG
-    offs = (np.arange(s) + 0.5) / s - 0.5
     out = {}
     for ch in channels:
         model = camera_model(lens, camera, channel=ch)
         img = np.empty((H, W))
-        x_sub = (np.arange(W)[:, None] + offs[None, :]).ravel()
         for r0 in range(0, H, band_rows):
             r1 = min(H, r0 + band_rows)
             a0, a1 = max(0, r0 - halo), min(H, r1 + halo)
-            y_sub = (np.arange(a0, a1)[:, None] + offs[None, :]).ravel()
-            band = _render_band(kind, lens, camera, scene, model, y_sub, x_sub, pan, wall)
+            band = _render_supersampled(kind, lens, scene, model, a0, a1, W, s, pan, wall)
             if sig > 0:
                 band = gaussian_filter(band, sig, mode="nearest", truncate=4.0)
             band = band.reshape(a1 - a0, s, W, s).mean(axis=(1, 3))
             img[r0:r1] = band[r0 - a0:r0 - a0 + (r1 - r0)]
         out[ch] = img
     return out
+
+
+def _render_supersampled(kind, lens, scene, model, a0, a1, W, s, pan, wall):
+    """Rows a0..a1 of the frame on the s×s sub-sample grid, shape ((a1 − a0)·s, W·s).
+
+    Sampled once per pixel first; pixels near a hard boundary (tape, field stop) are then
+    rendered at all s×s sub-sample centres, smooth ones keep their pixel-centre value
+    (the difference is the field's curvature × 1/24 px², far below the noise)."""
+    yy, xx = np.mgrid[a0:a1, 0:W]                       # numpy (row, col) = (y, x)
+    xx = xx.astype(np.float64).ravel()
+    yy = yy.astype(np.float64).ravel()
+    pix, near = _render_samples(kind, lens, scene, model, xx, yy, pan, wall, 1.0)
+    pix = pix.reshape(a1 - a0, W)
+    band = np.repeat(np.repeat(pix, s, axis=0), s, axis=1)
+    if s == 1:
+        return band
+    near = near.reshape(a1 - a0, W)
+    # widen by one pixel (a boundary may sit in a neighbour's box edge)
+    grow = near.copy()
+    grow[1:] |= near[:-1]
+    grow[:-1] |= near[1:]
+    grow[:, 1:] |= near[:, :-1]
+    grow[:, :-1] |= near[:, 1:]
+    ii, jj = np.nonzero(grow)
+    if ii.size:
+        offs = (np.arange(s) + 0.5) / s - 0.5
+        shape = (ii.size, s, s)                          # (pixel, sub-row, sub-col)
+        ys = np.broadcast_to((a0 + ii)[:, None, None] + offs[None, :, None], shape)
+        xs = np.broadcast_to(jj[:, None, None] + offs[None, None, :], shape)
+        vals, _ = _render_samples(kind, lens, scene, model, xs.ravel(), ys.ravel(), pan,
+                                  wall, 1.0 / s)
+        b4 = band.reshape(a1 - a0, s, W, s)
+        b4[ii, :, jj, :] = vals.reshape(-1, s, s)
+    return band
 
 
 # ---------------------------------------------------------------------- the exposure

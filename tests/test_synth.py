@@ -136,7 +136,7 @@ def test_roll_follows_the_conventions(nikon8):
 def test_uniform_wall_gives_relative_illumination():
     lens = S.Lens(illumination_knots=((0, 1.0), (40, 0.97), (70, 0.8), (85, 0.6), (95, 0.5)),
                   field_stop_deg=91.0)
-    cam = S.Camera(width_px=240, height_px=160, pixel_pitch_mm=0.1, noise=False,
+    cam = S.Camera(width_px=480, height_px=320, pixel_pitch_mm=0.05, noise=False,
                    capture="tiff16", blur_sigma_px=0.7)
     img = S.render_linear("wall", lens, cam, S.Scene(wall_unevenness=0.0),
                           channels=("green",))["green"]
