@@ -727,8 +727,8 @@ def _decode_cv2(data: bytes, label: str, wanted: tuple[str, ...], kind: str) -> 
         if data.rfind(b"\xff\xd9") < data.rfind(b"\xff\xda") or b"\xff\xda" not in data:
             raise ImageError(f"{label}: truncated or corrupt JPEG (no end-of-image marker "
                              "after the last scan)")
-    elif b"IEND" not in data[-32:]:
-        raise ImageError(f"{label}: truncated or corrupt PNG (no IEND chunk at the end)")
+    elif data.rfind(b"IEND") < 0:  # (libpng would also fail, but noisily on stderr)
+        raise ImageError(f"{label}: truncated or corrupt PNG (no IEND chunk)")
     buf = np.frombuffer(data, dtype=np.uint8)
     arr = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)  # BGR(A) order; EXIF orientation ignored
     if arr is None or arr.size == 0:

@@ -209,6 +209,20 @@ def test_synth_dng_reads_back_exactly(tmp_path):
     assert read_exif(f)["exposure_s"] == pytest.approx(0.125)
 
 
+def test_dng_odd_size(tmp_path):
+    """An odd frame: planes cover the whole 2×2 blocks; size is the full frame."""
+    m = np.random.default_rng(4).integers(0, 4000, size=(25, 35)).astype(np.uint16)
+    f = tmp_path / "odd.dng"
+    write_test_dng(f, m, black=0, white=4095, cfa="GBRG")
+    im = read_image(f, channels=("green", "red"))
+    assert (im.width_px, im.height_px) == (35, 25)
+    assert im.planes["green"].shape == (12, 17)
+    np.testing.assert_allclose(im.planes["red"].data, m[1:24:2, 0:34:2] / 4095,
+                               rtol=FLOAT32_REL, atol=1e-7)
+    assert (im.planes["red"].x0_px, im.planes["red"].y0_px) == (0.0, 1.0)
+    assert any("odd frame 35×25 px" in n for n in im.notes)
+
+
 # --------------------------------------------------------------------------- TIFF
 
 
@@ -294,6 +308,20 @@ def test_jpeg_exif_exposure_and_precedence(tmp_path):
     assert lens.exif_f_number == pytest.approx(5.6)
     assert any("manifest f_number 8 used; EXIF says f/5.6" in n for n in lens.notes)
     assert not any("f_number" in n for n in read_image(f, f_number=5.6).notes)
+
+
+def test_jpeg_progressive_and_trailer_png_trailer(tmp_path):
+    rng = np.random.default_rng(8)
+    img = rng.integers(0, 256, (40, 50, 3), dtype=np.uint8)
+    _ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_PROGRESSIVE, 1])
+    f = tmp_path / "p.jpg"
+    f.write_bytes(buf.tobytes() + b"TRAILER-after-EOI" * 10)
+    im = read_image(f, channels=("red", "green", "blue"))
+    assert (im.width_px, im.height_px) == (50, 40)
+    _ok, buf = cv2.imencode(".png", img)
+    f = tmp_path / "p.png"
+    f.write_bytes(buf.tobytes() + b"\0" * 100)
+    np.testing.assert_array_equal(read_image(f).planes["green"].data, img[..., 1])
 
 
 def test_jpeg_without_exif(tmp_path):
