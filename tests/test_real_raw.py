@@ -74,3 +74,19 @@ def test_nikon_scanner_nef_is_not_bayer(real_dir):
     with pytest.raises(ImageError, match=r"^Nikon_uncompressed\.nef: not Bayer raw data \("):
         read_image(f)
     assert _sha(f) == before
+
+
+@pytest.mark.parametrize(("folder", "expected_s"), [
+    ("canon-s3-exif", {"img_0.033.jpg": 1 / 30, "img_0.25.jpg": 1 / 4, "img_2.5.jpg": 2.5,
+                       "img_15.jpg": 15.0}),
+    ("canon-5d2-exif", {"IMG_2600.jpg": 1 / 8, "IMG_2601.jpg": 1.0, "IMG_2602.jpg": 8.0}),
+])
+def test_real_jpeg_exif_exposure(real_dir, folder, expected_s):
+    """Exposure times from real cameras' EXIF (the README's values)."""
+    for name, t in expected_s.items():
+        f = real_dir / "brackets" / folder / name
+        im = read_image(f)
+        assert im.exposure_source == "exif"
+        assert im.exposure_s == pytest.approx(t, rel=0.02), name
+        assert im.camera_model and "Canon" in im.camera_model
+        assert im.format == "jpeg" and im.bits == 8

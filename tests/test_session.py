@@ -340,3 +340,32 @@ def test_session_files_unchanged(good):
     before = digest()
     load_session(good)
     assert digest() == before
+
+
+def test_bundled_protocol_resolves_from_built_wheel(tmp_path):
+    """Build the wheel, unpack it, import measure from it: the protocol resolves by name from
+    measure/_protocols (no checkout beside it)."""
+    import subprocess
+    import sys
+    import zipfile
+
+    pytest.importorskip("hatchling", reason="hatchling is needed to build the wheel")
+    repo = Path(__file__).resolve().parents[1]
+    out = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps",
+                          "--no-build-isolation", "--no-index", "-q", "-w", str(tmp_path),
+                          str(repo)], capture_output=True, text=True, timeout=300)
+    if out.returncode != 0:
+        pytest.skip(f"wheel build not possible here: {out.stderr.strip()[-200:]}")
+    wheel, = tmp_path.glob("measure-*.whl")
+    site = tmp_path / "site"
+    with zipfile.ZipFile(wheel) as zf:
+        zf.extractall(site)
+    code = ("import measure.session as s; p = s.load_protocol('kumler-bauer-2000'); "
+            "print(p.source); print(s.__file__)")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         env={"PYTHONPATH": str(site), "PATH": "/usr/bin:/bin"}, timeout=120,
+                         cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
+    source, module = res.stdout.split()
+    assert Path(module).is_relative_to(site)
+    assert Path(source) == site / "measure" / "_protocols" / "kumler-bauer-2000.toml"
