@@ -189,7 +189,7 @@ def synthetic_edge_sets(*, f_mm: float, alpha: float, pixel_pitch_mm: float,
     out = []
     for i, pan in enumerate(pans_deg):
         phase = math.radians(phi0_deg - pan)
-        kmax = int(math.ceil((math.radians(max_theta_deg) + abs(phase)) / sq)) + 3
+        kmax = math.ceil((math.radians(max_theta_deg) + abs(phase)) / sq) + 3
         k = np.arange(-kmax, kmax + 1)
         theta = _signed_theta(phase + sq * k, table_radius_mm, pupil_offset_mm)
         ok = np.abs(theta) <= math.radians(max_theta_deg) + 1e-12
@@ -413,7 +413,7 @@ def index_edges(s_px, polarity, sigma_px, *, pixel_pitch_mm: float, table_radius
     for _ in range(4):
         ksel, ssel, sgsel = k[ok], s[ok], sig[ok]
         fixed = 0.0 if ok.sum() < 5 else None
-        x, z = _ls_one(ssel, np.maximum(sgsel, 1e-6), ksel, x, geo, fixed_phase=fixed)
+        x, _z = _ls_one(ssel, np.maximum(sgsel, 1e-6), ksel, x, geo, fixed_phase=fixed)
         # keep the phase within ±Δ/2 by relabelling (k → k − 2n keeps parity)
         n2 = int(np.round(x[3] / (2 * geo.square_rad)))
         if n2:
@@ -636,7 +636,7 @@ def _sample(problem: _Problem, x0, cov0, *, seed: int, n_walkers: int | None,
         tau = float(np.max(taus)) if np.all(np.isfinite(taus)) else float("inf")
         if total >= MIN_TAU_MULTIPLE * tau or total >= max_steps:
             break
-        need = int(math.ceil(MIN_TAU_MULTIPLE * tau * 1.1)) - total
+        need = math.ceil(MIN_TAU_MULTIPLE * tau * 1.1) - total
         chunk = int(min(max(need, n_steps // 2), max_steps - total))
     converged = bool(np.isfinite(tau) and total >= MIN_TAU_MULTIPLE * tau)
     thin = max(1, int(tau / 2)) if np.isfinite(tau) else 1
@@ -743,8 +743,9 @@ def fit_mapping(edge_sets: Sequence[Any], *, pixel_pitch_mm: float, table_radius
     it to that window, the polarity to the parity of k); log λ ~ N(0, 2²); f_px flat
     (f > 0); every s_c ~ N(0, centre_prior_px²) (flat if None). f and s_c are integrated
     out analytically given the rest (a Laplace step that is exact when no edge is an
-    outlier) and drawn afterwards from their Gaussian conditional. Sampler: emcee, an independence Metropolis move
-    (multivariate t, ν = 5, from the burn-in) mixed with DEMove; convergence requires a
+    outlier) and drawn afterwards from their Gaussian conditional. Sampler: emcee, an
+    independence Metropolis move (multivariate t, ν = 8, fitted to the ensemble during an
+    adaptive burn-in, then fixed) mixed with DEMove; convergence requires a
     production chain ≥ 50 integrated autocorrelation times (``get_autocorr_time(tol=0)``).
     """
     t0 = time.perf_counter()
@@ -851,7 +852,7 @@ def fit_mapping(edge_sets: Sequence[Any], *, pixel_pitch_mm: float, table_radius
     w_ok = np.ones(y.size, bool)
     lam_start = 1.0
     for _ in range(3):
-        def res(v, w_ok=w_ok):
+        def res(v, w_ok=w_ok, lam_start=lam_start):
             r = ((y - pred_all(v)) / sig)[w_ok]
             if centre_prior_px:              # the centre prior, in units of the edge noise
                 r = np.concatenate([r, v[2 + n_phase:] / centre_prior_px * lam_start])
@@ -914,7 +915,7 @@ def fit_mapping(edge_sets: Sequence[Any], *, pixel_pitch_mm: float, table_radius
 
     # --- medians, responsibilities, edges table
     x_med = np.median(flat, axis=0)
-    pr, sol_med = problem.responsibilities(x_med)
+    pr, _sol = problem.responsibilities(x_med)
     used = (pr > 0.5) & w_ok
     f_med = float(np.median(f_px_s))
     a_med = float(np.median(alpha_s))

@@ -49,8 +49,8 @@ def test_radius_matches_closed_forms(alpha):
 
 def test_paper_nikon_8mm():
     # c = 17.3, α = 0.46 → f = c·α = 7.958 mm, r(90°) = 11.44 mm (READING-NOTES.md)
-    assert radius(math.pi / 2, 17.3 * 0.46, 0.46) == pytest.approx(17.3 * math.sin(0.46 * math.pi / 2),
-                                                                   rel=1e-14)
+    r90 = radius(math.pi / 2, 17.3 * 0.46, 0.46)
+    assert r90 == pytest.approx(17.3 * math.sin(0.46 * math.pi / 2), rel=1e-14)
 
 
 @pytest.mark.parametrize("alpha", ALPHAS)
