@@ -591,9 +591,9 @@ def _file_ref(c: _Check, value: Any, where: str, root: Path, seen: dict[Path, st
         c.fail(f"{where} file must be a string (got {_toml_type(value)} {_short(value)})")
     if not value.strip():
         c.fail(f"{where} file must not be empty")
-    if Path(value).is_absolute() or _inside(root, value) is None:
+    path = _inside(root, value)  # absolute paths are fine where they lie below the root
+    if path is None:
         c.fail(f"{where} is outside the session folder (files must lie below it)")
-    path = _inside(root, value)
     if path == root:
         c.fail(f"{where} names the session folder itself, not a file")
     if not path.exists():

@@ -434,3 +434,45 @@ def test_inputs_unchanged(tmp_path, mosaic):
         assert im.sha256 == before[p][0]
         read_exif(p)
     assert {p: (sha(p), p.stat().st_mtime_ns, p.stat().st_size) for p in files} == before
+
+
+# --------------------------------------------------------------------------- a rendered session
+
+
+@pytest.fixture(scope="module")
+def synth_sessions(tmp_path_factory):
+    """Two tiny sessions written by the renderer (DNG and JPEG capture), rendered once."""
+    try:
+        from measure import synth
+    except ImportError as exc:
+        pytest.skip(f"measure.synth not available yet ({exc})")
+    root = tmp_path_factory.mktemp("synth")
+    out = {}
+    for capture in ("dng", "jpeg"):
+        cam = synth.Camera(width_px=240, height_px=160, pixel_pitch_mm=0.0983, capture=capture,
+                           supersample=1)
+        out[capture] = synth.make_session(root / capture, lens=synth.Lens(), camera=cam,
+                                          scene=synth.Scene(), bracket=False,
+                                          illumination_pans_deg=(-20.0, 20.0), seed=1).parent
+    return out
+
+
+@pytest.mark.parametrize("capture", ["dng", "jpeg"])
+def test_rendered_session_loads_and_ingests(synth_sessions, capture):
+    from measure.session import load_session
+
+    folder = synth_sessions[capture]
+    before = {p: sha(p) for p in folder.rglob("*") if p.is_file()}
+    s = load_session(folder)
+    assert s.notes == ()
+    ims = [read_image(sh.path, name=sh.file, channels=("green",), exposure_s=sh.exposure_s)
+           for sh in s.shots]
+    assert check_same_size(ims) == (240, 160)
+    for sh, im in zip(s.shots, ims, strict=True):
+        assert im.sha256 == before[sh.path]
+        assert im.exposure_source == "manifest" and im.notes == ()  # EXIF agrees within 5 %
+        assert im.format == ("raw" if capture == "dng" else "jpeg")
+        assert im.linear == (capture == "dng")
+        g = im.planes["green"]
+        assert g.step_px == (2.0 if capture == "dng" else 1.0)
+    assert {p: sha(p) for p in folder.rglob("*") if p.is_file()} == before

@@ -293,6 +293,27 @@ def test_bad_manifest(tmp_path, edit, pattern):
     assert "\n" not in str(info.value)
 
 
+def test_absolute_path_inside_session(tmp_path):
+    folder = make_session(tmp_path / "s")
+    inside = str((folder / "mapping" / "m01.jpg").resolve())
+    s = load_session(make_session(folder, GOOD.replace('"mapping/m01.jpg"', f'"{inside}"')))
+    assert s.mapping[1].path == Path(inside)
+
+
+SAMPLES = sorted((Path(__file__).resolve().parents[1] / "sample_data").rglob("session.toml"))
+
+
+@pytest.mark.parametrize("manifest", SAMPLES or [None],
+                         ids=[str(p.parent.name) for p in SAMPLES] or ["none"])
+def test_sample_sessions_load(manifest):
+    """Every committed sample session passes validation (the renderer writes the contract)."""
+    if manifest is None:
+        pytest.skip("no sample sessions committed yet")
+    s = load_session(manifest.parent)
+    assert s.notes == (), s.notes
+    assert s.shots or s.points or s.reuse_mapping
+
+
 def test_not_a_session_folder(tmp_path):
     with pytest.raises(ManifestError, match=r"no session\.toml \(not a session folder\)"):
         load_session(tmp_path)
