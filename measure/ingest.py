@@ -666,7 +666,16 @@ def _decode_tiff(data: bytes, label: str, wanted: tuple[str, ...]) -> dict[str, 
             photometric = int(page.photometric)
             planar = int(page.planarconfig)
             bits = int(page.bitspersample)
-            arr = page.asarray()
+            compression = page.compression
+            try:
+                arr = page.asarray()
+            except (KeyError, ValueError) as exc:
+                if "imagecodecs" not in str(exc):
+                    raise
+                # LZW / PackBits / JPEG TIFFs need imagecodecs in tifffile; OpenCV's
+                # libtiff decodes them (BGR order, as for JPEG and PNG)
+                arr = _tiff_via_cv2(data, label, photometric, compression)
+                planar = 1
     except ImageError:
         raise
     except (tifffile.TiffFileError, ValueError, OSError, KeyError, IndexError,
@@ -702,6 +711,24 @@ def _decode_tiff(data: bytes, label: str, wanted: tuple[str, ...]) -> dict[str, 
     return {"linear": False, "bits": bits, "code_max": code_max, "width_px": arr.shape[1],
             "height_px": arr.shape[0], "planes": planes, "black_level": None,
             "white_level": None, "cfa_pattern": None, "notes": notes}
+
+
+def _tiff_via_cv2(data: bytes, label: str, photometric: int, compression) -> np.ndarray:
+    import cv2
+
+    if photometric not in (1, 2):
+        raise ImageError(f"{label}: {getattr(compression, 'name', compression)}-compressed "
+                         f"TIFF with photometric {photometric} cannot be read (only gray "
+                         "min-is-black or RGB)")
+    arr = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+    if arr is None or arr.size == 0:
+        raise ImageError(f"{label}: corrupt or truncated TIFF "
+                         f"({getattr(compression, 'name', compression)} data not decoded)")
+    if arr.ndim == 3 and arr.shape[2] == 3:
+        arr = arr[..., ::-1]
+    elif arr.ndim == 3 and arr.shape[2] == 4:
+        arr = arr[..., [2, 1, 0, 3]]
+    return arr
 
 
 def _integer_planes(arr: np.ndarray, gray: bool, wanted: tuple[str, ...], *,

@@ -256,6 +256,23 @@ def test_tiff_reads_codes(tmp_path, dtype, layout):
         assert im.planes["red"] is im.planes["green"]
 
 
+@pytest.mark.parametrize("channels", [3, 1])
+def test_tiff_lzw_compressed(tmp_path, channels):
+    """LZW TIFFs (OpenCV writes them; tifffile alone would need imagecodecs)."""
+    rng = np.random.default_rng(12)
+    shape = (10, 14, 3) if channels == 3 else (10, 14)
+    rgb = rng.integers(0, 65536, size=shape).astype(np.uint16)
+    f = tmp_path / "lzw.tif"
+    cv2.imwrite(str(f), rgb[..., ::-1] if channels == 3 else rgb)  # cv2 writes BGR
+    with tifffile.TiffFile(f) as tif:
+        assert tif.pages[0].compression == 5  # LZW
+    im = read_image(f, channels=("red", "green", "blue"))
+    assert im.format == "tiff" and im.bits == 16
+    for i, ch in enumerate(("red", "green", "blue")):
+        expect = rgb[..., i] if channels == 3 else rgb
+        np.testing.assert_array_equal(im.planes[ch].data, expect)
+
+
 # --------------------------------------------------------------------------- PNG / JPEG
 
 
