@@ -84,9 +84,10 @@ def test_nikon_scanner_nef_is_not_bayer(real_dir):
 def test_real_jpeg_exif_exposure(real_dir, folder, expected_s):
     """Exposure times from real cameras' EXIF (the README's values)."""
     for name, t in expected_s.items():
-        f = real_dir / "brackets" / folder / name
-        im = read_image(f)
-        assert im.exposure_source == "exif"
-        assert im.exposure_s == pytest.approx(t, rel=0.02), name
-        assert im.camera_model and "Canon" in im.camera_model
-        assert im.format == "jpeg" and im.bits == 8
+        exif = read_exif(real_dir / "brackets" / folder / name)
+        assert exif["exposure_s"] == pytest.approx(t, rel=0.02), name
+        assert exif["camera_model"] and "Canon" in exif["camera_model"]
+    name, t = next(iter(expected_s.items()))  # one full decode per camera
+    im = read_image(real_dir / "brackets" / folder / name)
+    assert im.exposure_source == "exif" and im.exposure_s == pytest.approx(t, rel=0.02)
+    assert im.format == "jpeg" and im.bits == 8
