@@ -1,0 +1,676 @@
+"""Figures of the lab report: matplotlib drawings returned as inline SVG text.
+
+Every function takes plain arrays (degrees at this edge, as the report shows them) and
+returns one ``<svg>`` element as a string, ready to be pasted into an HTML page: no XML
+prolog, no DOCTYPE, ids prefixed so that several figures can share one page, glyphs drawn
+as paths (no font is needed or fetched), raster parts (photographs, the wall map) embedded
+as base64 PNG inside the SVG.
+
+The module never imports the pipeline or the stages except :mod:`measure.model`.
+"""
+
+from __future__ import annotations
+
+import io
+import itertools
+import re
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import matplotlib
+
+matplotlib.use("Agg")  # never a window; must precede pyplot
+
+import matplotlib.pyplot as plt
+import numpy as np
+
+from measure.model import radius
+
+__all__ = [
+    "CHANNEL_COLORS",
+    "ReportImage",
+    "corner_figure",
+    "cos4_reference",
+    "departure_figure",
+    "edges_image_figure",
+    "ftheta_reference",
+    "illumination_figure",
+    "lateral_color_figure",
+    "mapping_figure",
+    "points_figure",
+    "response_figure",
+    "to_svg",
+    "trace_figure",
+    "wall_figure",
+]
+
+#: line colours of the colour channels (colour-blind safe where possible)
+CHANNEL_COLORS = {"red": "#c0392b", "green": "#1e8449", "blue": "#2e63b8", "gray": "#444444"}
+_ACCENT = "#1f4e79"
+_MUTED = "#9aa5b1"
+_WIDTH_IN = 7.2  # full text width of the report, inches (≈ 690 px at 96 dpi)
+
+_STYLE = {
+    "svg.fonttype": "path",
+    "svg.hashsalt": "measure-report",  # deterministic ids: identical input, identical page
+    "font.size": 8.5,
+    "axes.titlesize": 9,
+    "axes.labelsize": 8.5,
+    "legend.fontsize": 7.5,
+    "xtick.labelsize": 7.5,
+    "ytick.labelsize": 7.5,
+    "axes.grid": True,
+    "grid.color": "#e3e7eb",
+    "grid.linewidth": 0.6,
+    "axes.spines.top": False,
+    "axes.spines.right": False,
+    "lines.linewidth": 1.3,
+    "figure.dpi": 96,
+    "savefig.dpi": 96,
+}
+
+_counter = itertools.count(1)
+
+
+@dataclass(frozen=True)
+class ReportImage:
+    """A small picture for the report and where its pixels sit on the sensor.
+
+    Thumbnail pixel (i, j) (row, col) sits at sensor point (x0 + step·j, y0 + step·i),
+    the convention of ``Plane`` (docs/conventions.md).
+
+    Attributes
+    ----------
+    data : ndarray
+        uint8 (or float in [0, 1]) gray (H, W) or RGB (H, W, 3).
+    x0_px, y0_px : float
+        Sensor position of thumbnail pixel (0, 0), sensor pixels.
+    step_px : float
+        Sensor pixels per thumbnail pixel (e.g. 8.0 for a 1/8 thumbnail).
+    caption : str
+        What the picture is (the file name, say).
+    """
+
+    data: np.ndarray
+    x0_px: float = 0.0
+    y0_px: float = 0.0
+    step_px: float = 1.0
+    caption: str = ""
+
+    def extent(self) -> tuple[float, float, float, float]:
+        """(left, right, bottom, top) in sensor pixels for ``imshow`` (y down)."""
+        h, w = self.data.shape[:2]
+        s = self.step_px
+        return (self.x0_px - s / 2, self.x0_px + s * (w - 0.5),
+                self.y0_px + s * (h - 0.5), self.y0_px - s / 2)
+
+
+# --------------------------------------------------------------------------- plumbing
+_ID_RE = re.compile(r'id="([^"]+)"')
+
+
+def to_svg(fig, *, dpi: float = 96, tight: bool = False) -> str:
+    """Serialise and close a matplotlib figure as an inline ``<svg>`` element.
+
+    Figures lay themselves out (``layout="constrained"``); ``tight=True`` crops to the
+    drawn area instead (a second drawing pass: slower). Ids are prefixed with a page-unique tag (``f3-``) so that clip paths and glyph
+    definitions of different figures never collide in one HTML document.
+    """
+    buf = io.StringIO()
+    fig.savefig(buf, format="svg", bbox_inches="tight" if tight else None, pad_inches=0.04,
+                dpi=dpi,
+                metadata={"Date": None, "Creator": None})
+    plt.close(fig)
+    text = buf.getvalue()
+    start = text.find("<svg")
+    text = text[start:]
+    tag = f"f{next(_counter)}-"
+    ids = set(_ID_RE.findall(text))
+    if ids:
+        def _fix(m):
+            return m.group(1) + tag + m.group(2)
+        text = re.sub(r'(id=")([^"]+)', lambda m: m.group(1) + tag + m.group(2), text)
+        text = re.sub(r'(url\(#)([^)]+)', _fix, text)
+        text = re.sub(r'((?:xlink:)?href="#)([^"]+)', _fix, text)
+    # let CSS size the figure: keep the viewBox, drop the fixed width/height (pt units)
+    text = re.sub(r'<svg([^>]*?) width="[^"]*" height="[^"]*"', r'<svg\1', text, count=1)
+    text = text.replace("<svg", '<svg role="img" class="figure-svg"', 1)
+    return text.strip()
+
+
+def _figure(height_in: float, *, ncols: int = 1, nrows: int = 1, width_in: float = _WIDTH_IN,
+            **kwargs):
+    with plt.rc_context(_STYLE):
+        fig, axes = plt.subplots(nrows, ncols, figsize=(width_in, height_in),
+                                 layout="constrained", **kwargs)
+    return fig, axes
+
+
+def _styled(func):
+    """Run a drawing function under the report's rc style."""
+    def wrapper(*args, **kwargs):
+        with plt.rc_context(_STYLE):
+            return func(*args, **kwargs)
+    wrapper.__doc__ = func.__doc__
+    wrapper.__name__ = func.__name__
+    wrapper.__wrapped__ = func
+    return wrapper
+
+
+def _no_offset(ax) -> None:
+    """Plain tick labels: "+1.003e3" offsets confuse readers."""
+    for axis in (ax.xaxis, ax.yaxis):
+        fmt = axis.get_major_formatter()
+        if hasattr(fmt, "set_useOffset"):
+            fmt.set_useOffset(False)
+
+
+def cos4_reference(theta_deg):
+    """cos⁴θ, the classical relative-illumination reference (shape of ``theta_deg``)."""
+    th = np.radians(np.asarray(theta_deg, dtype=float))
+    return np.cos(th) ** 4
+
+
+def ftheta_reference(theta_deg):
+    """cosθ·sinθ/θ: relative illumination of an ideal f-theta lens (1 on the axis)."""
+    th = np.radians(np.asarray(theta_deg, dtype=float))
+    safe = np.where(th == 0, 1.0, th)
+    return np.where(th == 0, 1.0, np.cos(th) * np.sin(safe) / safe)
+
+
+# --------------------------------------------------------------------------- response
+@_styled
+def response_figure(codes, curves: Mapping[str, np.ndarray], *, residual_codes=None,
+                    residuals=None, residual_label: str = "residual (log₂ exposure)",
+                    residual_rms=None) -> str:
+    """The camera response: relative exposure against pixel code, and residuals.
+
+    Parameters
+    ----------
+    codes : array_like, shape (N,)
+        Pixel codes.
+    curves : mapping channel → array, shape (N,)
+        Relative linear exposure of each code (NaN where unusable); any scale.
+    residual_codes, residuals : array_like, shape (M,), optional
+        Samples of the fit's residuals against code, for the lower panel; or, with
+        ``residual_rms`` (M,), a binned profile (median line and ±rms band).
+    """
+    codes = np.asarray(codes, dtype=float)
+    has_res = residual_codes is not None and residuals is not None and len(residuals) > 0
+    fig, axes = _figure(3.9 if has_res else 2.8, nrows=2 if has_res else 1, sharex=True,
+                        gridspec_kw={"height_ratios": [2.2, 1]} if has_res else None)
+    ax = axes[0] if has_res else axes
+    for ch, curve in curves.items():
+        y = np.asarray(curve, dtype=float)
+        ok = np.isfinite(y) & (y > 0)
+        if ok.any():
+            ax.semilogy(codes[ok], y[ok] / np.nanmax(y[ok]), color=CHANNEL_COLORS.get(ch),
+                        label=ch)
+    ax.set_ylabel("relative exposure (max = 1)")
+    ax.legend(loc="lower right", frameon=False)
+    ax.set_title("Camera response: exposure that gives each code")
+    if has_res:
+        rc = np.asarray(residual_codes, dtype=float)
+        rr = np.asarray(residuals, dtype=float)
+        if residual_rms is not None:
+            rms = np.asarray(residual_rms, dtype=float)
+            axes[1].fill_between(rc, rr - rms, rr + rms, color=_ACCENT, alpha=0.2, lw=0,
+                                 label="± rms")
+            axes[1].plot(rc, rr, color=_ACCENT, lw=1.0, label="median")
+            axes[1].legend(loc="upper right", frameon=False, ncols=2)
+        else:
+            if rr.size > 6000:  # keep the SVG small: a fixed, seeded subsample
+                pick = np.random.default_rng(0).choice(rr.size, 6000, replace=False)
+                rc, rr = rc[pick], rr[pick]
+            axes[1].plot(rc, rr, ".", ms=1.5, color=_ACCENT, alpha=0.35,
+                         rasterized=rr.size > 2000)
+        axes[1].axhline(0, color="k", lw=0.7)
+        axes[1].set_ylabel(residual_label)
+        axes[1].set_xlabel("pixel code")
+    else:
+        ax.set_xlabel("pixel code")
+    return to_svg(fig)
+
+
+# --------------------------------------------------------------------------- mapping
+def _model_band(theta_rad, f_samples, alpha_samples, pitch_mm, *, n: int = 300):
+    """Median and central 95 % band of r(θ) in px over posterior samples."""
+    rng = np.random.default_rng(1)
+    k = min(n, len(f_samples))
+    pick = rng.choice(len(f_samples), k, replace=False)
+    rr = np.stack([radius(theta_rad, f_samples[i] / pitch_mm, alpha_samples[i]) for i in pick])
+    return np.quantile(rr, [0.025, 0.5, 0.975], axis=0)
+
+
+def _fitted_channel(edges, channel: str | None = None):
+    """Rows of ``edges`` in the channel the mapping was fitted on (green if present)."""
+    if "channel" not in edges:
+        return edges, "edges"
+    chans = edges["channel"].astype(str)
+    ch = channel or ("green" if (chans == "green").any() else chans.iloc[0])
+    return edges[chans == ch], ch
+
+
+def _channel_groups(edges):
+    chans = edges["channel"].astype(str) if "channel" in edges else None
+    if chans is None:
+        return [("edges", np.ones(len(edges), bool), _ACCENT)]
+    out = []
+    for ch in sorted(chans.unique(), key=lambda c: ("green", "red", "blue").index(c)
+                     if c in ("green", "red", "blue") else 9):
+        out.append((ch, (chans == ch).to_numpy(), CHANNEL_COLORS.get(ch, _ACCENT)))
+    return out
+
+
+@_styled
+def mapping_figure(edges, *, f_mm: float, alpha: float, pixel_pitch_mm: float,
+                   f_samples=None, alpha_samples=None, channel: str | None = None) -> str:
+    """r(θ) of the tape edges with the fitted model, and the residuals against θ.
+
+    Parameters
+    ----------
+    edges : DataFrame
+        edges.csv: ``theta_deg``, ``r_px``, ``residual_px``, ``used`` (and ``channel``,
+        ``sigma_px``) per edge. θ and r are unsigned (both sides of the centre overlap).
+    f_mm, alpha : float
+        Posterior medians of the paraxial focal length (mm) and signed α.
+    pixel_pitch_mm : float
+        Sensor pixel pitch, mm.
+    f_samples, alpha_samples : array_like, shape (n,), optional
+        Posterior samples; a 95 % band of the model is drawn from them.
+    channel : str, optional
+        The channel the fit used (default green); other channels are left to the
+        lateral-colour figure.
+    """
+    edges, _ = _fitted_channel(edges, channel)
+    th = np.abs(edges["theta_deg"].to_numpy(float))
+    r = np.abs(edges["r_px"].to_numpy(float))
+    used = edges["used"].to_numpy(bool) if "used" in edges else np.ones(len(th), bool)
+    res = edges["residual_px"].to_numpy(float) if "residual_px" in edges else None
+    sig = edges["sigma_px"].to_numpy(float) if "sigma_px" in edges else None
+    fig, (ax, axr) = _figure(4.6, nrows=2, sharex=True, gridspec_kw={"height_ratios": [2, 1.2]})
+    tmax = max(float(np.nanmax(th)) if th.size else 90.0, 1.0) * 1.03
+    grid_deg = np.linspace(0, tmax, 400)
+    grid = np.radians(grid_deg)
+    if f_samples is not None and alpha_samples is not None and len(f_samples) > 1:
+        lo, _, hi = _model_band(grid, np.asarray(f_samples), np.asarray(alpha_samples),
+                                pixel_pitch_mm)
+        ax.fill_between(grid_deg, lo, hi, color=_ACCENT, alpha=0.18, lw=0,
+                        label="model, 95 % band")
+    model = radius(grid, f_mm / pixel_pitch_mm, alpha)
+    ax.plot(grid_deg, model, color=_ACCENT, lw=1.2,
+            label=f"r = f·sin(αθ)/α, f = {f_mm:.3f} mm, α = {alpha:.3f}")
+    ax.plot(grid_deg, f_mm / pixel_pitch_mm * grid, color="#888", lw=0.9, ls="--",
+            label="f-theta, r = f·θ")
+    for name, sel, color in _channel_groups(edges):
+        ax.plot(th[sel & used], r[sel & used], "o", ms=2.6, color=color,
+                label=f"edges ({name})")
+        if (sel & ~used).any():
+            ax.plot(th[sel & ~used], r[sel & ~used], "x", ms=3.5, color=_MUTED,
+                    label="edges not used")
+        if res is not None:
+            ok = sel & used
+            if sig is not None:
+                axr.errorbar(th[ok], res[ok], yerr=sig[ok], fmt="o", ms=2.2, color=color,
+                             elinewidth=0.5, capsize=0)
+            else:
+                axr.plot(th[ok], res[ok], "o", ms=2.2, color=color)
+            if (sel & ~used).any():
+                axr.plot(th[sel & ~used], res[sel & ~used], "x", ms=3.5, color=_MUTED)
+    ax.set_ylabel("image radius r (px)")
+    ax.set_title("Radial mapping: edge radius against field angle")
+    ax.legend(loc="upper left", frameon=False)
+    ax.set_xlim(0, tmax)
+    ax.set_ylim(bottom=0)
+    axr.axhline(0, color="k", lw=0.7)
+    axr.set_xlabel("field angle θ (°)")
+    axr.set_ylabel("residual (px)")
+    if res is not None and used.any():
+        lim = np.nanpercentile(np.abs(res[used]), 99.5) * 1.6
+        if np.isfinite(lim) and lim > 0:
+            axr.set_ylim(-lim, lim)
+    return to_svg(fig)
+
+
+@_styled
+def departure_figure(edges, *, f_mm: float, alpha: float, pixel_pitch_mm: float,
+                     f_samples=None, alpha_samples=None, channel: str | None = None) -> str:
+    """Departure from f-theta in percent, 100·(r − f·θ)/(f·θ) (the paper's §2.2.2 plot).
+
+    f is the paraxial focal length of the fit, so the curve starts at 0 on the axis;
+    a sin-type fisheye (α > 0) falls below zero toward the rim. Parameters as
+    :func:`mapping_figure`.
+    """
+    edges, _ = _fitted_channel(edges, channel)
+    th = np.abs(edges["theta_deg"].to_numpy(float))
+    r = np.abs(edges["r_px"].to_numpy(float))
+    used = edges["used"].to_numpy(bool) if "used" in edges else np.ones(len(th), bool)
+    f_px = f_mm / pixel_pitch_mm
+    fig, ax = _figure(2.9)
+    tmax = max(float(np.nanmax(th)) if th.size else 90.0, 1.0) * 1.03
+    grid_deg = np.linspace(0.5, tmax, 400)
+    grid = np.radians(grid_deg)
+    if f_samples is not None and alpha_samples is not None and len(f_samples) > 1:
+        rng = np.random.default_rng(2)
+        fs, al = np.asarray(f_samples), np.asarray(alpha_samples)
+        pick = rng.choice(len(fs), min(300, len(fs)), replace=False)
+        d = np.stack([100 * (radius(grid, 1.0, al[i]) - grid) / grid for i in pick])
+        lo, hi = np.quantile(d, [0.025, 0.975], axis=0)
+        ax.fill_between(grid_deg, lo, hi, color=_ACCENT, alpha=0.18, lw=0,
+                        label="model, 95 % band")
+    ax.plot(grid_deg, 100 * (radius(grid, 1.0, alpha) - grid) / grid, color=_ACCENT,
+            label="fitted model")
+    ok = used & (th > 2.0)  # near the axis the ratio is noise over a tiny f·θ
+    thr = np.radians(th[ok])
+    ax.plot(th[ok], 100 * (r[ok] - f_px * thr) / (f_px * thr), "o", ms=2.4, color="#333",
+            label="edges (r − f·θ)/(f·θ)")
+    ax.axhline(0, color="k", lw=0.7)
+    ax.set_xlim(0, tmax)
+    ax.set_xlabel("field angle θ (°)")
+    ax.set_ylabel("departure from f-theta (%)")
+    ax.set_title("Departure from f-theta mapping (paper §2.2.2)")
+    ax.legend(loc="lower left", frameon=False)
+    return to_svg(fig)
+
+
+@_styled
+def corner_figure(samples, param_names: Sequence[str], *, truths=None,
+                  max_samples: int = 20000) -> str:
+    """The posterior corner plot (``corner`` package): marginals and pairwise contours.
+
+    Parameters
+    ----------
+    samples : array_like, shape (n, p)
+        Posterior samples (flattened chain).
+    param_names : sequence of str, length p
+    truths : sequence of float or None, length p, optional
+        Known true values (synthetic sessions), drawn as lines.
+    """
+    import corner
+
+    s = np.asarray(samples, dtype=float)
+    if s.ndim != 2 or s.shape[1] != len(param_names):
+        raise ValueError(f"samples shape {s.shape} does not match {len(param_names)} names")
+    s = s[np.all(np.isfinite(s), axis=1)]
+    if len(s) > max_samples:
+        s = s[np.random.default_rng(3).choice(len(s), max_samples, replace=False)]
+    p = s.shape[1]
+    # a constant column breaks the histograms: give it a tiny spread for drawing only
+    spread = np.ptp(s, axis=0)
+    for j in np.flatnonzero(spread == 0):
+        s[:, j] = s[:, j] + np.linspace(-1e-9, 1e-9, len(s)) * max(1.0, abs(s[0, j]))
+    size = min(_WIDTH_IN, 1.25 * p + 1.2)
+    fig = plt.figure(figsize=(size, size))
+    corner.corner(s, fig=fig, labels=list(param_names), truths=truths,
+                  quantiles=[0.16, 0.5, 0.84], show_titles=False,
+                  plot_datapoints=False, fill_contours=True, levels=(0.393, 0.865),
+                  color=_ACCENT, truth_color="#c0392b", max_n_ticks=2,
+                  label_kwargs={"fontsize": 9}, labelpad=0.18)
+    axes = np.asarray(fig.axes).reshape(p, p)
+    for a in fig.axes:
+        a.grid(False)
+        a.tick_params(labelsize=7)
+        _no_offset(a)
+    for j, name in enumerate(param_names):
+        q16, q50, q84 = np.quantile(s[:, j], [0.16, 0.5, 0.84])
+        half = max((q84 - q16) / 2, 1e-300)
+        d = int(max(0, min(10, 1 - np.floor(np.log10(half)))))  # 2 significant digits
+        axes[j, j].set_title(f"{name}\n{q50:.{d}f} ± {half:.{d}f}", fontsize=7.5)
+    return to_svg(fig)
+
+
+@_styled
+def trace_figure(param_names: Sequence[str], *, chain=None, samples=None,
+                 tau=None, burn_in: int | None = None) -> str:
+    """Convergence: the chain of each parameter against step (walkers overlaid).
+
+    Parameters
+    ----------
+    param_names : sequence of str, length p
+    chain : array_like, shape (n_steps, n_walkers, p), optional
+        The full chain (emcee ``get_chain()``); preferred.
+    samples : array_like, shape (n, p), optional
+        Flattened samples, drawn in order when no chain is given.
+    tau : float or array_like (p,), optional
+        Integrated autocorrelation time(s), steps; shown in each panel's title.
+    burn_in : int, optional
+        Steps discarded before the samples were kept (a dashed line).
+    """
+    p = len(param_names)
+    fig, axes = _figure(1.05 * p + 0.6, nrows=p, sharex=True, squeeze=False)
+    taus = np.broadcast_to(np.asarray(tau, dtype=float), (p,)) if tau is not None else None
+    for j in range(p):
+        ax = axes[j, 0]
+        if chain is not None:
+            c = np.asarray(chain, dtype=float)
+            nw = c.shape[1]
+            step = max(1, c.shape[0] // 1500)  # ≤ 1500 points per walker in the SVG
+            keep = np.arange(0, c.shape[0], step)
+            for w in range(min(nw, 32)):
+                ax.plot(keep, c[keep, w, j], lw=0.4, alpha=0.45, color=_ACCENT,
+                        rasterized=True)  # thousands of segments: a PNG inside the SVG
+            ax.set_xlim(0, c.shape[0])
+        elif samples is not None:
+            s = np.asarray(samples, dtype=float)[:, j]
+            step = max(1, len(s) // 4000)
+            ax.plot(np.arange(0, len(s), step), s[::step], lw=0.4, color=_ACCENT,
+                    rasterized=True)
+        if burn_in:
+            ax.axvline(burn_in, color="#c0392b", ls="--", lw=0.8)
+        title = param_names[j]
+        if taus is not None and np.isfinite(taus[j]):
+            title += f"   (τ = {taus[j]:.1f} steps)"
+        ax.set_title(title, loc="left", fontsize=8)
+        _no_offset(ax)
+    axes[-1, 0].set_xlabel("step" if chain is not None else "sample (flattened chain)")
+    fig.suptitle("Convergence: chain traces", x=0.02, ha="left", fontsize=9)
+    return to_svg(fig, dpi=160)
+
+
+@_styled
+def edges_image_figure(image: ReportImage, *, x_px, y_px, used=None, centre_xy_px=None,
+                       zoom: ReportImage | None = None, zoom_half_px: float | None = None) -> str:
+    """The mapping image with its edges drawn, beside a zoom on the rim.
+
+    Parameters
+    ----------
+    image : ReportImage
+        The whole picture, reduced.
+    x_px, y_px : array_like, shape (N,)
+        Sensor positions of the edges (sensor pixels, y down).
+    used : array_like of bool, shape (N,), optional
+        Edges the fit used (others are drawn as crosses).
+    centre_xy_px : (float, float), optional
+        The image centre, marked with a cross.
+    zoom : ReportImage, optional
+        A full-resolution crop around the rim; without it the thumbnail is zoomed.
+    zoom_half_px : float, optional
+        Half-size of the zoom window (sensor px); default: 6 % of the image width.
+    """
+    x = np.asarray(x_px, dtype=float)
+    y = np.asarray(y_px, dtype=float)
+    used = np.ones(x.shape, bool) if used is None else np.asarray(used, bool)
+    gray = image.data.ndim == 2
+    fig, (ax, az) = _figure(3.6, ncols=2, gridspec_kw={"width_ratios": [1.6, 1]})
+    ext = image.extent()
+    ax.imshow(image.data, cmap="gray" if gray else None, extent=ext, interpolation="antialiased")
+    ax.plot(x[used], y[used], "o", ms=2.2, mfc="none", mec="#ff9f1c", mew=0.8)
+    if (~used).any():
+        ax.plot(x[~used], y[~used], "x", ms=3, color="#e63946", mew=0.8)
+    if centre_xy_px is not None:
+        ax.plot(*centre_xy_px, "+", ms=9, color="#4cc9f0", mew=1.1)
+    ax.set_title(image.caption or "mapping image with the edges found", fontsize=8)
+    ax.grid(False)
+    ax.set_xlim(ext[0], ext[1])
+    ax.set_ylim(ext[2], ext[3])
+    # zoom on the outermost used edge (the rim, where the mapping matters most)
+    if x.size:
+        cx, cy = centre_xy_px if centre_xy_px is not None else (np.nanmean(x), np.nanmean(y))
+        d = np.hypot(x - cx, y - cy)
+        d_used = np.where(used, d, -np.inf)
+        k = int(np.argmax(d_used)) if np.isfinite(d_used).any() else int(np.argmax(d))
+        zx, zy = x[k], y[k]
+    else:
+        zx, zy = (ext[0] + ext[1]) / 2, (ext[2] + ext[3]) / 2
+    half = zoom_half_px or 0.06 * (ext[1] - ext[0])
+    src = zoom if zoom is not None else image
+    az.imshow(src.data, cmap="gray" if src.data.ndim == 2 else None, extent=src.extent(),
+              interpolation="nearest")
+    near = (np.abs(x - zx) < half) & (np.abs(y - zy) < half)
+    az.plot(x[near & used], y[near & used], "o", ms=5, mfc="none", mec="#ff9f1c", mew=1.0)
+    if (near & ~used).any():
+        az.plot(x[near & ~used], y[near & ~used], "x", ms=5, color="#e63946", mew=1.0)
+    zext = src.extent()
+    zx = min(max(zx, zext[0] + half), zext[1] - half) if zext[1] - zext[0] > 2 * half else zx
+    zy = min(max(zy, zext[3] + half), zext[2] - half) if zext[2] - zext[3] > 2 * half else zy
+    az.set_xlim(zx - half, zx + half)
+    az.set_ylim(zy + half, zy - half)
+    az.set_title("zoom on the rim" + (" (full resolution)" if zoom is not None else ""),
+                 fontsize=8)
+    az.grid(False)
+    ax.add_patch(plt.Rectangle((zx - half, zy - half), 2 * half, 2 * half, fill=False,
+                               ec="#4cc9f0", lw=0.9))
+    for a in (ax, az):
+        a.set_xlabel("x (sensor px)")
+        a.tick_params(labelsize=6.5)
+    ax.set_ylabel("y (sensor px)")
+    return to_svg(fig)
+
+
+@_styled
+def lateral_color_figure(curves: Mapping[str, tuple[np.ndarray, np.ndarray, np.ndarray | None]]
+                         ) -> str:
+    """Lateral colour: radius of each colour channel minus green's against θ.
+
+    Parameters
+    ----------
+    curves : mapping channel → (theta_deg (K,), delta_um (K,), sigma_um (K,) or None)
+        Difference of image radius to the green channel, micrometres.
+    """
+    fig, ax = _figure(2.7)
+    for ch, (t, d, s) in curves.items():
+        t, d = np.asarray(t, float), np.asarray(d, float)
+        color = CHANNEL_COLORS.get(ch.split()[0], _ACCENT)
+        ax.plot(t, d, color=color, marker="o", ms=2.5, lw=1.0, label=ch)
+        if s is not None:
+            s = np.asarray(s, float)
+            ax.fill_between(t, d - s, d + s, color=color, alpha=0.15, lw=0)
+    ax.axhline(0, color="k", lw=0.7)
+    ax.set_xlabel("field angle θ (°)")
+    ax.set_ylabel("radius difference (µm)")
+    ax.set_title("Lateral colour")
+    ax.legend(loc="lower left", frameon=False)
+    return to_svg(fig)
+
+
+@_styled
+def illumination_figure(table, *, angles_deg: Sequence[float] = ()) -> str:
+    """Relative illumination with its 68 / 95 % band, both halves, and two references.
+
+    Parameters
+    ----------
+    table : DataFrame
+        illumination.csv: ``theta_deg``, ``value``, ``ci68_lo``, ``ci68_hi``, ``ci95_lo``,
+        ``ci95_hi`` (relative, 1 on the axis), optionally ``left`` and ``right``.
+    angles_deg : sequence of float
+        The protocol's report angles (thin vertical lines).
+    """
+    t = table["theta_deg"].to_numpy(float)
+    v = table["value"].to_numpy(float)
+    has_lr = {"left", "right"} <= set(table.columns) and np.isfinite(
+        table["left"].to_numpy(float) - table["right"].to_numpy(float)).any()
+    fig, axes = _figure(5.0 if has_lr else 4.0, nrows=2 if has_lr else 1, sharex=True,
+                        gridspec_kw={"height_ratios": [3, 1]} if has_lr else None)
+    ax = axes[0] if has_lr else axes
+    if {"ci95_lo", "ci95_hi"} <= set(table.columns):
+        ax.fill_between(t, 100 * table["ci95_lo"], 100 * table["ci95_hi"], color=_ACCENT,
+                        alpha=0.15, lw=0, label="95 % interval")
+    if {"ci68_lo", "ci68_hi"} <= set(table.columns):
+        ax.fill_between(t, 100 * table["ci68_lo"], 100 * table["ci68_hi"], color=_ACCENT,
+                        alpha=0.28, lw=0, label="68 % interval")
+    ax.plot(t, 100 * v, color=_ACCENT, lw=1.5, label="relative illumination (both halves)")
+    for col, style, lab in (("left", (0, (4, 2)), "left half of the picture"),
+                            ("right", (0, (1, 1.5)), "right half")):
+        if col in table.columns and np.isfinite(table[col].to_numpy(float)).any():
+            ax.plot(t, 100 * table[col].to_numpy(float), color="#c77d14", ls=style, lw=1.1,
+                    label=lab)
+    grid = np.linspace(0, max(float(np.nanmax(t)), 1.0), 300)
+    ax.plot(grid, 100 * cos4_reference(grid), color="#777", lw=0.9, ls="-.", label="cos⁴θ")
+    ax.plot(grid, 100 * ftheta_reference(grid), color="#444", lw=0.9, ls=":",
+            label="ideal f-theta, cosθ·sinθ/θ")
+    for a in angles_deg:
+        if a <= grid[-1] * 1.02:
+            ax.axvline(a, color="#bbb", lw=0.6)
+    ax.set_xlim(0, grid[-1] * 1.01)
+    ax.set_ylim(0, max(105.0, float(np.nanmax(100 * v)) + 5))
+    ax.set_ylabel("relative illumination (% of axis)")
+    ax.set_title("Relative illumination (green channel, wall unevenness removed)")
+    ax.legend(loc="lower left", frameon=True, framealpha=0.92, edgecolor="none", ncols=2)
+    last = ax
+    if has_lr:
+        d = 100 * (table["left"].to_numpy(float) - table["right"].to_numpy(float))
+        axes[1].plot(t, d, color="#c77d14", lw=1.1)
+        axes[1].axhline(0, color="k", lw=0.7)
+        axes[1].set_ylabel("left − right\n(points)")
+        lim = max(1.0, float(np.nanmax(np.abs(d))) * 1.3)
+        axes[1].set_ylim(-lim, lim)
+        last = axes[1]
+    last.set_xlabel("field angle θ (°)")
+    return to_svg(fig)
+
+
+@_styled
+def wall_figure(wall, *, extent_deg: tuple[float, float, float, float],
+                x_label: str = "wall azimuth ψ (°)", y_label: str = "elevation (°)") -> str:
+    """The wall's estimated radiance map, in percent of its mean.
+
+    Parameters
+    ----------
+    wall : array_like, shape (H, W)
+        Relative wall radiance (any scale; NaN where not seen), rows from top to bottom.
+    extent_deg : (left, right, bottom, top)
+        Axis ranges of the map, degrees.
+    """
+    w = np.asarray(wall, dtype=float)
+    w = 100 * w / np.nanmean(w)
+    fig, ax = _figure(2.9)
+    lo, hi = np.nanpercentile(w, [1, 99])
+    im = ax.imshow(w, extent=extent_deg, aspect="auto", cmap="cividis", vmin=lo, vmax=hi,
+                   interpolation="nearest")
+    ax.grid(False)
+    cb = fig.colorbar(im, ax=ax, fraction=0.04, pad=0.02)
+    cb.set_label("% of the mean")
+    ax.set_xlabel(x_label)
+    ax.set_ylabel(y_label)
+    ax.set_title(f"The wall's own unevenness (estimated): {lo:.0f}–{hi:.0f} % of its mean "
+                 "(1st–99th percentile)")
+    return to_svg(fig)
+
+
+@_styled
+def points_figure(table, *, image: ReportImage | None = None) -> str:
+    """Points at known angles (stars): residuals against θ, and where they are."""
+    th = table["theta_deg"].to_numpy(float)
+    res = table["residual_px"].to_numpy(float)
+    used = table["used"].to_numpy(bool) if "used" in table else np.ones(len(th), bool)
+    has_img = image is not None and {"x_px", "y_px"} <= set(table.columns)
+    fig, axes = _figure(3.2, ncols=2 if has_img else 1,
+                        gridspec_kw={"width_ratios": [1.4, 1]} if has_img else None)
+    ax = axes[0] if has_img else axes
+    ax.plot(th[used], res[used], "o", ms=2.5, color=_ACCENT, label="used")
+    if (~used).any():
+        ax.plot(th[~used], res[~used], "x", ms=3.5, color=_MUTED, label="rejected")
+    ax.axhline(0, color="k", lw=0.7)
+    ax.set_xlabel("field angle θ (°)")
+    ax.set_ylabel("residual (px)")
+    ax.set_title("Points at known angles: residuals")
+    ax.legend(frameon=False)
+    if has_img:
+        az = axes[1]
+        az.imshow(image.data, cmap="gray" if image.data.ndim == 2 else None,
+                  extent=image.extent())
+        az.plot(table["x_px"][used], table["y_px"][used], "o", ms=3, mfc="none", mec="#ff9f1c")
+        az.grid(False)
+        az.set_title(image.caption or "points on the image", fontsize=8)
+        az.tick_params(labelsize=6.5)
+    return to_svg(fig)

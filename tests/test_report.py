@@ -1,0 +1,247 @@
+"""The HTML lab report: self-contained, escaped, every section or a note, every warning."""
+
+from __future__ import annotations
+
+import re
+from collections import Counter
+from types import SimpleNamespace
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from measure import figures as F
+from measure import report as R
+from measure.model import CameraModel, radius
+
+SECTIONS = ("summary", "warnings", "session", "response", "mapping", "lateral", "illumination",
+            "wall", "tables")
+
+
+@pytest.fixture(scope="module")
+def example():
+    return R.example_report(seed=3)
+
+
+@pytest.fixture(scope="module")
+def page(example):
+    results, inputs = example
+    return R.render_report(results, inputs)
+
+
+def _bare(results=None, **inputs):
+    """A page without figures (fast): results only, optional inputs."""
+    base = {"schema": "measure.results/1", "session": {"lens": "L", "f_number": 4.0}}
+    base.update(results or {})
+    return R.render_report(base, R.ReportInputs(**inputs))
+
+
+# --------------------------------------------------------------------------- the whole page
+def test_page_is_one_self_contained_document(page):
+    assert page.startswith("<!DOCTYPE html>")
+    assert page.count("<html") == 1 and page.rstrip().endswith("</html>")
+    low = page.lower()
+    for forbidden in ("<script", "<link", "<iframe", "<object", "@import", "@font-face",
+                      "javascript:"):
+        assert forbidden not in low, forbidden
+    # nothing fetched: every src/href is a fragment or a data: URI (xmlns are not fetches)
+    refs = re.findall(r'(?:src|href)\s*=\s*"([^"]*)"', page)
+    assert refs, "expected in-page links"
+    assert all(r.startswith(("#", "data:")) for r in refs), [r for r in refs
+                                                             if not r.startswith(("#", "data:"))]
+    assert not re.search(r"url\((?!#)", page)
+    assert "Content-Security-Policy" in page and "default-src 'none'" in page
+    assert "@media print" in page
+
+
+def test_every_section_and_figure_is_present(page):
+    for sid in SECTIONS:
+        assert f'<section id="{sid}">' in page, sid
+    n_fig = page.count("<figure")
+    # response, r(θ), departure, corner, traces, mapping image, lateral, illumination, wall
+    assert n_fig == 9
+    assert page.count("<svg") == n_fig
+    assert "could not be drawn" not in page
+    for a in ("80", "88", "90", "100"):
+        assert f"{a}°" in page
+    assert "cos⁴θ" in page and "cosθ·sinθ/θ" in page
+
+
+def test_ids_are_unique_across_the_inline_figures(page):
+    ids = Counter(re.findall(r'\bid="([^"]+)"', page))
+    dup = [k for k, v in ids.items() if v > 1]
+    assert not dup, dup[:5]
+    # every internal reference points at an id of the page
+    refs = set(re.findall(r'href="#([^"]+)"', page)) | set(re.findall(r"url\(#([^)]+)\)", page))
+    assert refs <= set(ids), sorted(refs - set(ids))[:5]
+
+
+def test_summary_numbers_match_results(example, page):
+    results, _ = example
+    f = results["mapping"]["focal_length_mm"]["value"]
+    assert f"{f:.4g} mm" in page
+    v80 = 100 * results["illumination"]["relative"]["80"]["value"]
+    assert f"{v80:.1f} %" in page
+    assert "— (not reached)" in page  # 100° is beyond the reach
+
+
+def test_session_lists_files_hashes_and_versions(example, page):
+    _, inputs = example
+    for fr in inputs.session.files:
+        assert fr.file in page and fr.sha256 in page
+    assert "1/60 s" in page  # shutter times as photographers write them
+    assert "numpy" in page and "corner" in page
+
+
+# --------------------------------------------------------------------------- escaping
+def test_all_text_is_escaped():
+    evil = '<script>alert("x")</script> & \'q\''
+    page = _bare({"session": {"lens": evil, "camera": evil, "f_number": 2.8},
+                  "stages": {"mapping": f"failed: {evil}"}},
+                 warnings=(evil,), session=R.SessionInfo(files=(R.FileRecord(evil, evil),)))
+    assert "<script>" not in page
+    assert "&lt;script&gt;alert(&quot;x&quot;)&lt;/script&gt; &amp; &#x27;q&#x27;" in page
+
+
+# --------------------------------------------------------------------------- missing parts
+def test_missing_stages_drop_their_sections_with_a_note():
+    page = _bare({"stages": {"ingest": "ran", "response": "skipped: raw files are linear",
+                             "mapping": "skipped: no mapping images",
+                             "illumination": "failed: wall images too dark"},
+                  "response": {"linear": True}})
+    assert "No mapping in this report: the mapping stage says: skipped: no mapping images" \
+        in page
+    assert "No relative illumination in this report: the illumination stage says: failed: " \
+           "wall images too dark" in page
+    assert "linear (camera raw)" in page
+    assert "No table: neither illumination nor mapping results." in page
+    assert "<figure" not in page
+    for sid in SECTIONS:
+        assert f'<section id="{sid}">' in page
+
+
+def test_empty_results_still_render():
+    page = R.render_report({})
+    assert "<h1>Lens report: lens</h1>" in page
+    assert "No warnings" in page
+
+
+# --------------------------------------------------------------------------- warnings
+def test_warnings_cover_skips_convergence_and_asymmetry():
+    results = {
+        "stages": {"response": "ran", "mapping": "ran", "illumination": "skipped: no images"},
+        "mapping": {"converged": False},
+        "illumination": {"left_right_difference": {
+            "80": {"value": 0.05, "ci68": [0.04, 0.06], "ci95": [0.03, 0.07]},
+            "88": {"value": 0.01, "ci68": [0.0, 0.02], "ci95": [-0.01, 0.03]}}},
+        "warnings": ["w00.jpg: 4 % saturated"],
+    }
+    mi = R.MappingInputs(converged=False, tau=80.0, n_steps=2000)
+    w = R.report_warnings(results, R.ReportInputs(mapping=mi, warnings=("w00.jpg: 4 % saturated",)))
+    assert w[0] == "w00.jpg: 4 % saturated" and w.count(w[0]) == 1  # de-duplicated
+    assert "stage illumination skipped: no images" in w
+    assert any(x.startswith("mapping posterior not converged (2000 steps = 25 autocorrelation")
+               for x in w)
+    asym = [x for x in w if x.startswith("illumination asymmetric")]
+    assert len(asym) == 1 and "left_right_difference.80 = +5.0 points" in asym[0]
+    page = _bare(results, mapping=mi)
+    assert "warnings — see" in page and "not converged" in page
+
+
+def test_a_figure_that_cannot_be_drawn_becomes_a_warning():
+    bad = pd.DataFrame({"theta_deg": [1.0, 2.0]})  # no r_px column
+    page = _bare({"mapping": {"focal_length_mm": {"value": 8.0, "ci68": [8, 8], "ci95": [8, 8]},
+                              "alpha": {"value": 0.4, "ci68": [0.4, 0.4], "ci95": [0.4, 0.4]}}},
+                 mapping=R.MappingInputs(edges=bad, pixel_pitch_mm=0.01))
+    assert "figure “r(θ)” could not be drawn: KeyError" in page
+
+
+def test_tables_section_writes_the_papers_at_89(example):
+    results, inputs = R.example_report(seed=1, reach_deg=89.4)
+    assert results["illumination"]["relative"]["90"] is None
+    page = R.render_report(results, R.ReportInputs(illumination=inputs.illumination))
+    cell = re.search(r"<td class=\"num\">([^<]*@ 89°)</td>", page)
+    assert cell is not None
+    v = 100 * np.interp(89.0, inputs.illumination.table["theta_deg"],
+                        inputs.illumination.table["value"])
+    assert cell.group(1).startswith(f"{v:.1f} [")
+
+
+# --------------------------------------------------------------------------- figures
+def test_svg_ids_are_prefixed_per_figure():
+    a = F.wall_figure(np.ones((4, 5)) + np.arange(5), extent_deg=(0, 5, 0, 4))
+    b = F.wall_figure(np.ones((4, 5)) + np.arange(5), extent_deg=(0, 5, 0, 4))
+    ia, ib = set(re.findall(r'id="([^"]+)"', a)), set(re.findall(r'id="([^"]+)"', b))
+    assert ia and not (ia & ib)
+    assert a.startswith("<svg") and "<?xml" not in a and 'width="' not in a.split(">")[0]
+
+
+def test_reference_curves():
+    th = np.array([0.0, 30.0, 60.0, 90.0])
+    np.testing.assert_allclose(F.cos4_reference(th), np.cos(np.radians(th)) ** 4)
+    t = np.radians(th[1:])
+    np.testing.assert_allclose(F.ftheta_reference(th)[1:], np.cos(t) * np.sin(t) / t)
+    assert F.ftheta_reference(0.0) == 1.0
+    np.testing.assert_allclose(F.ftheta_reference(90.0), 0.0, atol=1e-15)
+
+
+def test_thumbnail_keeps_sensor_geometry():
+    data = np.arange(40 * 80, dtype=np.uint16).reshape(40, 80)
+    plane = SimpleNamespace(data=data, valid=None, x0_px=0.5, y0_px=0.5, step_px=2.0)
+    th = R.thumbnail(plane, max_width=20, code_max=4095)
+    assert th.data.shape == (10, 20) and th.data.dtype == np.uint8
+    assert th.step_px == 8.0
+    assert th.x0_px == pytest.approx(0.5 + 2.0 * 1.5)  # centre of the first 4×4 block
+    # the block mean, scaled to 8 bits
+    assert th.data[0, 0] == round(data[:4, :4].mean() / 4095 * 255)
+
+
+# --------------------------------------------------------------------------- from a run
+def _fake_run(seed=0):
+    rng = np.random.default_rng(seed)
+    f_px, alpha = 700.0, 0.46
+    theta = np.radians(np.arange(-88, 89, 2.0) + 0.3)
+    r = radius(np.abs(theta), f_px, alpha) + rng.normal(0, 0.05, theta.size)
+    edges = pd.DataFrame({"k": np.arange(theta.size), "azimuth_deg": np.degrees(theta),
+                          "theta_deg": np.degrees(np.abs(theta)), "r_px": r,
+                          "sigma_px": 0.05, "residual_px": r - radius(np.abs(theta), f_px, alpha),
+                          "used": True, "image": "m0.png", "channel": "green",
+                          "s_px": np.sign(theta) * r})
+    cam = CameraModel(1000.0, 650.0, 0.01, f_px, alpha)
+    samples = np.column_stack([rng.normal(f_px * 0.0118, 0.004, 3000),
+                               rng.normal(alpha, 0.002, 3000), rng.normal(1, 0.05, 3000)])
+    post = SimpleNamespace(samples=samples, param_names=("f_mm", "alpha", "noise_scale"),
+                           tau=20.0, n_steps=1200, converged=True, edges=edges, cameras=(cam,),
+                           block={"focal_length_mm": {"value": f_px * 0.0118},
+                                  "alpha": {"value": alpha}}, notes=("dropped 0 edges",))
+    mapping = SimpleNamespace(posterior=post, cameras=(cam,), source="tape")
+    shot = SimpleNamespace(kind="mapping", file="m0.png", path="/nonexistent/m0.png",
+                           exposure_s=1 / 60, rotation_deg=None)
+    session = SimpleNamespace(shots=lambda: (shot,), points=(), name="s", lens_model="Lens",
+                              camera_model="Cam", camera_kind="digital", f_number=5.6,
+                              pixel_pitch_mm=0.0118, root="/nonexistent",
+                              protocol=SimpleNamespace(name="kumler-bauer-2000", source="b"),
+                              mapping=(shot,), illumination=())
+    return session, mapping
+
+
+def test_inputs_from_run_reads_duck_typed_stage_results():
+    session, mapping = _fake_run()
+    inputs = R.inputs_from_run(session=session, mapping=mapping, notes=("a run note",),
+                               versions={"measure": "0"}, date="today")
+    assert inputs.session.files[0].exposure_source == "manifest"
+    mi = inputs.mapping
+    assert {"x_px", "y_px"} <= set(mi.edges.columns)
+    # an edge to the camera's left (azimuth > 0) sits left of the centre (roll ≈ 0)
+    left = mi.edges["azimuth_deg"] > 0
+    assert (mi.edges["x_px"][left] < 1000).all() and (mi.edges["x_px"][~left] > 1000).all()
+    assert mi.f_mm == pytest.approx(700 * 0.0118) and mi.notes == ("dropped 0 edges",)
+    assert inputs.warnings == ("a run note",)
+
+
+def test_inputs_from_run_never_raises_on_odd_stage_results():
+    inputs = R.inputs_from_run(session=SimpleNamespace(), response=object(),
+                               illumination=SimpleNamespace(table=None), versions={"m": "0"})
+    text = " ".join(inputs.warnings)
+    assert "session details left out" in text and "response figure left out" in text
+    R.render_report({}, inputs)  # still renders
