@@ -60,6 +60,7 @@ NOMINAL_SHUTTER_S = (0.5, 0.25, 1 / 8, 1 / 15, 1 / 30, 1 / 60, 1 / 125, 1 / 250)
 _REFERENCE_F_NUMBER = 5.6      # irradiance scale: E ∝ (5.6 / N)²
 _CAPTURE_KINDS = ("dng", "jpeg", "tiff16", "scan16")
 _EXTENSIONS = {"dng": ".dng", "jpeg": ".jpg", "tiff16": ".tif", "scan16": ".tif"}
+_PREFIX = {"bracket": "b", "mapping": "m", "illumination": "w"}
 _RAW_SENSITIVITY = {"red": 0.62, "green": 1.0, "blue": 0.78}  # raw channel sensitivities
 
 
@@ -488,8 +489,8 @@ def _tape_radiance(scene, model, xs, ys, fwd, left, up, pan_rad, wall, sample_px
     ia = above > 0
     if ia.any():
         v = _world_vectors(fwd[ia], left[ia], up[ia], pan_rad)
-        room = scene.room_reflectance * wall(v) * (1 + 0.3 * np.cos(40 * v[..., 0])
-                                                    * np.cos(37 * v[..., 2]))
+        room = scene.room_reflectance * wall(v) * (1 + 0.15 * np.cos(9 * v[..., 0] + 1.3)
+                                                    * np.cos(7 * v[..., 2]))
         out[ia] += above[ia] * room
     near_tape = np.zeros(xs.shape, bool)
     if near.any():   # a boundary within 3 samples (only those need supersampling)
@@ -644,9 +645,10 @@ def response_curve_truth(camera: Camera) -> dict[str, Any] | None:
         codes = np.arange(0, 65536, 257)
         exp = codes / 65535.0
         bits = 16
-    else:
-        codes = np.arange(0, 65536, 257)
-        exp = _scan_inverse(codes / 65535.0)
+    else:     # the 4096 levels of the scanner's 12-bit A/D as stored in 16 bits
+        c12 = np.arange(4096)
+        codes = np.rint(c12 * (65535 / 4095)).astype(int)
+        exp = _scan_inverse(c12 / 4095.0)
         bits = 16
     return {"bits": bits, "codes": codes.tolist(), "relative_exposure": exp.tolist(),
             "note": "relative exposure = electrons / full well at the code's centre; "
@@ -705,8 +707,9 @@ def capture(linear: dict[str, np.ndarray], camera: Camera, *, exposure_s: float,
             planes.append(np.clip(np.rint(255 * _jpeg_forward(v)), 0, 255).astype(np.uint8))
         elif camera.capture == "tiff16":
             planes.append(np.clip(np.rint(65535 * v), 0, 65535).astype(np.uint16))
-        else:
-            planes.append(np.clip(np.rint(65535 * _scan_forward(v)), 0, 65535).astype(np.uint16))
+        else:   # the scanner's 12-bit A/D, stored in 16 bits (code12 · 65535/4095)
+            c12 = np.clip(np.rint(4095 * _scan_forward(v)), 0, 4095)
+            planes.append(np.rint(c12 * (65535 / 4095)).astype(np.uint16))
     return planes[0] if len(planes) == 1 else np.stack(planes, axis=-1)
 
 
@@ -995,7 +998,7 @@ def make_session(out_dir, *, lens: Lens, camera: Camera, scene: Scene, bracket: 
         g = 1.0 + (rng.uniform(-scene.flicker, scene.flicker) if scene.flicker > 0 else 0.0)
         lin = render_linear(kind, lens, camera, scene, pan_deg=pan, channels=channels)
         codes = capture(lin, camera, exposure_s=true_s, rng=rng, gain=g)
-        rel = f"{sub}/{sub[0]}{idx:02d}{ext}"
+        rel = f"{sub}/{_PREFIX[sub]}{idx:02d}{ext}"
         _write_frame(out / rel, codes, camera, lens, nominal)
         rec = {"file": rel, "kind": kind, "pan_deg": float(pan), "exposure_nominal_s": nominal,
                "exposure_s": true_s, "flicker_gain": g,
