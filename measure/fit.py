@@ -694,6 +694,7 @@ def fit_mapping(edge_sets: Sequence[Any], *, pixel_pitch_mm: float, table_radius
                 n_burn: int = 60, max_steps: int = 4000, n_walkers: int | None = None,
                 red_sets: Sequence[Any] | None = None, blue_sets: Sequence[Any] | None = None,
                 centre_prior_px: float | None = CENTRE_PRIOR_PX,
+                field_reach_deg: float | None = None,
                 require_converged: bool = False) -> MappingPosterior:
     """The posterior of (f, α) from the checker-tape edges of one or more images.
 
@@ -727,6 +728,10 @@ def fit_mapping(edge_sets: Sequence[Any], *, pixel_pitch_mm: float, table_radius
         Standard deviation (px) of the Gaussian prior of each s_c about the EdgeSet's
         origin (None: flat). Needed near α = 0 where, with the pupil at the table's
         centre, equal squares cannot tell the centre from the phase.
+    field_reach_deg : float, optional
+        The largest field angle the picture shows (e.g. from the image circle). Given,
+        it decides which angles get a value (compression_90.square, lateral_color_mm);
+        otherwise they are given where the used edges come within one square of them.
     require_converged : bool
         Raise :class:`NotConverged` instead of returning ``converged=False``.
 
@@ -972,12 +977,15 @@ def fit_mapping(edge_sets: Sequence[Any], *, pixel_pitch_mm: float, table_radius
                          "is unbounded: the upper c interval is understated")
     else:
         c_est = None
-    reach_tol = math.degrees(sq) / 2
+    # the last edge found is usually inside the field stop by up to a square: a value
+    # is given when the used edges come within one square of the angle
+    reach_tol = math.degrees(sq) if field_reach_deg is None else 0.0
+    reach_cmp = reach_deg if field_reach_deg is None else float(field_reach_deg)
     block: dict[str, Any] = {
         "focal_length_mm": estimate(f_mm_s),
         "alpha": estimate(alpha_s),
         "c_mm": c_est,
-        "compression_90": {"square": estimate(comp_sq) if reach_deg >= 90 - reach_tol else None,
+        "compression_90": {"square": estimate(comp_sq) if reach_cmp >= 90 - reach_tol else None,
                            "derivative": estimate(comp_der)},
         "edges_used": n_edges_used,
         "edge_residual_rms_px": rms,
@@ -990,9 +998,12 @@ def fit_mapping(edge_sets: Sequence[Any], *, pixel_pitch_mm: float, table_radius
         "n_steps": int(total),
         "images": images_block,
     }
-    if reach_deg < 90 - reach_tol:
-        notes.append(f"the used edges reach {reach_deg:.1f}° only: compression_90.square is "
+    if reach_cmp < 90 - reach_tol:
+        notes.append(f"the field reaches {reach_cmp:.1f}° only: compression_90.square is "
                      "null and the derivative is extrapolated")
+    elif reach_deg < 90:
+        notes.append(f"the last used edge is at {reach_deg:.1f}°: the model is extrapolated "
+                     "to 90° for compression_90")
     a_ci = block["alpha"]["ci95"]
     if a_ci[1] - a_ci[0] > 0.2:
         notes.append(f"α is poorly constrained by these edges (95 % interval {a_ci[0]:.3f} to "
@@ -1001,7 +1012,8 @@ def fit_mapping(edge_sets: Sequence[Any], *, pixel_pitch_mm: float, table_radius
                  square_deg=float(square_deg), pupil_offset_mm=float(pupil_offset_mm),
                  rotations_deg=rotations, images=[p["name"] for p in per],
                  phases_rad=[float(v) for v in ph_med], s_c_px=[float(v) for v in sc_med],
-                 seed=seed, acceptance=acc, centre_prior_px=centre_prior_px, n_walkers=n_walkers,
+                 seed=seed, acceptance=acc, centre_prior_px=centre_prior_px,
+                 reach_cmp_deg=reach_cmp, reach_tol_deg=reach_tol, n_walkers=n_walkers,
                  fit_seconds=time.perf_counter() - t0)
     post = MappingPosterior(param_names=tuple(names), samples=samples, converged=converged,
                             tau=float(tau), n_steps=int(total), cameras=tuple(cameras),
@@ -1107,8 +1119,8 @@ def _lateral(post, red_sets, blue_sets, *, angles_deg, seed, n_steps, n_burn, ma
         n = min(red["alpha"].size, blue["alpha"].size)
         ir = rng.permutation(red["alpha"].size)[:n]
         ib = rng.permutation(blue["alpha"].size)[:n]
-        reach = post.block["reach_deg"]
-        tol = post.setup["square_deg"] / 2
+        reach = post.setup["reach_cmp_deg"]
+        tol = post.setup["reach_tol_deg"]
         for a in angles_deg:
             if reach < a - tol:
                 continue
@@ -1131,7 +1143,7 @@ def lateral_color(green: MappingPosterior, red_sets: Sequence[Any], blue_sets: S
     each channel gets its own posterior of (f, α, s_c) with the phases fixed to green's
     median (the tape does not move between channels, and a common phase cancels in the
     difference). Returns ``{"80": E, "88": E, "90": E}``; None where the measured field
-    does not reach the angle (within half a square) or a channel has too few edges.
+    does not reach the angle (as for compression_90.square) or a channel has too few edges.
     """
     out, _notes, _tab = _lateral(green, red_sets, blue_sets, angles_deg=angles_deg, seed=seed,
                                  n_steps=n_steps, n_burn=n_burn, max_steps=max_steps)

@@ -202,12 +202,12 @@ def test_alpha_zero_is_honest():
 
 
 def test_reach_below_90_nulls_square():
-    sets = synthetic_edge_sets(f_mm=F_MM, alpha=0.5, pixel_pitch_mm=PITCH_MM, max_theta_deg=70,
+    sets = synthetic_edge_sets(f_mm=F_MM, alpha=0.5, pixel_pitch_mm=PITCH_MM, max_theta_deg=60,
                                seed=10)
     post = fit_mapping(sets, **GEOM, seed=6)
     assert post.block["compression_90"]["square"] is None
     assert post.block["compression_90"]["derivative"] is not None
-    assert post.block["reach_deg"] < 71
+    assert post.block["reach_deg"] < 61
     assert all(v is None for v in post.block["lateral_color_mm"].values())
 
 
