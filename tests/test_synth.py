@@ -261,3 +261,77 @@ def test_bad_lens_options():
         S.Lens(illumination_knots=((10.0, 0.9), (20.0, 0.8)))
     with pytest.raises(MeasureError, match="monotonic branch"):
         S.Lens(alpha=1.2, field_stop_deg=90.0)
+
+
+@pytest.mark.parametrize("kind", ["jpeg", "tiff16", "scan16"])
+def test_response_truth_inverts_capture(kind):
+    cam = S.Camera(width_px=16, height_px=16, capture=kind, noise=False)
+    v = np.geomspace(2e-3, 0.95, 256).reshape(16, 16)            # electrons / full well
+    t = 1 / 64
+    E = v * cam.full_well_e / (t * cam.sensitivity_e)
+    codes = S.capture({"green": E}, cam, exposure_s=t, rng=np.random.default_rng(0))
+    resp = S.response_curve_truth(cam)
+    back = np.interp(codes.astype(float), resp["codes"], resp["relative_exposure"])
+    # one code step of relative error at most (8-bit: the steep toe needs a wider bound)
+    tol = {"jpeg": 0.06, "tiff16": 3e-3, "scan16": 0.01}[kind]
+    ok = v > (0.02 if kind == "jpeg" else 0.005)
+    assert_allclose(back[ok], v[ok], rtol=tol)
+    assert np.all(np.diff(resp["relative_exposure"]) > 0)
+
+
+def test_lateral_colour_moves_red_and_blue(nikon8):
+    cam = _strip_camera()
+    img = S.render_linear("mapping", nikon8, cam, S.Scene(), channels=("red", "blue"))
+    et = S.edge_truth(nikon8, cam, S.Scene())
+    et = et[et["visible"] & (et["theta_deg"] > 60) & (et["theta_deg"] < 88)]
+    red = _half_level_edges(_row_through(img["red"], cam.centre_px[1]), et["x_px"])
+    blue = _half_level_edges(_row_through(img["blue"], cam.centre_px[1]), et["x_px"])
+    expect_px = 2 * nikon8.eps() * np.abs(et["s_px"].to_numpy())
+    assert_allclose(np.abs(red - blue), expect_px, rtol=0, atol=2 * EDGE_TOL_PX)
+    assert_allclose(S.truth(nikon8, cam, S.Scene())["mapping"]["lateral_color_mm"]["90"],
+                    0.02, rtol=1e-12)
+    et_r = S.edge_truth(nikon8, cam, S.Scene(), channel="red")
+    et_r = et_r[et_r["visible"] & (et_r["theta_deg"] > 60) & (et_r["theta_deg"] < 88)]
+    assert_allclose(red, et_r["x_px"], rtol=0, atol=EDGE_TOL_PX)
+
+
+def test_falloff_decentre_gives_left_right_asymmetry():
+    knots = ((0, 1.0), (45, 0.9), (90, 0.5), (95, 0.45))
+    cam = S.Camera(width_px=400, height_px=20, pixel_pitch_mm=0.0236 * 3, noise=False,
+                   capture="tiff16")
+    scene = S.Scene(wall_unevenness=0.0)
+    lens = S.Lens(illumination_knots=knots, falloff_decentre_px=(6.0, 0.0))
+    img = S.render_linear("wall", lens, cam, scene, channels=("green",))["green"]
+    row = _row_through(img, cam.centre_px[1])
+    cx = cam.centre_px[0]
+    left, right = np.interp(cx - 120, np.arange(row.size), row), np.interp(
+        cx + 120, np.arange(row.size), row)
+    assert right > left * 1.01        # the falloff is centred 6 px to the right
+
+
+def test_reach_and_nulls_for_a_cut_circle():
+    lens = S.PAPER_LENSES["peleng-8mm"][0]
+    d1 = S.Camera(width_px=1000, height_px=656, pixel_pitch_mm=0.0236)
+    t = S.truth(lens, d1, S.Scene())
+    assert t["illumination"]["reach_deg"] < 89.0                 # the frame cuts both sides
+    assert t["illumination"]["relative"]["90"] is None
+    assert t["mapping"]["compression_90"]["square"] is None
+    shifted = S.Camera(width_px=1000, height_px=656, pixel_pitch_mm=0.0236,
+                       centre_offset_px=(-13.0, 0.0))
+    assert S.reach_deg(lens, shifted) == pytest.approx(lens.field_stop_deg)
+
+
+def test_manifest_reuse_and_jpeg_session(tmp_path):
+    cam = S.Camera(width_px=64, height_px=44, pixel_pitch_mm=0.4, capture="jpeg")
+    S.make_session(tmp_path / "s", lens=S.Lens(f_number=8.0), camera=cam, scene=S.Scene(),
+                   bracket=True, mapping_pans_deg=(), illumination_pans_deg=(-20.0, 20.0),
+                   reuse={"response": "../ref", "mapping": "../m"}, seed=5)
+    man = tomllib.loads((tmp_path / "s/session.toml").read_text())
+    assert man["reuse"] == {"response": "../ref", "mapping": "../m"}
+    assert [b["exposure_s"] for b in man["bracket"]] == list(S.NOMINAL_SHUTTER_S)
+    assert "mapping" not in man and len(man["illumination"]) == 2
+    t = json.loads((tmp_path / "s/truth.json").read_text())
+    br = [i for i in t["images"] if i["kind"] == "bracket"]
+    assert [i["exposure_s"] for i in br] == [2.0 ** -k for k in range(1, 9)]
+    assert all(abs(i["flicker_gain"] - 1) <= 0.03 for i in t["images"])
+    assert len(t["response"]["codes"]) == 256
