@@ -335,3 +335,37 @@ def test_manifest_reuse_and_jpeg_session(tmp_path):
     assert [i["exposure_s"] for i in br] == [2.0 ** -k for k in range(1, 9)]
     assert all(abs(i["flicker_gain"] - 1) <= 0.03 for i in t["images"])
     assert len(t["response"]["codes"]) == 256
+
+
+RENDER_TOL_PX = 0.005     # renderer accuracy with a model-based (erf) estimator
+
+
+def test_edge_positions_to_a_few_thousandths_with_an_erf_fit(nikon8):
+    """A sharper check of the renderer itself: fit each edge with a pixel-integrated
+    Gaussian step (free position, width, levels); the half-level crossing above is limited
+    by its own linear interpolation (~0.03 px), this one is not. Edges beyond 86° are left
+    out: there the lens's steep falloff tilts the levels the model holds constant."""
+    from scipy.optimize import curve_fit
+    from scipy.special import erf
+
+    cam = _strip_camera()
+    img = S.render_linear("mapping", nikon8, cam, S.Scene(), channels=("green",))["green"]
+    et = S.edge_truth(nikon8, cam, S.Scene())
+    et = et[et["visible"] & (et["theta_deg"] < 86)]
+    row = _row_through(img, cam.centre_px[1])
+    u = np.linspace(-0.5, 0.5, 41)
+
+    def step(x, x0, sig, a, b):
+        return a + b * (0.5 * (1 + erf((x[:, None] + u - x0) / (np.sqrt(2) * sig)))).mean(1)
+
+    err = []
+    for x_true in et["x_px"]:
+        i = round(x_true)
+        xs = np.arange(i - 3, i + 4, dtype=float)
+        seg = row[i - 3:i + 4]
+        p, _ = curve_fit(step, xs, seg, p0=[x_true, 0.7, seg[0], seg[-1] - seg[0]])
+        err.append(p[0] - x_true)
+    err = np.abs(err)
+    print(f"erf-fit edge error: max {err.max():.4f} px, rms {np.sqrt(np.mean(err**2)):.4f} px "
+          f"over {err.size} edges")
+    assert err.max() < RENDER_TOL_PX
