@@ -113,8 +113,9 @@ def to_svg(fig, *, dpi: float = 96, tight: bool = False) -> str:
     """Serialise and close a matplotlib figure as an inline ``<svg>`` element.
 
     Figures lay themselves out (``layout="constrained"``); ``tight=True`` crops to the
-    drawn area instead (a second drawing pass: slower). Ids are prefixed with a page-unique tag (``f3-``) so that clip paths and glyph
-    definitions of different figures never collide in one HTML document.
+    drawn area instead (a second drawing pass: slower). Ids are prefixed with a
+    page-unique tag (``f3-``) so that clip paths and glyph definitions of different
+    figures never collide in one HTML document.
     """
     buf = io.StringIO()
     fig.savefig(buf, format="svg", bbox_inches="tight" if tight else None, pad_inches=0.04,

@@ -1027,7 +1027,8 @@ def inputs_from_run(*, session=None, response=None, mapping=None, illumination=N
     if session is not None:
         try:
             files = []
-            for sh in session.shots():
+            shots = session.shots() if callable(session.shots) else session.shots
+            for sh in shots:
                 sha = ""
                 if images is not None:
                     try:
@@ -1160,14 +1161,16 @@ def inputs_from_run(*, session=None, response=None, mapping=None, illumination=N
 # --------------------------------------------------------------------------- example
 def example_report(seed: int = 0, *, f_mm: float = 7.958, alpha: float = 0.46,
                    pixel_pitch_mm: float = 0.0118, reach_deg: float = 92.3,
-                   lens: str = "Nikon 8mm f/2.8", f_number: float = 5.6
-                   ) -> tuple[dict, ReportInputs]:
+                   lens: str = "Nikon 8mm f/2.8", f_number: float = 5.6,
+                   n_params: int = 5) -> tuple[dict, ReportInputs]:
     """A small synthetic but self-consistent (results, inputs) pair for tests and docs.
 
     Edges lie on the model r(θ; f, α) (``measure.model.radius``) with 0.05 px noise; the
     posterior is a correlated normal around (f, α); the illumination curve passes through
     the paper's Nikon 8 mm @ f/5.6 values (97, 95, 74 % at 80, 88, 90°). Nothing here is a
-    measurement: it only exercises every section of the report.
+    measurement: it only exercises every section of the report. ``n_params`` (2 to 5)
+    trims the posterior to its first columns (f, α, centre x, centre y, roll): fewer
+    panels draw faster.
 
     >>> results, inputs = example_report(reach_deg=89.4)
     >>> results["illumination"]["relative"]["90"] is None
@@ -1198,7 +1201,10 @@ def example_report(seed: int = 0, *, f_mm: float = 7.958, alpha: float = 0.46,
     for t in range(n_steps):
         z = rho * z + np.sqrt(1 - rho**2) * rng.standard_normal((n_walkers, 5))
         chain[t] = mean + z @ chol.T
-    samples = chain[burn:].reshape(-1, 5)
+    n_params = int(min(max(n_params, 2), 5))
+    chain = chain[..., :n_params]
+    names = names[:n_params]
+    samples = chain[burn:].reshape(-1, n_params)
 
     # edges on both sides of the centre, green (+ red and blue with a little lateral colour)
     k = np.arange(-46, 47)
@@ -1320,7 +1326,8 @@ def example_report(seed: int = 0, *, f_mm: float = 7.958, alpha: float = 0.46,
         versions=collect_versions(), date="2026-12-14 03:30 UTC",
         response=ResponseInputs(codes, curves, rc, resid, method="debevec1997"),
         mapping=MappingInputs(edges=edges, samples=samples, param_names=tuple(names),
-                              chain=chain, tau=np.array([25.0, 24.0, 26.0, 25.5, 23.9]),
+                              chain=chain,
+                              tau=np.array([25.0, 24.0, 26.0, 25.5, 23.9])[:n_params],
                               n_steps=n_steps, burn_in=burn, converged=True,
                               pixel_pitch_mm=pixel_pitch_mm, image=thumb,
                               image_name="mapping/m00.jpg", centre_xy_px=(cx, cy),

@@ -508,9 +508,9 @@ def match_paper_lens(lens: str, f_number: float | None, *, table: str = "4.1",
     """The paper's row for one of our lenses, or None.
 
     Matches the maker (Coastal, Nikon/Nikkor, Peleng, Sigma), the focal length (the first
-    "N mm" in the lens text, within 0.1 mm) and, for Sigma, the model ("EX" or "99" →
-    the 1999 lens, else the older one); table 4.1 also needs the f-number (within 0.05). ``name`` (the session
-    name) is searched too when the lens text says too little.
+    "N mm" in the lens text, within 0.1 mm) and, for Sigma, the model ("EX", "1999" or
+    "'99" → the 1999 lens, else the older one); table 4.1 also needs the f-number (within
+    0.05). ``name`` (the session name) is searched too when the lens text says too little.
 
     >>> match_paper_lens("Nikon 8mm f/2.8", 5.6).label
     'Nikon MF 8 mm @ f/5.6'

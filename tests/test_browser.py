@@ -39,7 +39,7 @@ def browser():
 
 @pytest.fixture(scope="module")
 def report_file(tmp_path_factory):
-    results, inputs = R.example_report(seed=5)
+    results, inputs = R.example_report(seed=5, n_params=3)
     path = tmp_path_factory.mktemp("report") / "report.html"
     path.write_text(R.render_report(results, inputs), encoding="utf-8")
     return path

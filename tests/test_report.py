@@ -20,7 +20,7 @@ SECTIONS = ("summary", "warnings", "session", "response", "mapping", "lateral", 
 
 @pytest.fixture(scope="module")
 def example():
-    return R.example_report(seed=3)
+    return R.example_report(seed=3, n_params=3)
 
 
 @pytest.fixture(scope="module")
@@ -217,7 +217,7 @@ def _fake_run(seed=0):
     mapping = SimpleNamespace(posterior=post, cameras=(cam,), source="tape")
     shot = SimpleNamespace(kind="mapping", file="m0.png", path="/nonexistent/m0.png",
                            exposure_s=1 / 60, rotation_deg=None)
-    session = SimpleNamespace(shots=lambda: (shot,), points=(), name="s", lens_model="Lens",
+    session = SimpleNamespace(shots=(shot,), points=(), name="s", lens_model="Lens",
                               camera_model="Cam", camera_kind="digital", f_number=5.6,
                               pixel_pitch_mm=0.0118, root="/nonexistent",
                               protocol=SimpleNamespace(name="kumler-bauer-2000", source="b"),

@@ -179,6 +179,11 @@ def test_paper_tables_are_the_published_numbers():
     ("Sigma 8mm f/4 EX", 8.0, "4.1", "Sigma EX ('99-) 8 mm @ f/8"),
     ("Sigma 8mm f/4 (1998)", 4.0, "4.1", "Sigma (-'98) 8 mm @ f/4"),
     ("Peleng 8mm f/3.5", 3.5, "4.2", "Peleng 8 mm"),
+    # the names measure.synth gives the paper's lenses
+    ("Sigma 8mm f/4 (-'98)", 8.0, "4.2", "Sigma (-'98) 8 mm"),
+    ("Sigma EX 8mm f/4 ('99-)", 4.0, "4.1", "Sigma EX ('99-) 8 mm @ f/4"),
+    ("Coastal Optical 7.45mm f/2.8", 5.6, "4.2", "Coastal Optical 7.45 mm"),
+    ("Nikon 6mm f/2.8", 5.6, "4.2", "Nikon MF 6 mm"),
 ])
 def test_match_paper_lens(lens, fno, table, want):
     assert T.match_paper_lens(lens, fno, table=table).label == want
