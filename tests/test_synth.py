@@ -369,3 +369,21 @@ def test_edge_positions_to_a_few_thousandths_with_an_erf_fit(nikon8):
     print(f"erf-fit edge error: max {err.max():.4f} px, rms {np.sqrt(np.mean(err**2)):.4f} px "
           f"over {err.size} edges")
     assert err.max() < RENDER_TOL_PX
+
+
+def test_cli_options_write_a_session(tmp_path):
+    import argparse
+
+    p = argparse.ArgumentParser()
+    S.configure_parser(p)
+    args = p.parse_args([str(tmp_path / "c"), "--paper-lens", "peleng-8mm", "--f-number",
+                         "5.6", "--width", "120", "--height", "80", "--pitch-mm", "0.2",
+                         "--no-bracket", "--illumination-pans", "0", "--gray", "--roll-deg",
+                         "1.5", "--capture", "tiff16"])
+    manifest = S.run_from_args(args)
+    man = tomllib.loads(manifest.read_text())
+    assert man["lens"]["model"].startswith("Peleng") and man["lens"]["f_number"] == 5.6
+    t = json.loads((tmp_path / "c/truth.json").read_text())
+    assert t["camera"]["roll_deg"] == 1.5 and t["mapping"]["alpha"] == 0.34
+    with pytest.raises(MeasureError, match="no f/2.8 row"):
+        S.paper_lens("peleng-8mm", 2.8)
