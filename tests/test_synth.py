@@ -385,5 +385,5 @@ def test_cli_options_write_a_session(tmp_path):
     assert man["lens"]["model"].startswith("Peleng") and man["lens"]["f_number"] == 5.6
     t = json.loads((tmp_path / "c/truth.json").read_text())
     assert t["camera"]["roll_deg"] == 1.5 and t["mapping"]["alpha"] == 0.34
-    with pytest.raises(MeasureError, match="no f/2.8 row"):
+    with pytest.raises(MeasureError, match=r"no f/2\.8 row"):
         S.paper_lens("peleng-8mm", 2.8)
