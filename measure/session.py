@@ -489,11 +489,6 @@ def load_session(folder: str | os.PathLike) -> Session:
     name = c.string(data["name"], "name") if "name" in data else root.name
     if any(ch in name for ch in "/\\\0") or name in (".", ".."):
         c.fail(f"name must not contain path separators (got {name!r})")
-    if "protocol" not in data:
-        c.fail("protocol is missing (e.g. protocol = \"kumler-bauer-2000\")")
-    proto_ref = c.string(data["protocol"], "protocol")
-    protocol = load_protocol(proto_ref, relative_to=root, key_label=f"{label}: protocol")
-
     # [camera]
     if "camera" not in data:
         c.fail("[camera] is missing (camera.pixel_pitch_mm is required)")
@@ -517,6 +512,12 @@ def load_session(folder: str | os.PathLike) -> Session:
         f_number = c.number(lens["f_number"], "lens.f_number", positive=True)
         if not 0.5 <= f_number <= 256:
             c.fail(f"lens.f_number must be between 0.5 and 256 (got {f_number:g})")
+
+    # protocol (after [camera] and [lens]: the fields are checked in the contract's order)
+    if "protocol" not in data:
+        c.fail("protocol is missing (e.g. protocol = \"kumler-bauer-2000\")")
+    proto_ref = c.string(data["protocol"], "protocol")
+    protocol = load_protocol(proto_ref, relative_to=root, key_label=f"{label}: protocol")
 
     # [setup]
     setup = c.table(data.get("setup", {}), "setup")
