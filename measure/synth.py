@@ -533,8 +533,6 @@ def render_linear(kind: str, lens: Lens, camera: Camera, scene: Scene, *, pan_de
     dict of str → ndarray, shape (height_px, width_px), float64
         Irradiance E = L·F(θ)·(5.6/N)² (relative units; 0 outside the field stop).
     """
-    from scipy.ndimage import gaussian_filter
-
     del rng
     s = int(camera.supersample)
     sig = camera.blur_sigma_px * s
@@ -542,6 +540,7 @@ def render_linear(kind: str, lens: Lens, camera: Camera, scene: Scene, *, pan_de
     H, W = camera.height_px, camera.width_px
     wall = _WallField(scene)
     pan = pan_deg * DEG
+    k_pix = _pixel_kernel(sig, s)
     out = {}
     for ch in channels:
         model = camera_model(lens, camera, channel=ch)
@@ -549,47 +548,98 @@ def render_linear(kind: str, lens: Lens, camera: Camera, scene: Scene, *, pan_de
         for r0 in range(0, H, band_rows):
             r1 = min(H, r0 + band_rows)
             a0, a1 = max(0, r0 - halo), min(H, r1 + halo)
-            band = _render_supersampled(kind, lens, scene, model, a0, a1, W, s, pan, wall)
-            if sig > 0:
-                band = gaussian_filter(band, sig, mode="nearest", truncate=4.0)
-            band = band.reshape(a1 - a0, s, W, s).mean(axis=(1, 3))
+            band = _render_band(kind, lens, scene, model, a0, a1, W, s, pan, wall, sig, k_pix,
+                                halo)
             img[r0:r1] = band[r0 - a0:r0 - a0 + (r1 - r0)]
         out[ch] = img
     return out
 
 
-def _render_supersampled(kind, lens, scene, model, a0, a1, W, s, pan, wall):
-    """Rows a0..a1 of the frame on the s×s sub-sample grid, shape ((a1 − a0)·s, W·s).
+def _gauss_weights(sig: float) -> np.ndarray:
+    """The sampled, normalised Gaussian of ``scipy.ndimage.gaussian_filter`` (truncate 4)."""
+    radius = int(4.0 * sig + 0.5)
+    x = np.arange(-radius, radius + 1)
+    w = np.exp(-0.5 * (x / sig) ** 2)
+    return w / w.sum()
+
+
+def _pixel_kernel(sig: float, s: int) -> np.ndarray:
+    """1-D pixel-grid kernel equal to: replicate each pixel s times, blur with the sampled
+    Gaussian of σ = ``sig`` sub-samples, box-average s sub-samples (exact for the smooth
+    part of a frame, whose sub-samples all hold the pixel-centre value)."""
+    if sig <= 0:
+        return np.ones(1)
+    w = _gauss_weights(sig)
+    radius = (w.size - 1) // 2
+    m_max = (radius + s) // s + 1
+    k = np.zeros(2 * m_max + 1)
+    for m in range(-m_max, m_max + 1):
+        for a in range(s):
+            for b in range(s):
+                d = m * s + b - a
+                if -radius <= d <= radius:
+                    k[m + m_max] += w[d + radius] / s
+    return k
+
+
+def _runs(cols: np.ndarray, gap: int) -> list[tuple[int, int]]:
+    """Contiguous [start, stop) runs of sorted unique ``cols`` merged across gaps < gap."""
+    if cols.size == 0:
+        return []
+    breaks = np.nonzero(np.diff(cols) >= gap)[0]
+    starts = np.concatenate([[cols[0]], cols[breaks + 1]])
+    stops = np.concatenate([cols[breaks], [cols[-1]]]) + 1
+    return list(zip(starts.tolist(), stops.tolist(), strict=True))
+
+
+def _render_band(kind, lens, scene, model, a0, a1, W, s, pan, wall, sig, k_pix, halo):
+    """Rows a0..a1 of the blurred, box-averaged frame, shape (a1 − a0, W).
 
     Sampled once per pixel first; pixels near a hard boundary (tape, field stop) are then
-    rendered at all s×s sub-sample centres, smooth ones keep their pixel-centre value
-    (the difference is the field's curvature × 1/24 px², far below the noise)."""
+    rendered at all s×s sub-sample centres, smooth ones keep their pixel-centre value (the
+    difference is the field's curvature × 1/24 px², far below the noise). The result is
+    exactly that of blurring the s×s grid (Gaussian σ·s) and box-averaging it, computed as
+    the pixel-grid kernel on the smooth part plus the supersampled blur of the (sparse)
+    corrections in column windows."""
+    from scipy.ndimage import correlate1d, gaussian_filter
+
     yy, xx = np.mgrid[a0:a1, 0:W]                       # numpy (row, col) = (y, x)
-    xx = xx.astype(np.float64).ravel()
-    yy = yy.astype(np.float64).ravel()
-    pix, near = _render_samples(kind, lens, scene, model, xx, yy, pan, wall, 1.0)
+    pix, near = _render_samples(kind, lens, scene, model, xx.ravel().astype(np.float64),
+                                yy.ravel().astype(np.float64), pan, wall, 1.0)
     pix = pix.reshape(a1 - a0, W)
-    band = np.repeat(np.repeat(pix, s, axis=0), s, axis=1)
+    out = pix
+    if k_pix.size > 1:
+        out = correlate1d(correlate1d(pix, k_pix, axis=0, mode="nearest"), k_pix, axis=1,
+                          mode="nearest")
     if s == 1:
-        return band
+        return out
     near = near.reshape(a1 - a0, W)
-    # widen by one pixel (a boundary may sit in a neighbour's box edge)
-    grow = near.copy()
+    grow = near.copy()   # widen by one pixel (a boundary may sit in a neighbour's box edge)
     grow[1:] |= near[:-1]
     grow[:-1] |= near[1:]
     grow[:, 1:] |= near[:, :-1]
     grow[:, :-1] |= near[:, 1:]
     ii, jj = np.nonzero(grow)
-    if ii.size:
-        offs = (np.arange(s) + 0.5) / s - 0.5
-        shape = (ii.size, s, s)                          # (pixel, sub-row, sub-col)
-        ys = np.broadcast_to((a0 + ii)[:, None, None] + offs[None, :, None], shape)
-        xs = np.broadcast_to(jj[:, None, None] + offs[None, None, :], shape)
-        vals, _ = _render_samples(kind, lens, scene, model, xs.ravel(), ys.ravel(), pan,
-                                  wall, 1.0 / s)
-        b4 = band.reshape(a1 - a0, s, W, s)
-        b4[ii, :, jj, :] = vals.reshape(-1, s, s)
-    return band
+    if ii.size == 0:
+        return out
+    offs = (np.arange(s) + 0.5) / s - 0.5
+    shape = (ii.size, s, s)                              # (pixel, sub-row, sub-col)
+    ys = np.broadcast_to((a0 + ii)[:, None, None] + offs[None, :, None], shape)
+    xs = np.broadcast_to(jj[:, None, None] + offs[None, None, :], shape)
+    vals, _ = _render_samples(kind, lens, scene, model, xs.ravel(), ys.ravel(), pan, wall,
+                              1.0 / s)
+    corr = vals.reshape(shape) - pix[ii, jj][:, None, None]
+    pad = 2 * halo + 1
+    for c0, c1 in _runs(np.unique(jj), 2 * pad):
+        w0, w1 = max(0, c0 - pad), min(W, c1 + pad)
+        d4 = np.zeros((a1 - a0, s, w1 - w0, s))
+        sel = (jj >= c0) & (jj < c1)
+        d4[ii[sel], :, jj[sel] - w0, :] = corr[sel]
+        d = d4.reshape((a1 - a0) * s, (w1 - w0) * s)
+        if sig > 0:
+            d = gaussian_filter(d, sig, mode="nearest", truncate=4.0)
+        out[:, w0:w1] += d.reshape(a1 - a0, s, w1 - w0, s).mean(axis=(1, 3))
+    return out
 
 
 # ---------------------------------------------------------------------- the exposure
