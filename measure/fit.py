@@ -52,7 +52,7 @@ _N_EM = 0                          # EM refinements of the outlier weights per e
 _T_DF = 8.0                        # degrees of freedom of the independence proposal
 _PROPOSAL_WIDEN = 1.15             # proposal scale over the posterior's
 _DE_FRACTION = 0.15                # share of DEMove steps in the move mixture
-_MAX_SAMPLES = 3000                # posterior draws kept (thinned)
+_MAX_SAMPLES = 2000                # posterior draws kept (thinned)
 
 
 # ----------------------------------------------------------------------------- results

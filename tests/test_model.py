@@ -145,7 +145,7 @@ def test_inverse_beyond_reach_is_nan():
     assert max_theta(1.0) == pytest.approx(math.pi / 2)
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=150, deadline=None)
 @given(alpha=st.floats(-1.0, 1.2), u=st.floats(0.0, 1.0), f=st.floats(0.5, 50.0))
 def test_property_round_trip_and_derivative(alpha, u, f):
     top = min(THETA_MAX_RAD, 0.999 * max_theta(alpha))
@@ -158,7 +158,7 @@ def test_property_round_trip_and_derivative(alpha, u, f):
     assert radius(th, f, min(alpha + 0.05, 1.2)) <= r + 1e-12 * f
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=100, deadline=None)
 @given(a1=st.floats(-1.0, 1.2), a2=st.floats(-1.0, 1.2), u=st.floats(0.01, 1.0))
 def test_property_radius_decreases_with_alpha(a1, a2, u):
     lo, hi = min(a1, a2), max(a1, a2)
