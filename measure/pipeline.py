@@ -370,11 +370,12 @@ def _fit_tape(ctx, session, curve) -> MappingOutcome:
         green = _linear_plane(im, "green", curve, per_second=False)
         geo = geometry.find_geometry(green, width_px=im.width_px, height_px=im.height_px,
                                      image=im.file)
-        sets["green"].append(edg.find_edges(green, geo, image=im.file, channel="green"))
+        eopts = ctx.options["knobs"].get("edges", {})
+        sets["green"].append(edg.find_edges(green, geo, image=im.file, channel="green", **eopts))
         for ch in ("red", "blue"):
             try:
                 plane = _linear_plane(im, ch, curve, per_second=False)
-                sets[ch].append(edg.find_edges(plane, geo, image=im.file, channel=ch))
+                sets[ch].append(edg.find_edges(plane, geo, image=im.file, channel=ch, **eopts))
             except MeasureError:
                 sets[ch].append(None)
     p = session.protocol
@@ -385,7 +386,8 @@ def _fit_tape(ctx, session, curve) -> MappingOutcome:
         rotations_deg=[sh.rotation_deg for sh in session.mapping], seed=ctx.options["seed"],
         angles_deg=tuple(a for a in p.report_angles_deg if a <= p.compression_angle_deg),
         red_sets=sets["red"] if all(sets["red"]) else None,
-        blue_sets=sets["blue"] if all(sets["blue"]) else None)
+        blue_sets=sets["blue"] if all(sets["blue"]) else None,
+        **ctx.options["knobs"].get("fit", {}))
     block = dict(post.block)
     block.setdefault("cameras", _camera_entries(post.cameras, session.mapping))
     return MappingOutcome(block=block, cameras=tuple(post.cameras), posterior=post)
@@ -395,7 +397,9 @@ def _mapping_key(ctx, session) -> str:
     return ctx.cache.key("mapping", [ctx.images.sha256(sh.path) for sh in session.mapping],
                          [sh.rotation_deg for sh in session.mapping], session.pixel_pitch_mm,
                          session.pupil_offset_mm, dataclasses.astuple(session.protocol)[2:],
-                         ctx.response_key, ctx.options["seed"])
+                         ctx.response_key, ctx.options["seed"],
+                         sorted(ctx.options["knobs"].get("edges", {}).items()),
+                         sorted(ctx.options["knobs"].get("fit", {}).items()))
 
 
 def _mapping_stage(ctx) -> tuple[str, MappingOutcome | None]:
@@ -498,7 +502,8 @@ def _illumination_stage(ctx) -> tuple[str, Any]:
         raise StageError("session.toml: illumination needs the image geometry: add [[mapping]] "
                          "images or reuse.mapping")
     cam = ctx.mapping.camera
-    opts = (bool(ctx.options["allow_uncorrected"]), ctx.options["seed"])
+    opts = (bool(ctx.options["allow_uncorrected"]), ctx.options["seed"],
+            sorted(ctx.options["knobs"].get("illumination", {}).items()))
     key = ctx.cache.key("illumination", [ctx.images.sha256(sh.path) for sh in s.illumination],
                         [sh.rotation_deg for sh in s.illumination],
                         [sh.exposure_s for sh in s.illumination],
@@ -511,7 +516,7 @@ def _illumination_stage(ctx) -> tuple[str, Any]:
         prof = ill.fit_illumination(
             planes, [math.radians(sh.rotation_deg) for sh in s.illumination], cam,
             angles_deg=tuple(s.protocol.report_angles_deg), allow_uncorrected=opts[0],
-            seed=opts[1])
+            seed=opts[1], **ctx.options["knobs"].get("illumination", {}))
         ctx.cache.store("illumination", key, prof)
     return ("cached" if hit else "ran"), prof
 
@@ -545,7 +550,7 @@ def _progress_factory(quiet: bool):
 
 def run(session, out=None, *, use_cache: bool = True, quiet: bool = True,
         allow_uncorrected: bool = False, response_method: str | None = None,
-        seed: int = 0) -> RunResult:
+        seed: int = 0, stage_options: dict | None = None) -> RunResult:
     """Measure one session folder and write its outputs.
 
     Parameters
@@ -558,6 +563,11 @@ def run(session, out=None, *, use_cache: bool = True, quiet: bool = True,
         Reuse stage results cached in ``OUT/.cache`` (keyed by content and code version).
     quiet : bool
         No progress bars.
+    stage_options : dict, optional
+        Accuracy knobs handed to the stage functions, by stage: ``{"edges": {...},
+        "fit": {...}, "illumination": {...}}`` (keyword arguments of ``find_edges``,
+        ``fit_mapping`` and ``fit_illumination``; part of the cache keys). ``measure bench``
+        sweeps them.
 
     Returns
     -------
@@ -577,15 +587,16 @@ def run(session, out=None, *, use_cache: bool = True, quiet: bool = True,
     t_start = time.perf_counter()
     s = session if isinstance(session, Session) else load_session(Path(session))
     out_dir = Path(out) if out is not None else default_out_dir(s)
-    out_dir.mkdir(parents=True, exist_ok=True)
     if _inside(out_dir, s.root):
         raise MeasureError(f"--out {out_dir}: the output folder must not be inside the session "
                            f"folder {s.root} (sessions are never written)")
+    out_dir.mkdir(parents=True, exist_ok=True)
     cache = StageCache(out_dir / CACHE_DIR, enabled=use_cache)
     progress = _progress_factory(quiet)
     ctx = _Context(s, cache, ImageStore(progress=progress),
                    {"allow_uncorrected": allow_uncorrected, "response_method": response_method,
-                    "seed": seed}, progress)
+                    "seed": seed, "knobs": {k: dict(v) for k, v in (stage_options or {}).items()}},
+                   progress)
     stages: dict[str, str] = {}
     timings: dict[str, float] = {}
     errors: list[str] = []
