@@ -782,8 +782,9 @@ def write_dng(path, mosaic: np.ndarray, *, black_level: int, white_level: int,
 
     Tags: NewSubfileType 0, PhotometricInterpretation 32803 (CFA), CFARepeatPatternDim (2, 2),
     CFAPattern, DNGVersion 1.4, BlackLevel, WhiteLevel, ColorMatrix1, AsShotNeutral,
-    UniqueCameraModel, and ExposureTime / FNumber in IFD0 (TIFF/EP; exifread shows them as
-    "Image ExposureTime" / "Image FNumber").
+    UniqueCameraModel ("Synthetic <model>": LibRaw would otherwise apply its own table for
+    a camera it knows, e.g. a white level of 3827 for "Nikon D1"), and ExposureTime /
+    FNumber in IFD0 (TIFF/EP; exifread shows them as "Image ExposureTime" / "Image FNumber").
 
     Parameters
     ----------
@@ -800,6 +801,8 @@ def write_dng(path, mosaic: np.ndarray, *, black_level: int, white_level: int,
     if len(cfa) != 4 or any(c not in colours for c in cfa):
         raise SynthError(f"{path}: cfa must be four of R, G, B (got {cfa!r})")
     pattern = bytes(colours[c] for c in cfa)
+    # LibRaw applies its own tables to models it knows ("Nikon D1": white 3827): say synthetic
+    unique = model if model.lower().startswith("synthetic") else f"Synthetic {model}"
     et = _rational(exposure_s)
     fn = _rational(f_number, 100)
     cm = [(1, 1), (0, 1), (0, 1), (0, 1), (1, 1), (0, 1), (0, 1), (0, 1), (1, 1)]
@@ -812,7 +815,7 @@ def write_dng(path, mosaic: np.ndarray, *, black_level: int, white_level: int,
         (33437, "2I", 1, fn, True),                  # FNumber
         (50706, "B", 4, (1, 4, 0, 0), True),         # DNGVersion
         (50707, "B", 4, (1, 1, 0, 0), True),         # DNGBackwardVersion
-        (50708, "s", 0, model, True),                # UniqueCameraModel
+        (50708, "s", 0, unique, True),               # UniqueCameraModel
         (50713, "H", 2, (1, 1), True),               # BlackLevelRepeatDim
         (50714, "I", 1, int(black_level), True),     # BlackLevel
         (50717, "I", 1, int(white_level), True),     # WhiteLevel

@@ -183,11 +183,12 @@ def test_dng_reads_back_exactly(tmp_path):
     mosaic[0, 0] = cam.white_level                   # a saturated site survives too
     path = tmp_path / "x.dng"
     S.write_dng(path, mosaic, black_level=cam.black_level, white_level=cam.white_level,
-                exposure_s=1 / 60, f_number=5.6)
+                exposure_s=1 / 60, f_number=5.6, model="Nikon D1")   # a model LibRaw knows
     with rawpy.imread(str(path)) as raw:
         assert np.array_equal(raw.raw_image_visible, mosaic)
         assert list(raw.black_level_per_channel) == [600] * 4
         assert raw.white_level == cam.white_level
+        assert raw.camera_white_level_per_channel in (None, [cam.white_level] * 4)
         assert raw.raw_pattern.tolist() == [[0, 1], [3, 2]]        # R G / G B
         assert raw.color_desc == b"RGBG"
 
