@@ -1,0 +1,860 @@
+"""Camera response ("gamma" curve) from a bracket of exposures, and linearity of raw brackets.
+
+``solve_response(frames, exposures_s, bits=...)`` recovers, per channel (green first), the
+relative linear exposure that gives each pixel code, from frames of one scene taken at
+several shutter times. The published method that fits the curve is picked from
+:data:`METHODS`; everything around it is shared:
+
+- **masks**: black and saturated codes (code 0, the top code, and any pile-up at the ends
+  of the histogram) are never used; pixels next to a saturated one are dropped (JPEG ringing);
+- **pixel sampling**: a fixed-seed sample stratified over scene brightness, so the time does
+  not grow with the frame size (8 frames of 2000×1312 in well under 0.5 s);
+- **exposure ratios refined from the data**, with the exponential ambiguity fixed as below;
+- **bad brackets** raise one :class:`~measure.errors.ResponseError` line or, where a part
+  can be left out, say so in ``notes``.
+
+The exponential ambiguity
+-------------------------
+A bracket determines the curve and the exposure times only up to g → γ·g, ln t → γ·ln t
+(and a common offset): the frames alone cannot tell a steeper curve seen at wider-spaced
+exposures from a flatter one. We fit the curve with the first and last time pinned and the
+others free, so the data give the *pattern* of the times; the pattern is then compared with
+two hypotheses for the true times, each up to the ambiguity (an affine map of ln t):
+
+1. the standard shutter series, exact powers of two in third stops (what the shutters of
+   the cameras the paper used really run: 1/15 s is 1/16 s, 1/125 s is 1/128 s), and
+2. the nominal times as written.
+
+The standard series is taken unless the nominal times fit the measured pattern clearly
+better (half the rms and more than 0.5 % rms). The chosen hypothesis fixes γ and the offset
+(least squares over all frames); the refined times are the data's, in that gauge, and both
+are reported. Why this and not the nominal times as a prior: the span of the nominal series
+is itself wrong (1/2 … 1/250 s is 125×, the shutter gives 128×), and γ is set by the span:
+using nominal times would bend the curve by up to 2 % over its range. With two frames, or
+two distinct times, no pattern can be measured: the standard series is used, and noted.
+
+Examples
+--------
+>>> from measure.response import solve_response
+>>> from measure.response.synthetic import make_bracket
+>>> br = make_bracket(shape=(120, 180), seed=1)
+>>> curve = solve_response(br.frames, br.exposures_nominal_s, bits=8)
+>>> [round(1 / t) for t in curve.exposures_refined_s[3:5]]
+[16, 32]
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import itertools
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from measure.errors import ResponseError
+from measure.response import debevec1997, robertson2003
+from measure.response._common import MethodFit, Samples
+
+__all__ = [
+    "DEFAULT_METHOD",
+    "METHODS",
+    "LinearityCheck",
+    "ResidualProfile",
+    "ResponseCurve",
+    "check_linearity",
+    "pair_consistency",
+    "read_response_csv",
+    "solve_response",
+    "standard_series_s",
+    "validate_method",
+    "write_response_csv",
+]
+
+#: Registry: method name → ``fit(samples, log_t, free) -> MethodFit``.
+METHODS: dict[str, Callable[..., MethodFit]] = {
+    debevec1997.NAME: debevec1997.fit,
+    robertson2003.NAME: robertson2003.fit,
+}
+DEFAULT_METHOD = debevec1997.NAME
+DEFAULT = DEFAULT_METHOD
+
+_CHANNEL_ORDER = ("green", "red", "blue")
+_MIN_USABLE_FRACTION = 0.002  # a frame with fewer usable pixels is not used
+_HALF_STOP = 0.5 * math.log(2.0)
+
+
+def validate_method(method: str) -> Callable[..., MethodFit]:
+    """The fit function of ``method``; ResponseError naming the choices otherwise."""
+    try:
+        return METHODS[method]
+    except (KeyError, TypeError):
+        raise ResponseError(f"response method {method!r} is not one of: "
+                            f"{', '.join(sorted(METHODS))}") from None
+
+
+def standard_series_s(exposures_s) -> np.ndarray:
+    """The nearest exact shutter time of the third-stop series 2**(k/3) to each time.
+
+    >>> [round(1 / t) for t in standard_series_s([1 / 15, 1 / 125, 1 / 250])]
+    [16, 128, 256]
+    """
+    t = np.asarray(exposures_s, dtype=np.float64)
+    return 2.0 ** (np.round(3.0 * np.log2(t)) / 3.0)
+
+
+@dataclass(frozen=True)
+class ResidualProfile:
+    """Residuals of the fit against code, for the report's residual plot.
+
+    Attributes
+    ----------
+    code : ndarray, shape (B,)
+        Bin centres, codes.
+    median, rms : ndarray, shape (B,)
+        Median and rms residual in ln exposure (≈ relative exposure error) per bin.
+    count : ndarray, shape (B,)
+        Observations per bin.
+    """
+
+    code: np.ndarray
+    median: np.ndarray
+    rms: np.ndarray
+    count: np.ndarray
+
+
+@dataclass(frozen=True)
+class ResponseCurve:
+    """A camera response: relative linear exposure per code, per channel.
+
+    Attributes
+    ----------
+    method : str
+        Registry name of the method that fitted it (``"csv"`` when read from a file).
+    bits : int
+        Code depth; ``codes`` is 0 … 2**bits − 1.
+    codes : ndarray, shape (N,)
+        All codes.
+    exposure : dict[str, ndarray]
+        Channel → shape (N,) relative linear exposure (1 at the top usable code; NaN where
+        the code is not usable: black, saturated, or outside the data).
+    valid_range : dict[str, tuple[int, int]]
+        Channel → (lowest, highest) usable code.
+    exposures_nominal_s, exposures_refined_s : tuple[float, ...]
+        Shutter times as given and as refined from the data, s, in the order given.
+    residual_rms : float
+        Rms residual of the reference channel's fit, ln exposure (≈ relative).
+    notes : tuple[str, ...]
+        What the fit could not use or had to assume.
+    exposures_standard_s : tuple[float, ...]
+        The standard-series times nearest to the nominal ones, s.
+    series : str
+        Which hypothesis fixed the exponential ambiguity: "standard", "nominal" or "given".
+    frames_used : tuple[bool, ...]
+        Per frame (order given): used in the fit.
+    residuals : dict[str, ResidualProfile]
+        Channel → residual profile.
+    names : tuple[str, ...]
+        Frame names (files), order given.
+    """
+
+    method: str
+    bits: int
+    codes: np.ndarray
+    exposure: dict
+    valid_range: dict
+    exposures_nominal_s: tuple = ()
+    exposures_refined_s: tuple = ()
+    residual_rms: float = float("nan")
+    notes: tuple = ()
+    exposures_standard_s: tuple = ()
+    series: str = "given"
+    frames_used: tuple = ()
+    residuals: dict = field(default_factory=dict)
+    names: tuple = ()
+
+    @property
+    def channels(self) -> tuple[str, ...]:
+        return tuple(self.exposure)
+
+    def linearize(self, codes, channel: str = "green") -> np.ndarray:
+        """Relative linear exposure of pixel codes.
+
+        Parameters
+        ----------
+        codes : array_like of int or float
+            Pixel codes, any shape. Fractional codes are interpolated.
+        channel : str
+            Which channel's curve.
+
+        Returns
+        -------
+        ndarray of float32, same shape
+            NaN where the code is not usable.
+        """
+        if channel not in self.exposure:
+            raise ResponseError(f"response curve has no channel {channel!r} "
+                                f"(it has {', '.join(self.exposure)})")
+        e = self.exposure[channel]
+        z = np.asarray(codes)
+        n = e.size
+        if np.issubdtype(z.dtype, np.integer):
+            out = np.full(z.shape, np.nan, dtype=np.float32)
+            ok = (z >= 0) & (z < n)
+            out[ok] = e[z[ok]]
+            return out
+        zf = z.astype(np.float64)
+        ok = np.isfinite(zf) & (zf >= 0) & (zf <= n - 1)
+        out = np.full(z.shape, np.nan, dtype=np.float32)
+        if ok.any():
+            lo = np.floor(zf[ok]).astype(np.int64)
+            hi = np.minimum(lo + 1, n - 1)
+            fr = zf[ok] - lo
+            out[ok] = (e[lo] * (1 - fr) + e[hi] * fr).astype(np.float32)  # NaN propagates
+        return out
+
+    def to_block(self) -> dict:
+        """The curve's summary for ``results.json`` (finite numbers only)."""
+        block = {"method": self.method, "bits": self.bits,
+                 "exposures_nominal_s": [float(t) for t in self.exposures_nominal_s],
+                 "exposures_refined_s": [float(t) for t in self.exposures_refined_s],
+                 "series": self.series,
+                 "valid_range": {c: [int(a), int(b)] for c, (a, b) in self.valid_range.items()},
+                 "notes": list(self.notes)}
+        if math.isfinite(self.residual_rms):
+            block["residual_rms"] = float(self.residual_rms)
+        return block
+
+
+@dataclass(frozen=True)
+class LinearityCheck:
+    """Linearity of a raw bracket.
+
+    Attributes
+    ----------
+    max_deviation : float
+        Largest relative deviation from linear: of a pair's measured exposure ratio from its
+        standard-series one, or of the ratio across signal levels within a pair; 0.01 = 1 %.
+    ratio_measured, ratio_expected : tuple[float, ...]
+        Per consecutive pair (sorted by time): median ratio of the linear signals, and the
+        ratio of the standard-series times.
+    level_deviation : tuple[float, ...]
+        Per pair, the largest deviation of the binned ratio across signal levels.
+    exposures_refined_s : tuple[float, ...]
+        Times implied by the measured ratios, s (sorted order; the longest kept).
+    notes : tuple[str, ...]
+    """
+
+    max_deviation: float
+    ratio_measured: tuple
+    ratio_expected: tuple
+    level_deviation: tuple
+    exposures_refined_s: tuple
+    notes: tuple = ()
+
+
+# --------------------------------------------------------------------------- validation
+
+
+def _check_inputs(frames, exposures_s, bits, names):
+    if not isinstance(frames, dict) or not frames:
+        raise ResponseError("bracket: frames must be a non-empty dict channel → list of arrays")
+    if not isinstance(bits, (int, np.integer)) or not 1 <= int(bits) <= 16:
+        raise ResponseError(f"bracket: bits must be an integer 1…16, got {bits!r}")
+    chans = [c for c in _CHANNEL_ORDER if c in frames] + [c for c in frames
+                                                          if c not in _CHANNEL_ORDER]
+    P = len(frames[chans[0]])
+    try:
+        t = np.asarray([float(x) for x in exposures_s], dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ResponseError(f"bracket: exposures_s must be numbers, got {exposures_s!r}") from None
+    if names is None:
+        names = [f"frame {i}" for i in range(P)]
+    names = [str(n) for n in names]
+    if len(names) != P:
+        raise ResponseError(f"bracket: {len(names)} names for {P} frames")
+    if t.size != P:
+        raise ResponseError(f"bracket: {t.size} exposure times for {P} frames")
+    for i, ti in enumerate(t):
+        if not (math.isfinite(ti) and ti > 0):
+            raise ResponseError(f"bracket: exposure_s must be > 0 ({names[i]} has {ti})")
+    if P < 2:
+        raise ResponseError(f"bracket: {P} frame; at least two exposures are needed")
+    zmax = 2 ** int(bits) - 1
+    shape = None
+    out = {}
+    for c in chans:
+        fl = frames[c]
+        if len(fl) != P:
+            raise ResponseError(f"bracket: channel {c} has {len(fl)} frames, {chans[0]} has {P}")
+        arrs = []
+        for i, a in enumerate(fl):
+            a = np.asarray(a)
+            if a.ndim != 2:
+                raise ResponseError(f"bracket: {names[i]} {c} plane must be 2-D, got shape "
+                                    f"{a.shape}")
+            if shape is None:
+                shape = a.shape
+            elif a.shape != shape:
+                raise ResponseError(f"bracket: {names[i]} {c} plane is {a.shape}, the first "
+                                    f"frame is {shape}")
+            if not np.issubdtype(a.dtype, np.integer):
+                if np.issubdtype(a.dtype, np.floating) and np.all(np.isfinite(a)) and np.all(
+                        a == np.round(a)):
+                    a = a.astype(np.int64)
+                else:
+                    raise ResponseError(f"bracket: {names[i]} {c} plane holds {a.dtype} values "
+                                        "that are not integer codes (linear data needs no "
+                                        "response: use check_linearity)")
+            amax, amin = int(a.max()), int(a.min())
+            if amax > zmax or amin < 0:
+                raise ResponseError(f"bracket: {names[i]} {c} codes span {amin}…{amax}, outside "
+                                    f"0…{zmax} for bits={bits}")
+            arrs.append(a)
+        out[c] = arrs
+    return out, chans, t, names, zmax
+
+
+# --------------------------------------------------------------------------- masks, samples
+
+
+def _pileup_limits(hist: np.ndarray, zmax: int) -> tuple[int, int]:
+    """Lowest and highest usable code: drop 0, zmax and any pile-up at the histogram's ends."""
+    present = np.flatnonzero(hist)
+    total = hist.sum()
+    lo, hi = 1, zmax - 1
+    if present.size == 0:
+        return lo, hi
+    win = max(8, (zmax + 1) // 32)
+    top = int(present[-1])
+    if top < zmax:
+        ref = hist[max(top - win, 0):top].mean() if top > 0 else 0.0
+        if hist[top] > 0.001 * total and hist[top] > 8 * max(ref, 1.0):
+            hi = top - 1
+    bot = int(present[0])
+    if bot > 0:
+        ref = hist[bot + 1:bot + 1 + win].mean()
+        if hist[bot] > 0.001 * total and hist[bot] > 8 * max(ref, 1.0):
+            lo = bot + 1
+    return lo, hi
+
+
+def _stratify(key: np.ndarray, eligible: np.ndarray, n_fit: int, rng) -> np.ndarray:
+    """Indices of up to n_fit eligible candidates spread evenly over the key's range."""
+    idx = np.flatnonzero(eligible)
+    if idx.size <= n_fit:
+        return idx
+    k = key[idx]
+    nb = 64
+    edges = np.linspace(k.min(), k.max() + 1e-9, nb + 1)
+    b = np.clip(np.searchsorted(edges, k, side="right") - 1, 0, nb - 1)
+    order = rng.permutation(idx.size)
+    b_o = b[order]
+    # rank of each candidate within its bin (in random order)
+    sort = np.argsort(b_o, kind="stable")
+    counts = np.bincount(b_o, minlength=nb)
+    starts = np.r_[0, np.cumsum(counts)[:-1]]
+    rank = np.empty(idx.size, dtype=np.int64)
+    rank[sort] = np.arange(idx.size) - np.repeat(starts, counts)
+    # the per-bin quota that fills n_fit
+    q_lo, q_hi = 1, int(counts.max())
+    while q_lo < q_hi:
+        q = (q_lo + q_hi) // 2
+        if np.minimum(counts, q).sum() >= n_fit:
+            q_hi = q
+        else:
+            q_lo = q + 1
+    chosen = order[rank < q_lo]
+    return idx[chosen]
+
+
+def _fmt_s(t: float) -> str:
+    return f"1/{1 / t:.4g} s" if t < 1 else f"{t:.4g} s"
+
+
+# --------------------------------------------------------------------------- the solve
+
+
+def solve_response(frames: dict, exposures_s: Sequence[float], *, bits: int,
+                   method: str = DEFAULT_METHOD, names: Sequence[str] | None = None,
+                   channels: Sequence[str] | None = None, n_pixels: int | None = None,
+                   seed: int = 0, snap_tolerance: float = 0.03) -> ResponseCurve:
+    """Recover the camera response from a bracket.
+
+    Parameters
+    ----------
+    frames : dict[str, list of ndarray]
+        Channel → P code planes, shape (H, W) each, integer codes 0 … 2**bits − 1.
+        Green first: it fixes the exposure times; other channels reuse them.
+    exposures_s : sequence of float, length P
+        Nominal shutter times, s (any order; frames are sorted by time).
+    bits : int
+        Code depth (8 for JPEG/PNG, 16 for 16-bit TIFF scans).
+    method : str
+        A key of :data:`METHODS`.
+    names : sequence of str, optional
+        Frame names (files) for messages and notes.
+    channels : sequence of str, optional
+        Channels to solve (default: all given, green first).
+    n_pixels : int, optional
+        Pixels sampled for the fit (default 10 000 for 8-bit, 12 000 for deeper codes).
+    seed : int
+        Seed of the pixel sample.
+    snap_tolerance : float
+        When every refined time lies within this relative distance of the chosen series,
+        the times are snapped to the series exactly and the curve refitted (0: never snap).
+
+    Returns
+    -------
+    ResponseCurve
+
+    Raises
+    ------
+    ResponseError
+        A bracket the curve cannot be recovered from: fewer than two usable frames, all
+        frames at one exposure, a frame out of order or mislabelled, codes that do not vary.
+    """
+    fit_fn = validate_method(method)
+    planes, chans, t_nom, names, zmax = _check_inputs(frames, exposures_s, bits, names)
+    if channels is not None:
+        missing = [c for c in channels if c not in planes]
+        if missing:
+            raise ResponseError(f"bracket: no {missing[0]} channel (given: {', '.join(chans)})")
+        chans = [c for c in chans if c in channels]
+    P = t_nom.size
+    notes: list[str] = []
+    if t_nom.max() / t_nom.min() < 1.05:
+        raise ResponseError(f"bracket: all {P} frames are at one exposure "
+                            f"({_fmt_s(float(t_nom[0]))}); a response needs different times")
+    order = np.argsort(t_nom, kind="stable")
+    t_sorted = t_nom[order]
+    n_sorted = [names[i] for i in order]
+    ref = chans[0]
+    if ref != "green":
+        notes.append(f"no green channel: exposure times fixed on {ref}")
+    rng = np.random.default_rng(seed)
+    H, W = planes[ref][0].shape
+    n_fit = n_pixels or (10000 if zmax <= 255 else 12000)
+    n_cand = int(min(H * W, max(5 * n_fit, 60000)))
+    cand = {}
+    r_idx = rng.integers(0, H, size=n_cand)
+    c_idx = rng.integers(0, W, size=n_cand)
+    for c in chans:
+        ps = [planes[c][i] for i in order]
+        codes = np.stack([p[r_idx, c_idx] for p in ps], axis=1).astype(np.int64)  # (n, P)
+        nb = np.stack([np.maximum.reduce([
+            p[np.clip(r_idx - 1, 0, H - 1), c_idx], p[np.clip(r_idx + 1, 0, H - 1), c_idx],
+            p[r_idx, np.clip(c_idx - 1, 0, W - 1)], p[r_idx, np.clip(c_idx + 1, 0, W - 1)]])
+            for p in ps], axis=1).astype(np.int64)
+        hist = np.bincount(codes.ravel(), minlength=zmax + 1)
+        lo, hi = _pileup_limits(hist, zmax)
+        valid = (codes >= lo) & (codes <= hi) & (nb <= hi)
+        cand[c] = (codes, valid, lo, hi)
+
+    # ---- frames that cannot be used, order, codes that never vary (reference channel)
+    codes, valid, lo, hi = cand[ref]
+    n_distinct = np.unique(codes).size
+    if n_distinct < 8:
+        raise ResponseError(f"bracket: the codes never vary (only {n_distinct} distinct values "
+                            f"in all {P} frames of {ref}); no curve can be recovered")
+    used = np.ones(P, dtype=bool)
+    for j in range(P):
+        frac = valid[:, j].mean()
+        if frac < _MIN_USABLE_FRACTION:
+            sat = (codes[:, j] > hi).mean()
+            what = "saturated" if sat > 0.5 else "black"
+            used[j] = False
+            notes.append(f"{n_sorted[j]} ({_fmt_s(t_sorted[j])}): {100 * (1 - frac):.1f} % "
+                         f"of pixels unusable (all {what}); frame not used")
+    if used.sum() < 2:
+        raise ResponseError(f"bracket: only {int(used.sum())} of {P} frames have usable "
+                            "(neither black nor saturated) pixels; at least two are needed")
+    uj = np.flatnonzero(used)
+    if t_sorted[uj].max() / t_sorted[uj].min() < 1.05:
+        raise ResponseError("bracket: the usable frames are all at one exposure; a response "
+                            "needs different times")
+    mean_code = codes.mean(axis=0)
+    for a, b in itertools.pairwise(uj):
+        if t_sorted[b] / t_sorted[a] < 1.05:
+            continue
+        both = valid[:, a] & valid[:, b]
+        up = (codes[both, b] > codes[both, a]).mean() if both.sum() >= 50 else np.nan
+        down = (codes[both, b] < codes[both, a]).mean() if both.sum() >= 50 else np.nan
+        darker = (down > up) if np.isfinite(up) else (mean_code[b] < mean_code[a])
+        if darker:
+            raise ResponseError(f"bracket: {n_sorted[b]} ({_fmt_s(t_sorted[b])}) is darker "
+                                f"than {n_sorted[a]} ({_fmt_s(t_sorted[a])}): a frame out of "
+                                "order or a wrong exposure_s")
+        if np.isfinite(up) and up < 0.05:
+            raise ResponseError(f"bracket: codes do not change between {n_sorted[a]} and "
+                                f"{n_sorted[b]} although the time changes "
+                                f"×{t_sorted[b] / t_sorted[a]:.3g}: frames identical or "
+                                "exposure not applied")
+    distinct = np.unique(codes[valid]).size
+    if distinct < max(8, (zmax + 1) // 32) or (hi - lo) < 0.1 * zmax:
+        raise ResponseError(f"bracket: the usable codes never vary enough ({distinct} distinct "
+                            f"values in {lo}…{hi}); no curve can be recovered")
+
+    # ---- the fit sample (stratified over brightness), shared by all channels
+    nvalid = (valid & used).sum(axis=1)
+    key = np.where(valid & used, codes, np.where(codes > hi, 1.3 * zmax, 0)).sum(axis=1)
+    pick = _stratify(key.astype(np.float64), nvalid >= 2, n_fit, rng)
+    if pick.size < 50:
+        raise ResponseError(f"bracket: only {pick.size} pixels are usable in two frames or "
+                            "more; frames too far apart in exposure or the scene is flat")
+
+    # ---- hypotheses for the exponential ambiguity
+    lt_nom = np.log(t_sorted)
+    lt_std = np.log(standard_series_s(t_sorted))
+    std_is_nom = bool(np.max(np.abs(lt_std - lt_nom)) < 1e-3)
+    distinct_t = np.unique(np.round(lt_std[uj], 3)).size
+    free = np.zeros(P, dtype=bool)
+    if distinct_t >= 3:
+        free[uj] = True
+        free[uj[0]] = free[uj[-1]] = False
+        if np.isclose(lt_std[uj[-1]], lt_std[uj[0]]):
+            free[uj] = False
+
+    def samples_for(c):
+        cc, vv, _, _ = cand[c]
+        v = vv[pick] & used[None, :]
+        z = cc[pick].astype(np.float64)
+        zz = z[v]
+        if zz.size == 0:
+            raise ResponseError(f"bracket: channel {c} has no usable codes")
+        return Samples(codes=z, valid=v, zmax=zmax, lo_code=int(zz.min()), hi_code=int(zz.max()))
+
+    s_ref = samples_for(ref)
+    fit_ref = fit_fn(s_ref, lt_std.copy(), free)
+    a, gamma, series = 0.0, 1.0, ("standard" if not std_is_nom else "given")
+    lt_fit = fit_ref.log_t
+    if free.any():
+        x = lt_fit[uj]
+        rms = {}
+        coef = {}
+        for nm, h in (("standard", lt_std[uj]), ("nominal", lt_nom[uj])):
+            Amat = np.c_[np.ones_like(h), h]
+            cf, *_ = np.linalg.lstsq(Amat, x, rcond=None)
+            rms[nm] = float(np.sqrt(np.mean((x - Amat @ cf) ** 2)))
+            coef[nm] = cf
+        if not std_is_nom and rms["nominal"] < 0.5 * rms["standard"] and rms["standard"] > 0.005:
+            series = "nominal"
+            notes.append(f"exposure ratios: the nominal times fit the data better than the "
+                         f"standard series (rms {100 * rms['nominal']:.2f} % vs "
+                         f"{100 * rms['standard']:.2f} %); nominal times fix the curve's gamma")
+        elif not std_is_nom:
+            notes.append(f"exposure ratios: the standard series (powers of two in third stops) "
+                         f"fits the data (rms {100 * rms['standard']:.2f} %, nominal "
+                         f"{100 * rms['nominal']:.2f} %); it fixes the curve's gamma")
+        a, gamma = float(coef[series if series != "given" else "standard"][0]), float(
+            coef[series if series != "given" else "standard"][1])
+        if not gamma > 0:
+            raise ResponseError("bracket: the data do not order the frames by exposure; "
+                                "a frame out of order or wrong exposure times")
+    else:
+        notes.append(f"{len(uj)} usable frames at {distinct_t} distinct times: the exposure "
+                     "ratios cannot be refined from the data; taken from the standard series "
+                     "(powers of two in third stops)" if not std_is_nom else
+                     f"{len(uj)} usable frames at {distinct_t} distinct times: the exposure "
+                     "ratios cannot be refined from the data; taken as given")
+    lt_final = (lt_fit - a) / gamma
+    hyp = lt_nom if series == "nominal" else lt_std
+    lt_final[~used] = hyp[~used]
+    dev = lt_final - hyp
+    for j in uj:
+        if abs(dev[j]) > _HALF_STOP:
+            raise ResponseError(f"bracket: {n_sorted[j]} is given as {_fmt_s(t_sorted[j])} but "
+                                f"the data put it at {_fmt_s(float(np.exp(lt_final[j])))}: a "
+                                "frame out of order or a wrong exposure_s")
+
+    if free.any() and snap_tolerance > 0:
+        worst = float(np.max(np.abs(dev[uj])))
+        if worst <= snap_tolerance:
+            notes.append(f"exposure times snapped to the {series} series (the data put every "
+                         f"frame within {100 * worst:.1f} % of it; tolerance "
+                         f"{100 * snap_tolerance:.1f} %)")
+            lt_final = hyp.copy()
+            fit_ref = fit_fn(s_ref, lt_final.copy(), np.zeros(P, dtype=bool))
+            a, gamma = 0.0, 1.0
+        else:
+            notes.append(f"exposure times refined: the data put frames up to {100 * worst:.1f} % "
+                         f"off the {series} series (flicker or a non-standard shutter)")
+
+    def curve_of(fitres, lo_c, hi_c, shift, scale):
+        codes_all = np.arange(zmax + 1, dtype=np.float64)
+        e = np.full(zmax + 1, np.nan)
+        sel = (codes_all >= lo_c) & (codes_all <= hi_c)
+        lg = (fitres.g(codes_all[sel]) - shift) / scale
+        e[sel] = np.exp(lg - lg[-1])
+        return e
+
+    def profile(fitres, lo_c, hi_c, scale):
+        nb = min(64, hi_c - lo_c + 1)
+        edges = np.linspace(lo_c, hi_c + 1, nb + 1)
+        zc = fitres.obs_codes
+        r = fitres.obs_residual / scale
+        bi = np.clip(np.searchsorted(edges, zc, side="right") - 1, 0, nb - 1)
+        cnt = np.bincount(bi, minlength=nb)
+        med = np.array([np.median(r[bi == k]) if cnt[k] else np.nan for k in range(nb)])
+        rms_b = np.sqrt(np.bincount(bi, weights=r ** 2, minlength=nb) / np.maximum(cnt, 1))
+        rms_b[cnt == 0] = np.nan
+        return ResidualProfile(code=0.5 * (edges[:-1] + edges[1:]), median=med, rms=rms_b,
+                               count=cnt)
+
+    exposure = {ref: curve_of(fit_ref, s_ref.lo_code, s_ref.hi_code, a, gamma)}
+    vrange = {ref: (s_ref.lo_code, s_ref.hi_code)}
+    residuals = {ref: profile(fit_ref, s_ref.lo_code, s_ref.hi_code, gamma)}
+    r_ref = fit_ref.obs_residual / gamma
+    resid_rms = float(np.sqrt(np.mean(r_ref ** 2))) if r_ref.size else float("nan")
+    for c in chans[1:]:
+        s_c = samples_for(c)
+        try:
+            f_c = fit_fn(s_c, lt_final.copy(), np.zeros(P, dtype=bool))
+        except (ValueError, np.linalg.LinAlgError) as exc:
+            notes.append(f"channel {c}: no curve ({exc})")
+            continue
+        exposure[c] = curve_of(f_c, s_c.lo_code, s_c.hi_code, 0.0, 1.0)
+        vrange[c] = (s_c.lo_code, s_c.hi_code)
+        residuals[c] = profile(f_c, s_c.lo_code, s_c.hi_code, 1.0)
+
+    # back to the order given
+    inv = np.empty(P, dtype=np.int64)
+    inv[order] = np.arange(P)
+    refined = np.exp(lt_final)[inv]
+    std_given = standard_series_s(t_nom)
+    used_given = used[inv]
+    if not np.all(order == np.arange(P)) and not np.all(order == np.arange(P)[::-1]):
+        notes.append("frames were not in order of exposure time; sorted by the times given")
+    return ResponseCurve(method=method, bits=int(bits), codes=np.arange(zmax + 1),
+                         exposure=exposure, valid_range=vrange,
+                         exposures_nominal_s=tuple(float(x) for x in t_nom),
+                         exposures_refined_s=tuple(float(x) for x in refined),
+                         residual_rms=resid_rms, notes=tuple(notes),
+                         exposures_standard_s=tuple(float(x) for x in std_given),
+                         series=series, frames_used=tuple(bool(u) for u in used_given),
+                         residuals=residuals, names=tuple(names))
+
+
+# --------------------------------------------------------------------------- raw linearity
+
+
+def check_linearity(frames: Sequence[np.ndarray], exposures_s: Sequence[float],
+                    valid: Sequence[np.ndarray | None] | None = None, *,
+                    names: Sequence[str] | None = None, low: float = 0.02,
+                    high: float = 0.85) -> LinearityCheck:
+    """Verify that a raw bracket is linear: consecutive frames differ by their time ratio.
+
+    Parameters
+    ----------
+    frames : sequence of ndarray, shape (H, W) each
+        Linear raw planes (black subtracted, 1 = white level), float.
+    exposures_s : sequence of float
+        Nominal times, s.
+    valid : sequence of (ndarray of bool or None), optional
+        Per frame, True where the site is valid (not saturated).
+    names : sequence of str, optional
+        Frame names for messages.
+    low, high : float
+        Pixels are used where both frames are within [low, high].
+
+    Returns
+    -------
+    LinearityCheck
+    """
+    P = len(frames)
+    names = [str(n) for n in names] if names is not None else [f"frame {i}" for i in range(P)]
+    t = np.asarray([float(x) for x in exposures_s], dtype=np.float64)
+    if t.size != P:
+        raise ResponseError(f"raw bracket: {t.size} exposure times for {P} frames")
+    if P < 2:
+        raise ResponseError(f"raw bracket: {P} frame; linearity needs two exposures or more")
+    if not np.all(np.isfinite(t) & (t > 0)):
+        bad = int(np.flatnonzero(~(np.isfinite(t) & (t > 0)))[0])
+        raise ResponseError(f"raw bracket: exposure_s must be > 0 ({names[bad]} has {t[bad]})")
+    valid = list(valid) if valid is not None else [None] * P
+    order = np.argsort(t, kind="stable")
+    rng = np.random.default_rng(0)
+    shape = np.asarray(frames[0]).shape
+    n = int(min(np.prod(shape), 400000))
+    flat = rng.integers(0, int(np.prod(shape)), size=n)
+    data = []
+    for i in order:
+        f = np.asarray(frames[i], dtype=np.float64)
+        if f.shape != shape:
+            raise ResponseError(f"raw bracket: {names[i]} is {f.shape}, the first is {shape}")
+        v = f.ravel()[flat]
+        m = np.isfinite(v)
+        if valid[i] is not None:
+            m &= np.asarray(valid[i]).ravel()[flat]
+        data.append(np.where(m, v, np.nan))
+    ratios, expected, level_dev, notes = [], [], [], []
+    ts = t[order]
+    std = standard_series_s(ts)
+    for a in range(P - 1):
+        b = a + 1
+        if ts[b] / ts[a] < 1.05:
+            continue
+        va, vb = data[a], data[b]
+        ok = np.isfinite(va) & np.isfinite(vb) & (va > low) & (vb > low) & (va < high) & (
+            vb < high)
+        if ok.sum() < 100:
+            notes.append(f"{names[order[a]]} / {names[order[b]]}: fewer than 100 pixels well "
+                         "exposed in both; pair not checked")
+            continue
+        rt = vb[ok] / va[ok]
+        med = float(np.median(rt))
+        ratios.append(med)
+        expected.append(float(std[b] / std[a]))
+        key = vb[ok] + va[ok] * med  # binning on both frames: no regression to the mean
+        q = np.quantile(key, np.linspace(0, 1, 9))
+        bi = np.clip(np.searchsorted(q, key, side="right") - 1, 0, 7)
+        binned = [np.median(rt[bi == k]) for k in range(8) if (bi == k).sum() >= 20]
+        level_dev.append(float(np.max(np.abs(np.asarray(binned) / med - 1.0))) if binned else 0.0)
+    if not ratios:
+        raise ResponseError("raw bracket: no pair of frames has pixels well exposed in both; "
+                            "linearity cannot be checked")
+    rm, re_ = np.asarray(ratios), np.asarray(expected)
+    pair_dev = np.abs(rm / re_ - 1.0)
+    max_dev = float(max(pair_dev.max(), max(level_dev)))
+    refined = [float(ts[-1])]
+    for r_ in rm[::-1]:
+        refined.insert(0, refined[0] / r_)
+    return LinearityCheck(max_deviation=max_dev, ratio_measured=tuple(map(float, rm)),
+                          ratio_expected=tuple(map(float, re_)),
+                          level_deviation=tuple(level_dev),
+                          exposures_refined_s=tuple(refined[-(len(rm) + 1):]),
+                          notes=tuple(notes))
+
+
+# --------------------------------------------------------------------------- response.csv
+
+
+def write_response_csv(path, curve: ResponseCurve) -> Path:
+    """Write ``response.csv`` (CONTRACT.md): columns ``code,green[,red,blue]``.
+
+    Unusable codes have empty cells. The file is written atomically.
+    """
+    from measure.results import atomic_write_text
+
+    chans = [c for c in _CHANNEL_ORDER if c in curve.exposure] + [
+        c for c in curve.exposure if c not in _CHANNEL_ORDER]
+    if "green" not in chans:
+        raise ResponseError(f"{path}: response.csv needs a green curve (have "
+                            f"{', '.join(chans)})")
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["code", *chans])
+    cols = [curve.exposure[c] for c in chans]
+    for k, code in enumerate(curve.codes):
+        w.writerow([int(code), *[("" if not np.isfinite(col[k]) else f"{col[k]:.9g}")
+                                 for col in cols]])
+    return atomic_write_text(path, buf.getvalue())
+
+
+def read_response_csv(path) -> ResponseCurve:
+    """Read a ``response.csv`` an earlier run wrote (columns ``code,green[,red,blue]``).
+
+    Raises
+    ------
+    ResponseError
+        The file is missing, has no ``code``/``green`` column, codes are not 0…N−1, or a
+        curve is not positive and non-decreasing where given.
+    """
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except OSError as exc:
+        raise ResponseError(f"{p}: cannot read response.csv ({exc.strerror})") from None
+    rows = list(csv.reader(io.StringIO(text)))
+    if not rows:
+        raise ResponseError(f"{p}: empty response.csv")
+    head = [h.strip() for h in rows[0]]
+    if "code" not in head or "green" not in head:
+        raise ResponseError(f"{p}: response.csv needs columns code,green (has "
+                            f"{','.join(head)})")
+    body = [r for r in rows[1:] if any(x.strip() for x in r)]
+    n = len(body)
+    try:
+        codes = np.asarray([int(r[head.index("code")]) for r in body])
+    except (ValueError, IndexError):
+        raise ResponseError(f"{p}: column code must hold integers") from None
+    if n < 2 or not np.array_equal(codes, np.arange(n)):
+        raise ResponseError(f"{p}: codes must run 0…N−1 in order (found {n} rows)")
+    bits = math.ceil(math.log2(n))
+    if 2 ** bits != n:
+        raise ResponseError(f"{p}: {n} codes is not a power of two (2**bits)")
+    exposure, vrange = {}, {}
+    for ch in [h for h in head if h != "code"]:
+        k = head.index(ch)
+        try:
+            col = np.asarray([float(r[k]) if k < len(r) and r[k].strip() else np.nan
+                              for r in body])
+        except ValueError:
+            raise ResponseError(f"{p}: column {ch} must hold numbers or be empty") from None
+        fin = np.flatnonzero(np.isfinite(col))
+        if fin.size < 2:
+            raise ResponseError(f"{p}: column {ch} has fewer than two usable codes")
+        v = col[fin[0]:fin[-1] + 1]
+        if not np.all(np.isfinite(v)) or np.any(v <= 0) or np.any(np.diff(v) < 0):
+            raise ResponseError(f"{p}: column {ch} must be positive and non-decreasing "
+                                "between its first and last usable codes")
+        exposure[ch] = col
+        vrange[ch] = (int(fin[0]), int(fin[-1]))
+    return ResponseCurve(method="csv", bits=bits, codes=codes, exposure=exposure,
+                         valid_range=vrange, notes=(f"read from {p}",))
+
+
+# --------------------------------------------------------------------------- self-consistency
+
+
+def pair_consistency(frames: Sequence[np.ndarray], exposures_s: Sequence[float],
+                     linearize: Callable[[np.ndarray], np.ndarray], *, bits: int,
+                     lo_frac: float = 0.05, hi_frac: float = 0.95,
+                     min_pixels: int = 200) -> list[tuple[int, int, float, int]]:
+    """Median log-ratio error of consecutive frames, linearised: a check that needs no truth.
+
+    Linearised with the recovered curve, frames i and i+1 (sorted by time) must differ by
+    their exposure ratio on every pixel well exposed in both.
+
+    Parameters
+    ----------
+    frames : sequence of ndarray, shape (H, W)
+        Code planes of one channel.
+    exposures_s : sequence of float
+        The times to test against (refined or nominal), s.
+    linearize : callable
+        codes → relative linear exposure (NaN where unusable).
+    bits : int
+        Code depth.
+    lo_frac, hi_frac : float
+        "Well exposed": codes within this fraction of the range in both frames.
+    min_pixels : int
+        Pairs with fewer such pixels are skipped.
+
+    Returns
+    -------
+    list of (i, j, error, n)
+        Frame indices (order given), the median of ln(E_j / E_i) − ln(t_j / t_i) as a
+        relative error (exp − 1), and the number of pixels.
+    """
+    t = np.asarray(exposures_s, dtype=np.float64)
+    order = np.argsort(t, kind="stable")
+    zmax = 2 ** bits - 1
+    out = []
+    for a, b in itertools.pairwise(order):
+        if t[b] / t[a] < 1.05:
+            continue
+        za, zb = np.asarray(frames[a]), np.asarray(frames[b])
+        ok = ((za >= lo_frac * zmax) & (za <= hi_frac * zmax) & (zb >= lo_frac * zmax)
+              & (zb <= hi_frac * zmax))
+        ea = np.asarray(linearize(za[ok]), dtype=np.float64)
+        eb = np.asarray(linearize(zb[ok]), dtype=np.float64)
+        fin = np.isfinite(ea) & np.isfinite(eb) & (ea > 0) & (eb > 0)
+        if fin.sum() < min_pixels:
+            continue
+        lr = np.log(eb[fin] / ea[fin]) - math.log(t[b] / t[a])
+        out.append((int(a), int(b), float(np.expm1(np.median(lr))), int(fin.sum())))
+    return out

@@ -1,0 +1,240 @@
+"""Debevec & Malik (1997): the log inverse response from a bracket, by linear least squares.
+
+P. E. Debevec and J. Malik, "Recovering high dynamic range radiance maps from photographs",
+SIGGRAPH 1997. Every observation of pixel i in frame j gives g(Z_ij) = ln E_i + ln t_j.
+
+What this implementation adds to the paper's recipe (each for a measured reason, see
+``benchmarks/bench_response.py``):
+
+- g is a cubic B-spline in a warped code coordinate (logit-like, dense knots near black and
+  white) instead of one unknown per code: 16-bit codes cost no more than 8-bit ones and the
+  curve is smooth without a large smoothness term that bends it;
+- monotonic by construction: the spline coefficients are cumulative sums of non-negative
+  increments (a bounded least-squares problem, ``scipy.optimize.lsq_linear``);
+- the pixel radiances ln E_i are eliminated exactly (weighted centring per pixel), so the
+  solve is a small dense problem in the spline and the free exposure times only;
+- noise-aware weights: 1 / variance of g(Z), i.e. 1 / (g'(Z)² σ_Z²(Z)), with the code noise
+  σ_Z(Z) measured from the residuals themselves (iteratively reweighted), floored at the
+  quantisation noise, and a Huber cut for outliers (JPEG ringing);
+- the free exposure times are estimated jointly (with standard errors).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.interpolate import BSpline
+from scipy.optimize import lsq_linear
+
+from measure.response._common import MethodFit, Samples
+
+NAME = "debevec1997"
+
+_EPS = 0.02  # warp offset: s = ln(x + eps) − ln(1 − x + eps), x = code / zmax
+
+
+def _warp(codes, zmax: int) -> np.ndarray:
+    x = np.asarray(codes, dtype=np.float64) / zmax
+    return np.log(x + _EPS) - np.log(1.0 - x + _EPS)
+
+
+def _dwarp(codes, zmax: int) -> np.ndarray:
+    x = np.asarray(codes, dtype=np.float64) / zmax
+    return (1.0 / (x + _EPS) + 1.0 / (1.0 - x + _EPS)) / zmax
+
+
+def _d2warp(codes, zmax: int) -> np.ndarray:
+    x = np.asarray(codes, dtype=np.float64) / zmax
+    return (-1.0 / (x + _EPS) ** 2 + 1.0 / (1.0 - x + _EPS) ** 2) / zmax ** 2
+
+
+def _log_density_slope(z: np.ndarray, lo: int, hi: int, at: np.ndarray) -> np.ndarray:
+    """d ln p(Z) / dZ of the observed codes, smoothed, evaluated at ``at`` (per code)."""
+    width = max(1.0, (hi - lo + 1) / 128.0)
+    nb = max(int(np.ceil((hi - lo + 1) / width)), 4)
+    edges = lo + width * np.arange(nb + 1)
+    cnt = np.bincount(np.clip(((z - lo) / width).astype(np.int64), 0, nb - 1),
+                      minlength=nb).astype(np.float64)
+    ker = np.array([1.0, 2.0, 3.0, 2.0, 1.0])
+    sm = np.convolve(np.pad(cnt, 2, mode="edge"), ker / ker.sum(), mode="valid")
+    lp = np.log(np.maximum(sm, 0.5))
+    centres = 0.5 * (edges[:-1] + edges[1:]) - 0.5
+    slope = np.gradient(lp, centres)
+    slope[:2] = slope[-2:] = 0.0  # the ends are cut by the masks, not by the scene
+    return np.interp(at, centres, slope)
+
+
+def _group_mean(values: np.ndarray, w: np.ndarray, starts: np.ndarray, grp: np.ndarray,
+                W: np.ndarray) -> np.ndarray:
+    """Per-pixel weighted mean of ``values`` (rows grouped by pixel), broadcast to rows."""
+    if values.ndim == 1:
+        return (np.add.reduceat(values * w, starts) / W)[grp]
+    return (np.add.reduceat(values * w[:, None], starts, axis=0) / W[:, None])[grp]
+
+
+def _binned_scale(v: np.ndarray, bins: np.ndarray, nb: int) -> np.ndarray:
+    """Robust variance per bin from squared normal residuals ``v`` (NaN for empty bins).
+
+    exp(mean ln v) is σ²·exp(ψ(½) + ln 2) = 0.2807 σ² for v = σ² χ²(1): a log-mean, not
+    swayed much by outliers, and vectorised (bincount) where a median is not.
+    """
+    cnt = np.bincount(bins, minlength=nb)
+    lv = np.log(np.maximum(v, 1e-30))
+    m = np.bincount(bins, weights=lv, minlength=nb) / np.maximum(cnt, 1)
+    out = np.exp(m) / 0.2807
+    out[cnt == 0] = np.nan
+    return out
+
+
+def fit(samples: Samples, log_t: np.ndarray, free: np.ndarray, *, n_segments: int | None = None,
+        smoothing: float = 1e-4, n_iter: int = 3, huber: float = 3.0,
+        debias: bool = False) -> MethodFit:
+    """Fit g(Z) = ln E·t and the free log exposure times.
+
+    Parameters
+    ----------
+    samples : Samples
+        Codes of M pixels in P frames and their validity.
+    log_t : ndarray, shape (P,)
+        Log exposure times; the pinned ones are kept, the free ones are starting values.
+    free : ndarray, shape (P,), bool
+        Which times to estimate. At least two must be pinned (the gauge of the problem).
+    n_segments : int, optional
+        Spline segments (default 10: JPEG artefacts put wiggles into more flexible curves;
+        measured on synthetic brackets, see benchmarks/bench_response.py).
+    smoothing : float
+        Weight of the second-difference penalty on the spline coefficients, relative to the
+        mean data weight per coefficient.
+    n_iter : int
+        Noise re-estimation iterations after the first (hat-weighted) solve.
+    huber : float
+        Residuals beyond ``huber`` σ are down-weighted (Huber).
+    debias : bool
+        Remove the second-order bias that code noise puts into ln E·t averaged at a code.
+
+    Returns
+    -------
+    MethodFit
+    """
+    zmax, lo, hi = samples.zmax, samples.lo_code, samples.hi_code
+    valid = samples.valid & (samples.codes >= lo) & (samples.codes <= hi)
+    keep = valid.sum(axis=1) >= 2
+    codes, valid = samples.codes[keep], valid[keep]
+    M, P = codes.shape  # dense layout (pixel, frame); invalid entries get weight 0
+    free = np.asarray(free, dtype=bool)
+    fidx = np.flatnonzero(free)
+    nf = fidx.size
+
+    nseg = n_segments or 10
+    s_lo, s_hi = float(_warp(lo, zmax)), float(_warp(hi, zmax))
+    inner = np.linspace(s_lo, s_hi, nseg + 1)
+    knots = np.r_[[s_lo] * 3, inner, [s_hi] * 3]
+    K = nseg + 3
+    zc = np.clip(codes, lo, hi)
+    s = _warp(zc, zmax)  # shape (M, P)
+    B = BSpline.design_matrix(s.ravel(), knots, 3).toarray()  # shape (M·P, K)
+    A = np.cumsum(B[:, ::-1], axis=1)[:, ::-1][:, 1:]  # c_k = c0 + sum_{m<=k} d_m; drop c0
+    nd = K - 1
+    X = np.zeros((M * P, nd + nf))
+    X[:, :nd] = A
+    jj = np.tile(np.arange(P), M)
+    for k, j in enumerate(fidx):
+        X[jj == j, nd + k] = -1.0
+    b = np.where(free[jj], 0.0, log_t[jj])  # shape (M·P,)
+    X3 = X.reshape(M, P, -1)
+    b2 = b.reshape(M, P)
+    # second-difference penalty on c = T [c0, d]  (c0 drops out of differences)
+    D2 = np.diff(np.eye(K), 2, axis=0)
+    T = np.tril(np.ones((K, K)))[:, 1:]
+    pen = np.hstack([D2 @ T, np.zeros((K - 2, nf))])
+    lb = np.r_[np.zeros(nd), np.full(nf, -np.inf)]
+    ub = np.full(nd + nf, np.inf)
+
+    # hat weights first (Debevec's), in code units
+    mid = 0.5 * (lo + hi)
+    w = np.maximum(1.0 - np.abs(codes - mid) / (0.5 * (hi - lo) + 1.0), 0.02) * valid
+    nb = 40
+    edges = np.linspace(s_lo, s_hi, nb + 1)
+    bi = np.clip(np.searchsorted(edges, s[valid], side="right") - 1, 0, nb - 1)
+    centres = 0.5 * (edges[:-1] + edges[1:])
+    sol = R = None
+    it = 0
+    for it in range(n_iter + 1):
+        W = w.sum(axis=1)  # shape (M,)
+        S = np.einsum("mp,mpk->mk", w, X3)  # per-pixel weighted sums of the columns
+        sb = (w * b2).sum(axis=1)
+        wf = w.ravel()
+        G = (X * wf[:, None]).T @ X - (S / W[:, None]).T @ S
+        h = (X * wf[:, None]).T @ b2.ravel() - S.T @ (sb / W)
+        lam = smoothing * wf.sum() / K
+        G += lam * pen.T @ pen
+        G[np.diag_indices_from(G)] += 1e-12 * np.trace(G) / G.shape[0]
+        # ||M x − rhs||² = ||R x − y||² + const with G = RᵀR
+        R = np.linalg.cholesky(G).T
+        y = np.linalg.solve(R.T, h)
+        sol = lsq_linear(R, y, bounds=(lb, ub), method="bvls").x
+        pred = (X @ sol).reshape(M, P) - b2
+        r = pred - ((w * pred).sum(axis=1) / W)[:, None]  # minus the pixel's mean: ln E_i
+        c = T @ sol[:nd]
+        spl = BSpline(knots, c, 3)  # c0 = 0: the offset is free (absorbed by ln E_i)
+        dspl = spl.derivative()
+
+        def dgf(zz, dspl=dspl):
+            zz = np.asarray(zz, dtype=np.float64)
+            return dspl(np.clip(_warp(zz, zmax), s_lo, s_hi)) * _dwarp(zz, zmax)
+
+        if it == n_iter:
+            break
+        # noise in code units from residuals: var(r) = σ²(1 − w/W)
+        hlev = np.clip(w / W[:, None], 0, 0.95)[valid]
+        gp = np.maximum(dgf(zc[valid]), 1e-12)
+        rv = r[valid]
+        vz = rv ** 2 / (1.0 - hlev) / gp ** 2
+        med = _binned_scale(vz, bi, nb)
+        cnt = np.bincount(bi, minlength=nb)
+        ok = np.isfinite(med) & (cnt >= 20)
+        if ok.sum() < 2:
+            break
+        vz_s = np.maximum(np.interp(s[valid], centres[ok], med[ok]), 1.0 / 12.0)
+        var = gp ** 2 * vz_s  # quantisation floor above
+        wv = 1.0 / var
+        zr = np.abs(rv) / np.sqrt(var)
+        wv = np.where(zr > huber, wv * huber / np.maximum(zr, 1e-12), wv)
+        wv = wv / np.median(wv)
+        w = np.zeros_like(w)
+        w[valid] = np.minimum(wv, 30.0)  # no observation may dominate (flat g', tiny σ)
+        if debias:
+            # second-order bias of averaging ln E·t over the pixels seen at code Z, for code
+            # noise σ_Z: E[g(Z_true) | Z] ≈ g(Z) + g'σ²·d ln p/dZ (Tweedie) + ½ g''σ² (Jensen)
+            zv = zc[valid]
+            sv = s[valid]
+            d1 = dspl(np.clip(sv, s_lo, s_hi))
+            d2 = dspl.derivative()(np.clip(sv, s_lo, s_hi))
+            g1 = d1 * _dwarp(zv, zmax)
+            g2 = d2 * _dwarp(zv, zmax) ** 2 + d1 * _d2warp(zv, zmax)
+            psi = _log_density_slope(zv, lo, hi, zv)
+            delta = np.clip(g1 * vz_s * psi + 0.5 * g2 * vz_s, -0.2, 0.2)
+            b2 = b.reshape(M, P).copy()
+            b2[valid] -= delta
+
+    z = codes[valid]
+    wv = w[valid]
+    r = r[valid]
+    n = z.size
+    # standard errors of the free times
+    se = np.zeros(P)
+    if fidx.size:
+        dof = max(n - sol.size - M, 1)
+        s2 = float(np.sum(wv * r ** 2) / dof)
+        try:
+            cov = np.linalg.inv(R.T @ R) * s2
+            se[fidx] = np.sqrt(np.clip(np.diag(cov)[nd:], 0, None))
+        except np.linalg.LinAlgError:
+            se[fidx] = np.nan
+    lt = log_t.astype(np.float64).copy()
+    lt[fidx] = sol[nd:]
+
+    def g(zz, spl=spl):
+        return spl(np.clip(_warp(zz, zmax), s_lo, s_hi))
+
+    return MethodFit(g=g, dg=dgf, log_t=lt, log_t_se=se, obs_codes=z, obs_residual=r,
+                     obs_weight=wv, iterations=it)

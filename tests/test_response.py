@@ -1,0 +1,365 @@
+"""Camera response from brackets: accuracy against a known response, the API, bad brackets.
+
+Synthetic brackets come from measure.response.synthetic (known smooth response, smooth random
+scene, Poisson + read noise, quantisation, a JPEG round trip for 8-bit, true speeds exact
+powers of two while the nominal ones are the dial's rounded 1/15, 1/125 ...).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+
+from measure.errors import MeasureError, ResponseError
+from measure.response import (
+    DEFAULT_METHOD,
+    METHODS,
+    ResponseCurve,
+    check_linearity,
+    pair_consistency,
+    read_response_csv,
+    solve_response,
+    standard_series_s,
+    write_response_csv,
+)
+from measure.response.synthetic import TRUE_SPEEDS_S, linearization_error, make_bracket
+
+# named tolerances (small frames here; the benchmark measures full-size ones)
+RMS_8BIT = 0.006     # relative rms linearization error, codes 5–95 %, 8-bit JPEG
+RMS_16BIT = 0.003    # the same, 16-bit film-scan S-curve
+RMS_OTHER_CH = 0.01  # red and blue (chroma-subsampled in the JPEG)
+RATIO_ATOL = 0.002   # refined exposure times vs the true powers of two (relative)
+FREE_TIME_ATOL = 0.02  # free (flicker) times: the darkest frames, mostly low codes, are off ~1 %
+
+
+@pytest.fixture(scope="module")
+def br8():
+    return make_bracket(shape=(240, 360), bits=8, seed=11)
+
+
+@pytest.fixture(scope="module")
+def br16():
+    return make_bracket(shape=(240, 360), bits=16, seed=12)
+
+
+@pytest.fixture(scope="module")
+def curve8(br8):
+    return solve_response(br8.frames, br8.exposures_nominal_s, bits=8, names=[
+        f"b{i:02d}.jpg" for i in range(8)])
+
+
+@pytest.fixture(scope="module")
+def curve16(br16):
+    return solve_response(br16.frames, br16.exposures_nominal_s, bits=16)
+
+
+def _err(curve, br, channel="green"):
+    return linearization_error(curve.exposure[channel], br.true_exposure(curve.codes),
+                               curve.codes, bits=br.bits)
+
+
+# --------------------------------------------------------------------------- accuracy
+
+
+def test_8bit_jpeg_accuracy(curve8, br8):
+    rms, worst = _err(curve8, br8)
+    assert rms <= RMS_8BIT, (rms, worst)
+
+
+def test_16bit_scan_accuracy(curve16, br16):
+    rms, worst = _err(curve16, br16)
+    assert rms <= RMS_16BIT, (rms, worst)
+    assert curve16.codes.size == 65536
+
+
+@pytest.mark.parametrize("channel", ["red", "blue"])
+def test_other_channels(curve8, br8, channel):
+    assert next(iter(curve8.exposure)) == "green"
+    lo, hi = curve8.valid_range[channel]
+    # blue never reaches the top codes in this scene: compare where it has data
+    zmax = 255
+    sel = (curve8.codes >= max(lo, 0.05 * zmax)) & (curve8.codes <= min(hi, 0.95 * zmax))
+    e = curve8.exposure[channel][sel]
+    t = br8.true_exposure(curve8.codes[sel])
+    lr = np.log(e / t)
+    rel = np.exp(lr - lr.mean()) - 1
+    assert np.sqrt(np.mean(rel ** 2)) <= RMS_OTHER_CH
+
+
+def test_exposures_refined_to_powers_of_two(curve8, curve16):
+    for c in (curve8, curve16):
+        assert c.series == "standard"
+        assert_allclose(c.exposures_refined_s, TRUE_SPEEDS_S, rtol=RATIO_ATOL)
+        assert c.exposures_nominal_s[3] == pytest.approx(1 / 15)
+        assert any("standard series" in n for n in c.notes)
+
+
+def test_nominal_series_when_the_data_prefer_it():
+    # a shutter that really runs 1/2, 1/3, 1/5, 1/8, 1/13 s (no third-stop series)
+    t = (1 / 2, 1 / 3, 1 / 5, 1 / 8, 1 / 13)
+    br = make_bracket(shape=(200, 300), bits=8, seed=4, speeds_true_s=t, speeds_nominal_s=t,
+                      jpeg_quality=None, channels=("green",))
+    c = solve_response(br.frames, t, bits=8)
+    assert c.series == "nominal"
+    assert_allclose(c.exposures_refined_s, t, rtol=0.01)
+
+
+def test_flicker_is_refined_not_snapped():
+    br = make_bracket(shape=(200, 300), bits=8, seed=6, flicker=0.05, jpeg_quality=None,
+                      channels=("green",))
+    c = solve_response(br.frames, br.exposures_nominal_s, bits=8)
+    assert any("refined" in n for n in c.notes)
+    # the effective times (flicker included) are recovered, up to the gauge (an affine map
+    # of ln t fixed on the standard series)
+    lt = np.log(c.exposures_refined_s)
+    le = np.log(br.exposures_effective_s)
+    A = np.c_[np.ones(8), le]
+    coef, *_ = np.linalg.lstsq(A, lt, rcond=None)
+    assert coef[1] == pytest.approx(1.0, abs=0.02)
+    assert np.max(np.abs(lt - A @ coef)) < FREE_TIME_ATOL
+
+
+def test_monotonic_and_masked(curve8, curve16):
+    for c in (curve8, curve16):
+        for ch, e in c.exposure.items():
+            lo, hi = c.valid_range[ch]
+            v = e[lo:hi + 1]
+            assert np.all(np.isfinite(v)) and np.all(v > 0)
+            assert np.all(np.diff(v) >= 0)
+            assert np.isnan(e[0]) and np.isnan(e[-1])  # black and saturated codes
+            assert np.all(np.isnan(e[:lo])) and np.all(np.isnan(e[hi + 1:]))
+
+
+def test_linearize(curve8):
+    lo, hi = curve8.valid_range["green"]
+    codes = np.array([[0, lo, 128], [hi, 255, 200]], dtype=np.uint8)
+    out = curve8.linearize(codes)
+    assert out.dtype == np.float32 and out.shape == codes.shape
+    assert np.isnan(out[0, 0]) and np.isnan(out[1, 1])
+    assert out[0, 2] == pytest.approx(curve8.exposure["green"][128], rel=1e-6)
+    mid = curve8.linearize(np.array([128.5]))[0]
+    e = curve8.exposure["green"]
+    assert e[128] <= mid <= e[129]
+    with pytest.raises(ResponseError, match="no channel"):
+        curve8.linearize(codes, channel="infrared")
+
+
+def test_residual_profile_for_the_report(curve8):
+    p = curve8.residuals["green"]
+    assert p.code.shape == p.rms.shape == p.median.shape == p.count.shape
+    assert 0 < curve8.residual_rms < 0.2
+    sel = (p.count > 100) & (p.code > 0.05 * 255)  # the darkest codes are noise-dominated
+    assert np.nanmax(np.abs(p.median[sel])) < 0.05
+    block = curve8.to_block()
+    assert block["series"] == "standard" and len(block["exposures_refined_s"]) == 8
+
+
+def test_inputs_not_modified(br8):
+    before = [f.copy() for f in br8.frames["green"]]
+    solve_response({"green": br8.frames["green"]}, br8.exposures_nominal_s, bits=8)
+    for a, b in zip(before, br8.frames["green"], strict=True):
+        assert np.array_equal(a, b)
+
+
+def test_robertson_registered_and_sane(br8):
+    assert DEFAULT_METHOD in METHODS and "robertson2003" in METHODS
+    c = solve_response({"green": br8.frames["green"]}, br8.exposures_nominal_s, bits=8,
+                       method="robertson2003")
+    rms, _ = _err(c, br8)
+    assert rms < 0.05
+    lo, hi = c.valid_range["green"]
+    assert np.all(np.diff(c.exposure["green"][lo:hi + 1]) >= 0)
+
+
+def test_pair_consistency_of_synthetic(curve8, br8):
+    pairs = pair_consistency(br8.frames["green"], curve8.exposures_refined_s,
+                             curve8.linearize, bits=8)
+    assert len(pairs) >= 5
+    assert max(abs(e) for *_, e, _ in pairs) < 0.01
+
+
+def test_standard_series():
+    assert_allclose(standard_series_s([1 / 15, 1 / 30, 1 / 125, 15, 2.5, 1 / 3]),
+                    [1 / 16, 1 / 32, 1 / 128, 16, 2 ** (4 / 3), 2 ** (-5 / 3)])
+
+
+# --------------------------------------------------------------------------- response.csv
+
+
+def test_csv_round_trip(curve8, tmp_path):
+    p = write_response_csv(tmp_path / "response.csv", curve8)
+    head = p.read_text().splitlines()[0]
+    assert head == "code,green,red,blue"
+    back = read_response_csv(p)
+    assert isinstance(back, ResponseCurve) and back.bits == 8
+    for ch in ("green", "red", "blue"):
+        a, b = curve8.exposure[ch], back.exposure[ch]
+        assert np.array_equal(np.isnan(a), np.isnan(b))
+        assert_allclose(a[np.isfinite(a)], b[np.isfinite(b)], rtol=1e-8)
+        assert back.valid_range[ch] == curve8.valid_range[ch]
+
+
+def test_csv_16bit_round_trip(curve16, tmp_path):
+    back = read_response_csv(write_response_csv(tmp_path / "r.csv", curve16))
+    assert back.bits == 16 and back.codes.size == 65536
+
+
+@pytest.mark.parametrize(("text", "match"), [
+    ("code,red\n0,1\n1,2\n", "code,green"),
+    ("code,green\n0,1\n2,2\n", "0…N−1"),
+    ("code,green\n0,2\n1,1\n", "non-decreasing"),
+    ("code,green\n0,1\n1,x\n", "numbers"),
+    ("code,green\n0,1\n1,2\n2,3\n", "power of two"),
+])
+def test_csv_bad(tmp_path, text, match):
+    p = tmp_path / "response.csv"
+    p.write_text(text)
+    with pytest.raises(ResponseError, match=match):
+        read_response_csv(p)
+
+
+def test_csv_missing(tmp_path):
+    with pytest.raises(ResponseError, match="cannot read"):
+        read_response_csv(tmp_path / "nope.csv")
+
+
+# --------------------------------------------------------------------------- bad brackets
+
+
+@pytest.fixture(scope="module")
+def small():
+    br = make_bracket(shape=(160, 240), bits=8, seed=2, channels=("green",), jpeg_quality=None)
+    return br.frames["green"], list(br.exposures_nominal_s)
+
+
+def test_unknown_method(small):
+    g, t = small
+    with pytest.raises(ResponseError, match="not one of: debevec1997, robertson2003"):
+        solve_response({"green": g}, t, bits=8, method="gauss1809")
+
+
+def test_two_frames_noted(small):
+    g, t = small
+    c = solve_response({"green": g[2:4]}, t[2:4], bits=8)
+    assert any("cannot be refined" in n for n in c.notes)
+    assert_allclose(c.exposures_refined_s, [1 / 8, 1 / 16])
+
+
+def test_one_frame(small):
+    g, t = small
+    with pytest.raises(ResponseError, match="at least two"):
+        solve_response({"green": g[:1]}, t[:1], bits=8)
+
+
+def test_all_at_one_exposure(small):
+    g, _ = small
+    with pytest.raises(ResponseError, match="one exposure"):
+        solve_response({"green": g}, [1 / 8] * len(g), bits=8)
+
+
+def test_frame_out_of_order(small):
+    g, t = small
+    bad = [t[0], t[1], t[3], t[2], *t[4:]]
+    with pytest.raises(ResponseError, match="out of order"):
+        solve_response({"green": g}, bad, bits=8, names=[f"b{i}.jpg" for i in range(8)])
+
+
+def test_frame_mislabelled(small):
+    g, t = small
+    bad = list(t)
+    bad[3] = t[3] / 2  # in order, but a stop off
+    with pytest.raises(ResponseError, match="data put it at"):
+        solve_response({"green": g}, bad, bits=8)
+
+
+def test_shuffled_frames_are_sorted(small):
+    g, t = small
+    perm = [3, 1, 0, 2, 7, 5, 6, 4]
+    c = solve_response({"green": [g[i] for i in perm]}, [t[i] for i in perm], bits=8)
+    assert_allclose(c.exposures_refined_s, [TRUE_SPEEDS_S[i] for i in perm], rtol=RATIO_ATOL)
+    assert any("not in order" in n for n in c.notes)
+
+
+@pytest.mark.parametrize(("which", "value", "word"), [(0, 255, "saturated"), (7, 0, "black")])
+def test_saturated_or_black_frame_not_used(small, which, value, word):
+    g, t = small
+    g2 = list(g)
+    g2[which] = np.full_like(g[0], value)
+    c = solve_response({"green": g2}, t, bits=8)
+    assert not c.frames_used[which] and sum(c.frames_used) == 7
+    assert any(word in n and "not used" in n for n in c.notes)
+    assert np.all(np.isfinite(c.exposures_refined_s))
+
+
+def test_codes_never_vary(small):
+    g, t = small
+    with pytest.raises(ResponseError, match="never vary"):
+        solve_response({"green": [np.full_like(x, 100) for x in g]}, t, bits=8)
+
+
+def test_identical_frames(small):
+    g, t = small
+    with pytest.raises(ResponseError, match="do not change"):
+        solve_response({"green": [g[3]] * 8}, t, bits=8)
+
+
+@pytest.mark.parametrize(("kw", "match"), [
+    ({"exposures_s": [1, 2, -1, 4, 5, 6, 7, 8]}, "must be > 0"),
+    ({"exposures_s": [1, 2]}, "2 exposure times for 8 frames"),
+    ({"bits": 7}, "outside 0…127"),
+    ({"bits": 0}, "bits must be"),
+])
+def test_bad_arguments(small, kw, match):
+    g, t = small
+    args = {"exposures_s": t, "bits": 8} | kw
+    with pytest.raises(MeasureError, match=match):
+        solve_response({"green": g}, args["exposures_s"], bits=args["bits"])
+
+
+def test_float_codes_rejected(small):
+    g, t = small
+    with pytest.raises(ResponseError, match="not integer codes"):
+        solve_response({"green": [x / 255.0 for x in g]}, t, bits=8)
+
+
+def test_shape_mismatch(small):
+    g, t = small
+    with pytest.raises(ResponseError, match="first frame"):
+        solve_response({"green": [*g[:-1], g[-1][:-1]]}, t, bits=8)
+
+
+# --------------------------------------------------------------------------- raw linearity
+
+
+def _raw_bracket(power=1.0, seed=3):
+    rng = np.random.default_rng(seed)
+    base = np.exp(rng.uniform(-5, 0, (200, 300)))
+    t = [1 / 2, 1 / 4, 1 / 8, 1 / 15, 1 / 30]
+    frames, valid = [], []
+    for tt in standard_series_s(t):
+        x = np.clip(base * tt * 2, 0, 1) ** power
+        x = x + rng.normal(0, 0.001, x.shape)
+        frames.append(x.astype(np.float32))
+        valid.append(x < 0.99)
+    return frames, t, valid
+
+
+def test_linearity_of_a_linear_raw_bracket():
+    frames, t, valid = _raw_bracket()
+    chk = check_linearity(frames, t, valid)
+    assert chk.max_deviation < 0.01
+    assert_allclose(chk.ratio_measured, chk.ratio_expected, rtol=0.01)
+
+
+def test_linearity_catches_a_nonlinear_bracket():
+    frames, t, valid = _raw_bracket(power=1.15)
+    assert check_linearity(frames, t, valid).max_deviation > 0.05
+
+
+def test_linearity_bad_input():
+    frames, t, _ = _raw_bracket()
+    with pytest.raises(ResponseError, match="two exposures"):
+        check_linearity(frames[:1], t[:1])
+    with pytest.raises(ResponseError, match="must be > 0"):
+        check_linearity(frames, [0, *t[1:]])
