@@ -328,6 +328,8 @@ def mapping_figure(edges, *, f_mm: float, alpha: float, pixel_pitch_mm: float,
     axr.set_ylabel("residual (px)")
     if res is not None and used.any():
         lim = np.nanpercentile(np.abs(res[used]), 99.5) * 1.6
+        if sig is not None:
+            lim = max(lim, 2.5 * float(np.nanmedian(sig[used])))
         if np.isfinite(lim) and lim > 0:
             axr.set_ylim(-lim, lim)
     return to_svg(fig)
@@ -370,7 +372,7 @@ def departure_figure(edges, *, f_mm: float, alpha: float, pixel_pitch_mm: float,
     ax.set_xlabel("field angle θ (°)")
     ax.set_ylabel("departure from f-theta (%)")
     ax.set_title("Departure from f-theta mapping (paper §2.2.2)")
-    ax.legend(loc="lower left", frameon=False)
+    ax.legend(loc="best", frameon=True, framealpha=0.9, edgecolor="none")
     return to_svg(fig)
 
 
@@ -417,7 +419,7 @@ def corner_figure(samples, param_names: Sequence[str], *, truths=None,
         half = max((q84 - q16) / 2, 1e-300)
         d = int(max(0, min(10, 1 - np.floor(np.log10(half)))))  # 2 significant digits
         axes[j, j].set_title(f"{name}\n{q50:.{d}f} ± {half:.{d}f}", fontsize=7.5)
-    return to_svg(fig)
+    return to_svg(fig, tight=True)  # corner places labels outside its axes grid
 
 
 @_styled
@@ -636,7 +638,8 @@ def wall_figure(wall, *, extent_deg: tuple[float, float, float, float],
     w = 100 * w / np.nanmean(w)
     fig, ax = _figure(2.9)
     lo, hi = np.nanpercentile(w, [1, 99])
-    im = ax.imshow(w, extent=extent_deg, aspect="auto", cmap="cividis", vmin=lo, vmax=hi,
+    cmap = matplotlib.colormaps["cividis"].with_extremes(bad="#e4e7eb")  # NaN: not seen
+    im = ax.imshow(w, extent=extent_deg, aspect="auto", cmap=cmap, vmin=lo, vmax=hi,
                    interpolation="nearest")
     ax.grid(False)
     cb = fig.colorbar(im, ax=ax, fraction=0.04, pad=0.02)

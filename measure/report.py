@@ -235,15 +235,23 @@ def _est(e: Any, *, digits: int = 4, scale: float = 1.0, unit: str = "",
          fixed: int | None = None) -> str:
     """An estimate as "v [lo, hi]" (95 %), text; "—" for None.
 
-    ``digits`` significant digits, or ``fixed`` decimals (percentages: 1).
+    ``fixed`` decimals (percentages: 1); otherwise as many decimals as the interval
+    supports (one significant digit of its half-width), or ``digits`` significant
+    digits when there is no interval.
     """
     if e is None:
         return "—"
     if not _is_estimate(e):
         return _num(e, digits) + unit
-    fmt = f".{fixed}f" if fixed is not None else f".{digits}g"
     v = float(e["value"]) * scale
     ci = e.get("ci95") or e.get("ci68")
+    if fixed is not None:
+        fmt = f".{fixed}f"
+    elif ci is not None and float(ci[1]) > float(ci[0]):
+        half = (float(ci[1]) - float(ci[0])) * abs(scale) / 2
+        fmt = f".{int(min(8, max(0, -math.floor(math.log10(half)))))}f"
+    else:
+        fmt = f".{digits}g"
     s = f"{v:{fmt}}{unit}"
     if ci is not None:
         s += f" [{float(ci[0]) * scale:{fmt}}, {float(ci[1]) * scale:{fmt}}]"
@@ -602,7 +610,10 @@ def _mapping(page: _Page, results: Mapping, inputs: ReportInputs) -> str:
         if svg:
             body += _figure(svg, "Chain traces: every walker against step (a converged "
                             "chain looks like stationary noise, with no trend or stuck "
-                            "walker).")
+                            "walker)." if mi.chain is not None else
+                            "Traces of the kept posterior samples in the sampler's order "
+                            "(walkers interleaved): a converged chain looks like stationary "
+                            "noise, with no trend or jump.")
     if mi.image is not None and mi.edges is not None and {"x_px", "y_px"} <= set(
             mi.edges.columns):
         e = mi.edges
@@ -739,7 +750,8 @@ def _wall(page: _Page, results: Mapping, inputs: ReportInputs) -> str:
     svg = page.fig("wall", F.wall_figure, w, extent_deg=tuple(ext),
                    x_label=ii.wall_labels[0], y_label=ii.wall_labels[1])
     if svg:
-        body += _figure(svg, "Estimated wall radiance, % of its mean.")
+        body += _figure(svg, "Estimated wall radiance, % of its mean; light gray: wall "
+                        "directions no image saw.")
     return _section("wall", "The wall's unevenness", body)
 
 

@@ -553,6 +553,7 @@ def _diff(ours: Cell, paper: float | None, tol: float | None, *, rel: bool = Fal
     if ours.value is None or paper is None:
         return DASH, ""
     d = ours.value - paper
+    d = 0.0 if round(d, digits) == 0 else d  # no "-0.0"
     ok = "" if tol is None else ("yes" if abs(d) <= (tol * abs(paper) if rel else tol) else "NO")
     return f"{d:+.{digits}f}", ok
 
@@ -619,7 +620,8 @@ def compare_with_paper(tables: Tables, *, fmt: str = "text", interval: str = "95
                 make(rows42, numeric_from=2), ""]
     out.append("Tolerances (|ours − paper|): illumination "
                f"{tol['illumination_pct']:g} points, compression {tol['compression_pct']:g} "
-               f"points, α {tol['alpha']:g}, c {100 * tol['c_rel']:g} %. Where the paper "
+               f"point{'s' * (tol['compression_pct'] != 1)}, α {tol['alpha']:g}, "
+               f"c {100 * tol['c_rel']:g} %. Where the paper "
                "writes α = — (edges that grow toward the rim) ours must be α ≤ "
                f"{tol['alpha']:g}; its c values marked * are not compared. The paper's "
                "compression is not what its own α implies (shown in brackets): a session "

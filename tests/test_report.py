@@ -78,8 +78,10 @@ def test_ids_are_unique_across_the_inline_figures(page):
 
 def test_summary_numbers_match_results(example, page):
     results, _ = example
-    f = results["mapping"]["focal_length_mm"]["value"]
-    assert f"{f:.4g} mm" in page
+    e = results["mapping"]["focal_length_mm"]
+    # as many decimals as the interval supports: one significant digit of its half-width
+    d = -int(np.floor(np.log10((e["ci95"][1] - e["ci95"][0]) / 2)))
+    assert f"{e['value']:.{d}f} mm [{e['ci95'][0]:.{d}f}, {e['ci95'][1]:.{d}f}]" in page
     v80 = 100 * results["illumination"]["relative"]["80"]["value"]
     assert f"{v80:.1f} %" in page
     assert "— (not reached)" in page  # 100° is beyond the reach
