@@ -663,6 +663,9 @@ def _decode_tiff(data: bytes, label: str, wanted: tuple[str, ...]) -> dict[str, 
             page = tif.pages.first
             if len(tif.pages) > 1:
                 notes.append(f"{label}: TIFF of {len(tif.pages)} pages; the first is used")
+            if 50706 in page.tags or int(page.photometric) in (32803, 34892):
+                raise ImageError(f"{label}: a DNG / raw CFA file under a TIFF name; name it "
+                                 ".dng to read it as camera raw")
             photometric = int(page.photometric)
             planar = int(page.planarconfig)
             bits = int(page.bitspersample)

@@ -409,6 +409,13 @@ def test_bad_image(tmp_path, fname, content, pattern):
     assert isinstance(info.value, ImageError) and "\n" not in str(info.value)
 
 
+def test_dng_named_tif_is_refused(tmp_path, mosaic):
+    f = tmp_path / "raw.tif"
+    write_test_dng(f, mosaic, black=0, white=4095, cfa="RGGB")
+    with pytest.raises(ImageError, match=r"raw\.tif: a DNG / raw CFA file under a TIFF name"):
+        read_image(f)
+
+
 def test_missing_file_and_bad_channel(tmp_path):
     with pytest.raises(ImageError, match=r"mapping/m00\.jpg: file not found"):
         read_image(tmp_path / "m00.jpg", name="mapping/m00.jpg")
