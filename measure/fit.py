@@ -19,6 +19,15 @@ whose pan is unknown), and a noise scale λ that multiplies the edges' ``sigma_p
 (α, phases, λ) the model is linear in (f, s_c,1..n), so those are integrated out inside the
 likelihood (closed form, O(N)); emcee samples only (α, phases, log λ), and f, s_c are drawn
 afterwards from their exact Gaussian conditional. See :func:`fit_mapping` for the priors.
+
+Two properties of the model worth knowing when reading the intervals:
+
+- Near α = 0 the edges measure α·|α| (r = fθ·(1 − α|α|θ²/6 + …)), so α itself is only
+  known to about the square root of that precision (±0.003 at 0.02 px noise, one image);
+  the interval says so and stays honest, but the 0.002 target cannot be met there.
+- With the pupil at the table's centre and α = 0, equal squares cannot tell the centre
+  s_c from the pattern phase; the weak prior on s_c (``centre_prior_px``) keeps that
+  direction proper.
 """
 
 from __future__ import annotations
@@ -961,7 +970,9 @@ def fit_mapping(edge_sets: Sequence[Any], *, pixel_pitch_mm: float, table_radius
     n_edges_used = int(used.sum())
     res_used = edges.loc[edges["used"], "residual_px"].to_numpy(float)
     rms = float(np.sqrt(np.mean(res_used**2))) if res_used.size else 0.0
-    reach_deg = float(edges.loc[edges["used"], "theta_deg"].max()) if n_edges_used else 0.0
+    # the picture reaches at least the farthest indexed edge (used by the fit or not)
+    th_idx = edges["theta_deg"].to_numpy(float)
+    reach_deg = float(np.nanmax(th_idx)) if np.isfinite(th_idx).any() else 0.0
 
     # --- derived quantities
     sq = geo.square_rad

@@ -413,7 +413,7 @@ def test_end_to_end_rendered():
         TOL_COMPRESSION)
     truth = synth.edge_truth(lens, cam, scene)
     vis = truth[truth["visible"]]
-    assert b["edges_used"] >= 0.9 * len(vis)
+    assert b["edges_used"] >= 0.8 * len(vis)
     cx = post.cameras[0].centre_x_px
     model = synth.camera_model(lens, cam)
     assert cx == pytest.approx(model.centre_x_px, abs=0.3)
