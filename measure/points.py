@@ -557,7 +557,7 @@ def fit_points(table: pd.DataFrame, *, pixel_pitch_mm: float, width_px: int | No
     sampler.random_state = np.random.RandomState(int(rng.integers(2**31))).get_state()
     state = sampler.run_mcmc(p0, n_burn, progress=False)
     sampler.reset()
-    chunk = 1500
+    chunk = min(1500, int(max_steps))
     n_steps = 0
     tau = float("inf")
     while n_steps < max_steps:

@@ -225,6 +225,17 @@ def test_intervals_hold_the_truth_fast(fits):
     assert misses <= 1
 
 
+def test_short_chain_without_frame_size_says_so():
+    """No frame size (outliers over the points' box) and a chain cut short: a note each."""
+    table, truth = _field(0.5, 8.0, False, 21)
+    post = fit_points(table, pixel_pitch_mm=PITCH_MM, seed=21, n_burn=200, max_steps=500)
+    assert not post.converged
+    assert any("not converged" in n for n in post.notes)
+    assert any("no frame size" in n for n in post.notes)
+    assert abs(post.block["alpha"]["value"] - truth["alpha"]) < 2 * ALPHA_TOL
+    assert sorted(post.block["outliers"]) == truth["wrong"]
+
+
 def test_equidistant_reference_on_an_equidistant_field():
     table, truth = star_field(n=30, f_mm=F_MM, alpha=0.0, pixel_pitch_mm=PITCH_MM,
                               width_px=FRAME_PX, height_px=FRAME_PX, tilt_deg=0.0,
