@@ -82,7 +82,8 @@ def read_points_csv(path: str | Path) -> pd.DataFrame:
     if not path.is_file():
         raise PointsError(f"{path}: point list not found")
     try:
-        raw = pd.read_csv(path, dtype=str, keep_default_na=False, skipinitialspace=True)
+        raw = pd.read_csv(path, dtype=str, keep_default_na=False, skipinitialspace=True,
+                          encoding="utf-8-sig")  # a spreadsheet's byte-order mark is dropped
     except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
         raise PointsError(f"{path}: not a readable CSV file ({exc})") from None
     raw.columns = [str(c).strip() for c in raw.columns]
