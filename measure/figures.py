@@ -523,11 +523,12 @@ def edges_image_figure(image: ReportImage, *, x_px, y_px, used=None, centre_xy_p
     az.plot(x[near & used], y[near & used], "o", ms=5, mfc="none", mec="#ff9f1c", mew=1.0)
     if (near & ~used).any():
         az.plot(x[near & ~used], y[near & ~used], "x", ms=5, color="#e63946", mew=1.0)
-    zext = src.extent()
-    zx = min(max(zx, zext[0] + half), zext[1] - half) if zext[1] - zext[0] > 2 * half else zx
-    zy = min(max(zy, zext[3] + half), zext[2] - half) if zext[2] - zext[3] > 2 * half else zy
-    az.set_xlim(zx - half, zx + half)
-    az.set_ylim(zy + half, zy - half)
+    # keep the window on the picture: shift it inside, and cut it where the picture ends
+    zl, zr, zb, zt = src.extent()
+    zx = min(max(zx, zl + half), zr - half) if zr - zl > 2 * half else zx
+    zy = min(max(zy, zt + half), zb - half) if zb - zt > 2 * half else zy
+    az.set_xlim(max(zx - half, zl), min(zx + half, zr))
+    az.set_ylim(min(zy + half, zb), max(zy - half, zt))
     az.set_title("zoom on the rim" + (" (full resolution)" if zoom is not None else ""),
                  fontsize=8)
     az.grid(False)

@@ -44,6 +44,8 @@ __all__ = [
 
 ReportImage = F.ReportImage
 _FIGURE_ERRORS = (ValueError, KeyError, TypeError, IndexError, AttributeError)
+#: skip reasons that lose nothing (shown in the stage table, not as warnings)
+BENIGN_SKIPS = ("raw files are linear",)
 #: |left − right| relative illumination (fraction) above which asymmetry is warned about
 ASYMMETRY_LIMIT = 0.02
 
@@ -252,9 +254,13 @@ def _est(e: Any, *, digits: int = 4, scale: float = 1.0, unit: str = "",
         fmt = f".{int(min(8, max(0, -math.floor(math.log10(half)))))}f"
     else:
         fmt = f".{digits}g"
-    s = f"{v:{fmt}}{unit}"
+    def f(x: float) -> str:
+        t = f"{x:{fmt}}"
+        return t[1:] if t.startswith("-") and not t.strip("-0.") else t  # no "-0.00"
+
+    s = f"{f(v)}{unit}"
     if ci is not None:
-        s += f" [{float(ci[0]) * scale:{fmt}}, {float(ci[1]) * scale:{fmt}}]"
+        s += f" [{f(float(ci[0]) * scale)}, {f(float(ci[1]) * scale)}]"
     return s
 
 
@@ -370,7 +376,8 @@ def report_warnings(results: Mapping, inputs: ReportInputs | None = None) -> lis
     """Every warning the report shows, in order, without duplicates.
 
     The stages' own warnings (``inputs.warnings``, ``results["warnings"]``, ``notes`` of
-    the results' blocks), then what the report checks itself: stages skipped or failed,
+    the results' blocks), then what the report checks itself: stages that failed or were
+    skipped (except for the reasons of :data:`BENIGN_SKIPS`),
     a posterior that did not converge, left/right asymmetry of the illumination beyond
     :data:`ASYMMETRY_LIMIT` whose 95 % interval excludes zero.
     """
@@ -385,7 +392,8 @@ def report_warnings(results: Mapping, inputs: ReportInputs | None = None) -> lis
     stages = inputs.stages or results.get("stages") or {}
     for stage, status in stages.items():
         s = str(status)
-        if s.startswith(("skipped", "failed")):
+        if s.startswith("failed") or (s.startswith("skipped")
+                                      and not any(b in s for b in BENIGN_SKIPS)):
             out.append(f"stage {stage} {s}")
     conv = None
     if inputs.mapping is not None and inputs.mapping.converged is not None:

@@ -142,6 +142,8 @@ def test_warnings_cover_skips_convergence_and_asymmetry():
     w = R.report_warnings(results, R.ReportInputs(mapping=mi, warnings=("w00.jpg: 4 % saturated",)))
     assert w[0] == "w00.jpg: 4 % saturated" and w.count(w[0]) == 1  # de-duplicated
     assert "stage illumination skipped: no images" in w
+    benign = R.report_warnings({"stages": {"response": "skipped: raw files are linear"}})
+    assert benign == []
     assert any(x.startswith("mapping posterior not converged (2000 steps = 25 autocorrelation")
                for x in w)
     asym = [x for x in w if x.startswith("illumination asymmetric")]
