@@ -33,6 +33,7 @@ tape's half-height (per chunk: it changes along the line with the mapping).
 from __future__ import annotations
 
 import itertools
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -493,33 +494,53 @@ def _strip(data_f: np.ndarray, ok_f: np.ndarray, plane, ox, oy, roll, s, t):
 
 
 def _band_edges(p: np.ndarray, t: np.ndarray, t_guess: float):
-    """Half-maximum crossings of a band profile p(t) around the peak nearest ``t_guess``.
+    """Half-level crossings of a band profile p(t) around the peak nearest ``t_guess``.
 
-    Returns ``(t_lo, t_hi, peak)`` or None."""
+    Each side's crossing is at the mean of the band's plateau and that side's own outside
+    level (the room above the tape has texture, the table below it has none: a common
+    threshold would shift the mid-line). Returns ``(t_lo, t_hi, height)`` or None."""
     if not np.isfinite(p).sum() > 5:
         return None
-    p = np.nan_to_num(p, nan=0.0)
-    base = np.percentile(p, 10)
-    q = p - base
+    q = np.nan_to_num(p, nan=0.0)
+    base = np.percentile(q, 10)
+    q = q - base
     k0 = int(np.argmin(np.abs(t - t_guess)))
-    # the peak: the maximum within a few samples of the guess
-    lo, hi = max(0, k0 - 6), min(len(p), k0 + 7)
+    lo, hi = max(0, k0 - 6), min(len(q), k0 + 7)
     k = lo + int(np.argmax(q[lo:hi]))
     peak = q[k]
     if peak <= 0:
         return None
-    half = 0.5 * peak
-    a = k
-    while a > 0 and q[a - 1] > half:
-        a -= 1
-    b = k
-    while b < len(q) - 1 and q[b + 1] > half:
-        b += 1
+
+    def walk(level_lo, level_hi):
+        a = k
+        while a > 0 and q[a - 1] > level_lo:
+            a -= 1
+        b = k
+        while b < len(q) - 1 and q[b + 1] > level_hi:
+            b += 1
+        return a, b
+
+    levl = levh = 0.5 * peak
+    a, b = walk(levl, levh)
     if a == 0 or b == len(q) - 1:
         return None
+    for _ in range(2):
+        width = b - a + 1
+        plateau = float(np.median(q[a + width // 4: b - width // 4 + 1]))
+        gap = max(3, width // 2)
+        out_lo = q[max(0, a - gap - width): max(0, a - gap)]
+        out_hi = q[b + gap + 1: b + gap + 1 + width]
+        cand_l = 0.5 * (plateau + (float(np.median(out_lo)) if out_lo.size else 0.0))
+        cand_h = 0.5 * (plateau + (float(np.median(out_hi)) if out_hi.size else 0.0))
+        if not (plateau > cand_l and plateau > cand_h):
+            break
+        a2, b2 = walk(cand_l, cand_h)
+        if a2 == 0 or b2 == len(q) - 1:
+            break
+        a, b, levl, levh = a2, b2, cand_l, cand_h
     # linear interpolation of the crossings
-    t_lo = t[a - 1] + (half - q[a - 1]) / (q[a] - q[a - 1]) * (t[a] - t[a - 1])
-    t_hi = t[b] + (half - q[b]) / (q[b + 1] - q[b]) * (t[b + 1] - t[b])
+    t_lo = t[a - 1] + (levl - q[a - 1]) / (q[a] - q[a - 1]) * (t[a] - t[a - 1])
+    t_hi = t[b] + (levh - q[b]) / (q[b + 1] - q[b]) * (t[b + 1] - t[b])
     return float(t_lo), float(t_hi), float(peak)
 
 
@@ -630,7 +651,9 @@ def find_geometry(plane, *, width_px: int, height_px: int,
         e = np.abs(np.diff(lv, axis=1))              # along-line gradient, shape (nt, ns−1)
         e = np.where(np.isfinite(e), e, np.nan)
         sm = 0.5 * (s[1:] + s[:-1])
-        whole = np.nanmean(e, axis=1)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)      # all-NaN rows → NaN
+            whole = np.nanmean(e, axis=1)
         be = _band_edges(whole, t, 0.0)
         if be is None:
             raise TapeNotFound(image, "no band of alternating squares")
@@ -645,7 +668,8 @@ def find_geometry(plane, *, width_px: int, height_px: int,
             sel = (sm >= a) & (sm < b)
             if sel.sum() < 4:
                 continue
-            with np.errstate(invalid="ignore"):
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)
                 p = np.nanmean(e[:, sel], axis=1)
             r = _band_edges(p, t, tc0)
             if r is None:
