@@ -1096,10 +1096,12 @@ def _channel_fit(post: MappingPosterior, sets, *, seed, n_steps, n_burn, max_ste
     flat, tau, total, conv, _acc = _sample(problem, x0, cov, seed=seed, n_walkers=None,
                                            n_burn=n_burn, n_steps=n_steps, max_steps=max_steps)
     rng = np.random.default_rng(seed + 7)
-    f_px, _sc = problem.draw_linear(flat, rng)
+    f_px, sc = problem.draw_linear(flat, rng)
     pr, _ = problem.responsibilities(np.median(flat, axis=0))
+    sc_med = {j: float(np.median(sc[:, remap[j]])) for j in present}
     return dict(f_mm=f_px * st["pixel_pitch_mm"], alpha=flat[:, 0], converged=conv, tau=tau,
-                n_steps=total, used=pr > 0.5), rows
+                n_steps=total, used=pr > 0.5, f_px_med=float(np.median(f_px)),
+                alpha_med=float(np.median(flat[:, 0])), sc_med=sc_med), rows
 
 
 def _lateral(post, red_sets, blue_sets, *, angles_deg, seed, n_steps, n_burn, max_steps):
@@ -1116,13 +1118,26 @@ def _lateral(post, red_sets, blue_sets, *, angles_deg, seed, n_steps, n_burn, ma
             notes.append(f"lateral colour: the {ch} posterior did not converge "
                          f"(tau {fit['tau']:.1f}, {fit['n_steps']} steps)")
         used_iter = iter(fit["used"]) if fit is not None else iter(())
-        for name, chan, s, sg, k, ok, _j in rows:
+        st = post.setup
+        sq = math.radians(st["square_deg"])
+        for name, chan, s, sg, k, ok, j in rows:
+            pan = st["rotations_deg"][st["images"].index(name)] if st["rotations_deg"] else None
             for e in range(s.size):
-                tables.append({"image": name, "channel": chan or ch, "s_px": float(s[e]),
-                               "sigma_px": float(sg[e]),
-                               "k": int(k[e]) if ok[e] else pd.NA, "azimuth_deg": np.nan,
-                               "theta_deg": np.nan, "r_px": np.nan, "residual_px": np.nan,
-                               "used": bool(next(used_iter, False)) if ok[e] else False})
+                row = {"image": name, "channel": chan or ch, "s_px": float(s[e]),
+                       "sigma_px": float(sg[e]), "k": pd.NA, "azimuth_deg": np.nan,
+                       "theta_deg": np.nan, "r_px": np.nan, "residual_px": np.nan,
+                       "used": False}
+                if ok[e]:
+                    phi = st["phases_rad"][j] + sq * int(k[e])
+                    th = float(_signed_theta(phi, st["table_radius_mm"], st["pupil_offset_mm"]))
+                    row.update(k=int(k[e]), used=bool(next(used_iter, False)),
+                               azimuth_deg=math.degrees(phi) + (pan or 0.0),
+                               theta_deg=abs(math.degrees(th)))
+                    if fit is not None and j in fit["sc_med"]:
+                        s_c = fit["sc_med"][j]
+                        pred = s_c - float(radius(th, fit["f_px_med"], fit["alpha_med"]))
+                        row.update(r_px=abs(float(s[e]) - s_c), residual_px=float(s[e]) - pred)
+                tables.append(row)
     out = {f"{a:g}": None for a in angles_deg}
     if fits.get("red") is not None and fits.get("blue") is not None:
         rng = np.random.default_rng(seed + 303)

@@ -225,6 +225,9 @@ def test_lateral_color_red_minus_blue():
         assert lc[a]["ci95"][0] - 2e-4 <= truth <= lc[a]["ci95"][1] + 2e-4
         assert abs(lc[a]["value"] - truth) < 1.5e-3
     assert set(post.edges["channel"]) == {"green", "red", "blue"}
+    col = post.edges[post.edges["channel"] != "green"]
+    assert col["used"].all() and np.all(np.isfinite(col["theta_deg"]))
+    assert np.sqrt(np.mean(col["residual_px"] ** 2)) < 0.04
     again = lateral_color(post, r, b, seed=8, n_steps=60, n_burn=30, max_steps=60)
     assert again["90"]["value"] == pytest.approx(lc["90"]["value"], abs=3e-4)
     dumps_json(post.block)
