@@ -197,3 +197,20 @@ def test_step_model_limits():
     v = np.linspace(-0.5, 0.5, 2001)
     num = np.trapezoid(erf((0.3 + v) / (math.sqrt(2) * 0.4)), v)
     assert_allclose(step_model(0.3, 0.4, 1.0), num, rtol=1e-6)
+
+
+def test_frame_edges_give_no_edges(frames):
+    """A crop through the tape as its own frame (no circle): the frame's sides are not edges."""
+    lens, camera, scene = CASES["tiff16"]
+    pl, _g = frames["tiff16"]
+    i0, j0, h, w = 200, 203, 256, 597
+    crop = Plane(np.array(pl.data[i0:i0 + h, j0:j0 + w]), None, 0.0, 0.0, 1.0)
+    g = find_geometry(crop, width_px=w, height_px=h)
+    es = find_edges(crop, g)
+    # back to the full frame's coordinates for the truth
+    shifted = replace(es, origin_x_px=es.origin_x_px + j0, origin_y_px=es.origin_y_px + i0)
+    err, tr, _j = edge_errors(shifted, lens, camera, scene)
+    assert np.abs(err).max() <= MAX_TOL_PX
+    assert float(np.sqrt(np.mean(err ** 2))) <= RMS_TOL_PX["tiff16"]
+    inside = tr[(tr.x_px > j0 + 8) & (tr.x_px < j0 + w - 9)]
+    assert es.n >= len(inside) - 2
