@@ -281,14 +281,14 @@ def _kv_table(rows: Sequence[tuple[str, str]], *, cls: str = "kv") -> str:
 
 def _grid_table(head: Sequence[str], rows: Sequence[Sequence[Any]], *, cls: str = "grid",
                 caption: str | None = None) -> str:
-    h = [f"<table class=\"{cls}\">"]
+    h = [f"<div class=\"scroll\"><table class=\"{cls}\">"]
     if caption:
         h.append(f"<caption>{_e(caption)}</caption>")
     h.append("<thead><tr>" + "".join(f"<th scope=\"col\">{_e(c)}</th>" for c in head)
              + "</tr></thead><tbody>")
     for r in rows:
         h.append("<tr>" + "".join(f"<td>{_e(c)}</td>" for c in r) + "</tr>")
-    h.append("</tbody></table>")
+    h.append("</tbody></table></div>")
     return "".join(h)
 
 
@@ -832,7 +832,10 @@ caption{text-align:left;font-weight:600;padding:.3rem 0}
 th,td{padding:.25rem .6rem;border-bottom:1px solid var(--rule);vertical-align:top;text-align:left}
 table.kv th{font-weight:500;color:var(--muted);white-space:nowrap;padding-right:1.2rem}
 table.grid thead th,table.paper thead th{border-bottom:2px solid var(--ink);font-weight:600}
+.scroll{overflow-x:auto;max-width:100%}
 table.paper td.num{text-align:right;white-space:nowrap}
+table.paper .ci{display:block;font-size:.8em;color:var(--muted)}
+table.kv td{overflow-wrap:anywhere}
 table.paper thead th:not(:first-child){text-align:right}
 table.paper th[scope=row]{white-space:nowrap}
 table.paper{width:100%}
@@ -869,6 +872,7 @@ h2{break-after:avoid;margin-top:1.2rem}
 h3{break-after:avoid}
 figure,table{break-inside:avoid}
 figure svg{max-height:23cm}
+.scroll{overflow:visible}
 a{color:inherit;text-decoration:none}
 .badge,ul.warnings,.dropped{-webkit-print-color-adjust:exact;print-color-adjust:exact}
 }

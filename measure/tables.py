@@ -346,16 +346,30 @@ def _md_table(rows: list[list[str]], *, numeric_from: int = 1) -> str:
     return "\n".join(out)
 
 
+_CELL_RE = re.compile(r"^(\S+)( \[[^\]]*\])?(.*)$")
+
+
+def _html_cell(text: str) -> str:
+    """A number cell: the value (and "@ 89°", "†") on one line, its interval under it."""
+    m = _CELL_RE.match(text)
+    if m is None or m.group(2) is None:
+        return html.escape(text)
+    return (f"{html.escape(m.group(1) + m.group(3))}"
+            f"<span class=\"ci\">{html.escape(m.group(2).strip())}</span>")
+
+
 def _html_table(rows: list[list[str]], *, caption: str, numeric_from: int = 1) -> str:
-    h = [f"<table class=\"paper\"><caption>{html.escape(caption)}</caption><thead><tr>"]
+    h = [f"<div class=\"scroll\"><table class=\"paper\"><caption>{html.escape(caption)}"
+         "</caption><thead><tr>"]
     h += [f"<th scope=\"col\">{html.escape(c)}</th>" for c in rows[0]]
     h.append("</tr></thead><tbody>")
     for r in rows[1:]:
         h.append("<tr>" + "".join(
             f"<th scope=\"row\">{html.escape(c)}</th>" if i == 0 else
-            f"<td class=\"{'num' if i >= numeric_from else 'txt'}\">{html.escape(c)}</td>"
+            f"<td class=\"num\">{_html_cell(c)}</td>" if i >= numeric_from else
+            f"<td class=\"txt\">{html.escape(c)}</td>"
             for i, c in enumerate(r)) + "</tr>")
-    h.append("</tbody></table>")
+    h.append("</tbody></table></div>")
     return "".join(h)
 
 

@@ -23,6 +23,7 @@ CHROMIUM = Path(os.environ.get("MEASURE_CHROMIUM", "/usr/bin/chromium"))
 ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
         "--disable-component-update", "--disable-sync", "--no-first-run"]
 LAPTOP = {"width": 1366, "height": 768}
+A4_CSS_PX = {"width": 700, "height": 990}  # 210 mm − 2 × 13 mm margins at 96 px/inch
 MIN_PIXEL_STD = 8.0  # gray levels: a blank or single-colour page is ~0
 
 
@@ -111,6 +112,8 @@ def test_report_prints(browser, report_file, tmp_path):
     try:
         page.emulate_media(media="print")
         assert page.evaluate("getComputedStyle(document.querySelector('nav')).display") == "none"
+        page.set_viewport_size(A4_CSS_PX)  # the printable width of an A4 page
+        assert page.evaluate("document.documentElement.scrollWidth - window.innerWidth") <= 0
         shot = page.screenshot()
         _keep(shot, "report-print.png")
         assert _pixel_std(shot) > MIN_PIXEL_STD

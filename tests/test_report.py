@@ -164,11 +164,11 @@ def test_tables_section_writes_the_papers_at_89(example):
     results, inputs = R.example_report(seed=1, reach_deg=89.4)
     assert results["illumination"]["relative"]["90"] is None
     page = R.render_report(results, R.ReportInputs(illumination=inputs.illumination))
-    cell = re.search(r"<td class=\"num\">([^<]*@ 89°)</td>", page)
+    cell = re.search(r"<td class=\"num\">([^<]*) @ 89°<span class=\"ci\">\[", page)
     assert cell is not None
     v = 100 * np.interp(89.0, inputs.illumination.table["theta_deg"],
                         inputs.illumination.table["value"])
-    assert cell.group(1).startswith(f"{v:.1f} [")
+    assert cell.group(1) == f"{v:.1f}"
 
 
 # --------------------------------------------------------------------------- figures

@@ -109,7 +109,8 @@ def test_negative_alpha_has_no_c(tmp_path):
 @pytest.mark.parametrize("fmt", ["text", "md", "csv", "html"])
 def test_formats(folders, fmt):
     out = T.format_tables(T.build_tables(folders), fmt=fmt)
-    assert "59.0 [58.0, 60.0] @ 89°" in out
+    if fmt != "html":
+        assert "59.0 [58.0, 60.0] @ 89°" in out
     if fmt == "text":
         lines = out.splitlines()
         head = next(i for i, ln in enumerate(lines) if ln.startswith("Lens "))
@@ -126,7 +127,10 @@ def test_formats(folders, fmt):
         assert rows[0][:3] == ["table", "Lens", "80°"]
         assert {r[0] for r in rows[1:]} >= {"4.1", "4.2", "table"}
     else:
-        assert out.startswith('<table class="paper">') and "<script" not in out
+        assert out.startswith('<div class="scroll"><table class="paper">')
+        assert "<script" not in out
+        # the value with its "@", the interval on a line of its own
+        assert '<td class="num">59.0 @ 89°<span class="ci">[58.0, 60.0]</span></td>' in out
 
 
 def test_bad_folders_give_one_line_errors(tmp_path):
