@@ -540,7 +540,7 @@ def _mapping(page: _Page, results: Mapping, inputs: ReportInputs) -> str:
     comp = mb.get("compression_90") or {}
     rows.append(("Compression @ 90° (square ratio)",
                  _est(comp.get("square"), fixed=1, scale=100, unit=" %")
-                 if comp.get("square") is not None else "— (the picture does not reach 90°)"))
+                 if comp.get("square") is not None else "— (the edges used do not reach 90°)"))
     rows.append(("r′(90°)/r′(0)", _est(comp.get("derivative"), fixed=1, scale=100,
                                         unit=" %")))
     if mb.get("edges_used") is not None:

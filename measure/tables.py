@@ -391,7 +391,7 @@ def _legend(interval: str) -> str:
              "— = not measured / not reached",
              f"“v @ 89°” = the field stops short of the column (by ≤ {NEAR_DEG:g}°); value "
              "read at floor(reach)",
-             "† = the picture does not reach 90°: the model's r′(90°)/r′(0) instead of the "
+             "† = the edges used do not reach 90°: the model's r′(90°)/r′(0) instead of the "
              "square ratio",
              "c = — where α ≤ 0 (edges grow toward the rim: r = f·sinh(|α|θ)/|α|)"]
     return "; ".join(p for p in parts if p) + "."
@@ -604,12 +604,16 @@ def compare_with_paper(tables: Tables, *, fmt: str = "text", interval: str = "95
             unmatched.append(r.label)
             continue
         implied = ""
+        d, ok = _diff(r.compression_pct, p.compression_pct, tol["compression_pct"])
         if p.alpha is not None:
-            implied = f" (its α gives {_square_pct(p.alpha):.1f})"
+            sq = _square_pct(p.alpha)
+            implied = f" (its α gives {sq:.1f})"
+            if ok == "NO" and r.compression_pct.value is not None:
+                ok += ("; yes against its α" if abs(r.compression_pct.value - sq)
+                       <= tol["compression_pct"] else "; NO against its α too")
         rows42.append([p.label, "compression @ 90° (%)",
                        r.compression_pct.text(digits=1, interval=interval),
-                       f"{p.compression_pct:g}{implied}",
-                       *_diff(r.compression_pct, p.compression_pct, tol["compression_pct"])])
+                       f"{p.compression_pct:g}{implied}", d, ok])
         c_paper = None if p.c_flag else p.c_mm
         rows42.append([p.label, "c (mm)", r.c_mm.text(digits=2, interval=interval),
                        f"{p.c_mm:g}{p.c_flag}",
@@ -639,7 +643,8 @@ def compare_with_paper(tables: Tables, *, fmt: str = "text", interval: str = "95
                "writes α = — (edges that grow toward the rim) ours must be α ≤ "
                f"{tol['alpha']:g}; its c values marked * are not compared. The paper's "
                "compression is not what its own α implies (shown in brackets): a session "
-               "rendered at the paper's α reproduces the bracketed value, not the printed one.")
+               "rendered at the paper's α reproduces the bracketed value, not the printed one. "
+               "† ours is r′(90°)/r′(0): the edges used do not reach 90°.")
     if unmatched:
         out.append("No row of the paper for: " + "; ".join(unmatched) + ".")
     return "\n".join(out) + "\n"

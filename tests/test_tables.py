@@ -211,7 +211,7 @@ def test_compare_with_paper_at_the_papers_values(tmp_path, folders):
     comp = [ln for ln in out.splitlines() if ln.startswith("Nikon MF 8 mm ")
             and "compression" in ln]
     # the model at the paper's α = 0.46 gives a 75.5 % square, the paper printed 83 %
-    assert comp and comp[0].rstrip().endswith("NO")
+    assert comp and comp[0].rstrip().endswith("NO; yes against its α")
     assert "Tolerances" in out
     md = T.compare_with_paper(T.build_tables(folders), fmt="md")
     assert "| Lens | Quantity | Ours | Paper | Ours − paper | Within tolerance |" in md
