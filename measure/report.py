@@ -494,7 +494,9 @@ def _session(results: Mapping, inputs: ReportInputs) -> str:
         body += "<h3>Input files</h3>" + _grid_table(
             ["Kind", "File", "Exposure", "Exposure from", "Pan", "SHA-256"], files,
             cls="grid files")
-    stages = inputs.stages or results.get("stages") or {}
+    stages = dict(inputs.stages or results.get("stages") or {})
+    if stages.get("report") in ("pending", "running"):
+        stages["report"] = "ran (this page)"  # the page is rendered before the stage ends
     if stages:
         body += "<h3>Stages</h3>" + _grid_table(
             ["Stage", "Status"], [(k, v) for k, v in stages.items()], cls="grid stages")

@@ -116,6 +116,7 @@ def test_missing_stages_drop_their_sections_with_a_note():
     assert "No relative illumination in this report: the illumination stage says: failed: " \
            "wall images too dark" in page
     assert "linear (camera raw)" in page
+    assert "pending" not in _bare({"stages": {"report": "pending"}})
     assert "No table: neither illumination nor mapping results." in page
     assert "<figure" not in page
     for sid in SECTIONS:
