@@ -44,7 +44,7 @@ import pandas as pd
 from scipy import optimize
 
 from measure.errors import ManifestError, NotConverged, StageError
-from measure.model import CameraModel, radius, radius_derivative
+from measure.model import CameraModel, max_theta, radius, radius_derivative, theta_from_radius
 from measure.results import estimate
 
 __all__ = ["MappingPosterior", "SyntheticEdgeSet", "edge_positions_px", "fit_mapping",
@@ -704,6 +704,7 @@ def fit_mapping(edge_sets: Sequence[Any], *, pixel_pitch_mm: float, table_radius
                 red_sets: Sequence[Any] | None = None, blue_sets: Sequence[Any] | None = None,
                 centre_prior_px: float | None = CENTRE_PRIOR_PX,
                 field_reach_deg: float | None = None,
+                picture_extent_px: Sequence[tuple[float, float] | None] | None = None,
                 require_converged: bool = False) -> MappingPosterior:
     """The posterior of (f, α) from the checker-tape edges of one or more images.
 
@@ -741,6 +742,12 @@ def fit_mapping(edge_sets: Sequence[Any], *, pixel_pitch_mm: float, table_radius
         The largest field angle the picture shows (e.g. from the image circle). Given,
         it decides which angles get a value (compression_90.square, lateral_color_mm);
         otherwise they are given where the used edges come within one square of them.
+    picture_extent_px : sequence of (s_lo, s_hi) or None, optional
+        Per image, where the picture ends along the tape line (the field stop or the
+        frame, whichever comes first), in the EdgeSet's s coordinates. Given, the field
+        reach is the largest field angle of these ends under the fitted model (the
+        picture's own reach, not that of the last edge found) unless ``field_reach_deg``
+        is given too.
     require_converged : bool
         Raise :class:`NotConverged` instead of returning ``converged=False``.
 
@@ -990,6 +997,18 @@ def fit_mapping(edge_sets: Sequence[Any], *, pixel_pitch_mm: float, table_radius
         c_est = None
     # the last edge found is usually inside the field stop by up to a square: a value
     # is given when the used edges come within one square of the angle
+    if field_reach_deg is None and picture_extent_px is not None:
+        ends = []
+        for j, ext in enumerate(picture_extent_px):
+            if ext is None or j >= len(sc_med):
+                continue
+            lo, hi = ext
+            r_end = max(sc_med[j] - lo, hi - sc_med[j])
+            th_end = float(theta_from_radius(r_end, f_med, a_med))
+            ends.append(math.degrees(th_end) if math.isfinite(th_end)
+                        else math.degrees(max_theta(a_med)))
+        if ends:
+            field_reach_deg = max(ends)
     reach_tol = math.degrees(sq) if field_reach_deg is None else 0.0
     reach_cmp = reach_deg if field_reach_deg is None else float(field_reach_deg)
     block: dict[str, Any] = {
@@ -1003,6 +1022,7 @@ def fit_mapping(edge_sets: Sequence[Any], *, pixel_pitch_mm: float, table_radius
         "edges": "edges.csv",
         "lateral_color_mm": {f"{a:g}": None for a in angles_deg},
         "reach_deg": reach_deg,
+        "field_reach_deg": reach_cmp,
         "noise_scale": estimate(lam_s),
         "converged": converged,
         "tau": float(tau) if np.isfinite(tau) else float(total),

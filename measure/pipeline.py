@@ -366,12 +366,14 @@ def _fit_tape(ctx, session, curve) -> MappingOutcome:
     channels = ("green", "red", "blue")
     imgs = ctx.images.load(session.mapping, channels, label="mapping")
     sets = {ch: [] for ch in channels}
+    extents = []
     for im in imgs:
         green = _linear_plane(im, "green", curve, per_second=False)
         geo = geometry.find_geometry(green, width_px=im.width_px, height_px=im.height_px,
                                      image=im.file)
         eopts = ctx.options["knobs"].get("edges", {})
         sets["green"].append(edg.find_edges(green, geo, image=im.file, channel="green", **eopts))
+        extents.append(picture_extent(geo, sets["green"][-1]))
         for ch in ("red", "blue"):
             try:
                 plane = _linear_plane(im, ch, curve, per_second=False)
@@ -386,11 +388,34 @@ def _fit_tape(ctx, session, curve) -> MappingOutcome:
         rotations_deg=[sh.rotation_deg for sh in session.mapping], seed=ctx.options["seed"],
         angles_deg=tuple(a for a in p.report_angles_deg if a <= p.compression_angle_deg),
         red_sets=sets["red"] if all(sets["red"]) else None,
-        blue_sets=sets["blue"] if all(sets["blue"]) else None,
+        blue_sets=sets["blue"] if all(sets["blue"]) else None, picture_extent_px=extents,
         **ctx.options["knobs"].get("fit", {}))
     block = dict(post.block)
     block.setdefault("cameras", _camera_entries(post.cameras, session.mapping))
     return MappingOutcome(block=block, cameras=tuple(post.cameras), posterior=post)
+
+
+def picture_extent(geo, edge_set) -> tuple[float, float]:
+    """Where the picture ends along the tape line, in ``edge_set``'s s coordinates.
+
+    The frame's border (pixel centres −0.5 … W − 0.5) and, where an image circle shows,
+    the circle, whichever comes first on each side.
+    """
+    ox, oy, roll = edge_set.origin_x_px, edge_set.origin_y_px, edge_set.roll_rad
+    ux, uy = math.cos(roll), math.sin(roll)
+    lo, hi = -math.inf, math.inf
+    for o, u, size in ((ox, ux, geo.width_px), (oy, uy, geo.height_px)):
+        if abs(u) > 1e-12:
+            a, b = (-0.5 - o) / u, (size - 0.5 - o) / u
+            lo, hi = max(lo, min(a, b)), min(hi, max(a, b))
+    r = geo.circle_radius_px
+    if math.isfinite(r) and math.isfinite(geo.centre_x_px) and math.isfinite(geo.centre_y_px):
+        dx, dy = ox - geo.centre_x_px, oy - geo.centre_y_px
+        b = dx * ux + dy * uy
+        disc = b * b - (dx * dx + dy * dy - r * r)
+        if disc > 0:
+            lo, hi = max(lo, -b - math.sqrt(disc)), min(hi, -b + math.sqrt(disc))
+    return float(lo), float(hi)
 
 
 def _mapping_key(ctx, session) -> str:
