@@ -22,3 +22,13 @@ def real_dir() -> Path:
     if not (d / "README.md").is_file():
         pytest.skip(f"real photographs not found at {d} (set MEASURE_SHARED_REAL)")
     return d
+
+
+def pytest_collection_modifyitems(config, items):
+    """Slow statistical runs (interval coverage over many seeds) run only with ``-m slow``."""
+    if "slow" in (config.getoption("-m") or ""):
+        return
+    skip = pytest.mark.skip(reason="slow statistical run: select it with -m slow")
+    for item in items:
+        if "slow" in item.keywords:
+            item.add_marker(skip)
