@@ -300,11 +300,13 @@ def test_absolute_path_inside_session(tmp_path):
     assert s.mapping[1].path == Path(inside)
 
 
-SAMPLES = sorted((Path(__file__).resolve().parents[1] / "sample_data").rglob("session.toml"))
+SAMPLE_DATA = Path(__file__).resolve().parents[1] / "sample_data"
+SAMPLES = sorted(SAMPLE_DATA.rglob("session.toml"))
 
 
 @pytest.mark.parametrize("manifest", SAMPLES or [None],
-                         ids=[str(p.parent.name) for p in SAMPLES] or ["none"])
+                         ids=[p.parent.relative_to(SAMPLE_DATA).as_posix() for p in SAMPLES]
+                         or ["none"])
 def test_sample_sessions_load(manifest):
     """Every committed sample session passes validation (the renderer writes the contract)."""
     if manifest is None:
