@@ -38,7 +38,7 @@ from scipy import ndimage
 from scipy.interpolate import BSpline
 
 from measure.errors import IlluminationError
-from measure.model import max_theta, radius, theta_from_radius
+from measure.model import max_theta, radius, radius_derivative, theta_from_radius
 
 __all__ = ["IlluminationProfile", "WallMap", "fit_illumination", "reference_cos4",
            "reference_ftheta"]
@@ -47,6 +47,12 @@ _CAUCHY_C = 2.385     # Cauchy loss tuning constant (95 % efficiency at the norm
 _HUBER_C = 1.345
 _MAD_TO_SIGMA = 1.4826
 _Z95 = 1.959964
+# The two-way sandwich has fewer clusters than the model has parameters (~500 tiles for
+# ~600 spline coefficients), and its scores are shrunk by the fit: on seeded synthetic
+# sessions the scatter of the estimates is 1.3-1.5 times the sandwich σ (even with a
+# uniform wall and plain least squares). The σ is scaled by this factor, which the
+# coverage test (tests, slow) and the benchmark validate on other walls and formats.
+_SANDWICH_INFLATION = 1.4
 
 
 # --------------------------------------------------------------------------- results
@@ -290,6 +296,7 @@ def _stop_margin_px(prof_sum: np.ndarray, prof_n: np.ndarray, *, dark_fraction: 
     if not res.success or sig > 19.0:
         return r_dark, fallback
     k = float(math.sqrt(2) * erfcinv(2 * tol))
+    _stop_margin_px.last_sigma_px = sig
     return r_dark, max(r_dark - (re - k * sig), 0.0)
 
 
@@ -328,7 +335,9 @@ def _collect(planes, rotations_rad, camera, *, bin_px: float, band_rad: float,
         g = z["good"]
         prof_sum += np.bincount(rb[g], weights=z["v"][g] / im.level, minlength=prof_n_bins)
         prof_n += np.bincount(rb[g], minlength=prof_n_bins)
+    _stop_margin_px.last_sigma_px = None
     r_dark, edge_px = _stop_margin_px(prof_sum, prof_n, dark_fraction=dark_fraction)
+    edge_sigma = _stop_margin_px.last_sigma_px
     if margin_px is None:
         margin_px = 0.0 if edge_px is None else edge_px + 1.0
 
@@ -370,6 +379,7 @@ def _collect(planes, rotations_rad, camera, *, bin_px: float, band_rad: float,
                        left=cat[4].astype(bool), image=cat[5].astype(np.int64),
                        cluster=cluster, n_blocks=np.array(n_rows), weight=cat[7])
     return samples, {"stop_radius_px": r_dark, "stop_edge_px": edge_px,
+                     "edge_sigma_px": edge_sigma,
                      "margin_px": float(margin_px), "zone_radius_px": r_z}
 
 
@@ -697,7 +707,8 @@ def _robust_variance(fit: _Fit, s: _Samples, M, *, wall_cell_rad: float) -> np.n
         c = int(cl.max()) + 1
         out.append(np.sum(T * T, axis=0) * c / max(c - 1, 1) * (n - 1) / max(n - p, 1))
     v_tile, v_wall, v_both = out
-    return np.maximum(v_tile + v_wall - v_both, np.maximum(v_tile, v_wall))
+    v = np.maximum(v_tile + v_wall - v_both, np.maximum(v_tile, v_wall))
+    return v * _SANDWICH_INFLATION ** 2
 
 
 def _noise_sd_and_confounding(fit: _Fit, theta: np.ndarray):
@@ -712,6 +723,27 @@ def _noise_sd_and_confounding(fit: _Fit, theta: np.ndarray):
     known = np.einsum("ij,ji->i", Mf, np.linalg.solve(Hff, Mf.T))
     infl = np.where(known > 0, np.sqrt(full / np.where(known > 0, known, 1.0)), 1.0)
     return fit.scale * np.sqrt(full), infl
+
+
+def _blur_bias(design: _Design, beta: np.ndarray, theta: np.ndarray, camera,
+               sigma_px: float) -> np.ndarray:
+    """|σ²/2·∇²F| / F at θ for the fitted radial falloff (a log-scale σ, shape θ.shape)."""
+    if not sigma_px > 0:
+        return np.zeros(theta.shape)
+    c = np.zeros(design.n_fb)
+    c[design.f_free] = beta[:len(design.f_free)]
+    spl = BSpline(design.t_f, c, 3, extrapolate=False)
+    th = np.clip(theta, design.t_f[0], design.t_f[-1])
+    f1, f2 = spl.derivative(1)(th), spl.derivative(2)(th)
+    r1 = radius_derivative(th, camera.f_px, camera.alpha)
+    h = 1e-4
+    r2 = (radius_derivative(th + h, camera.f_px, camera.alpha)
+          - radius_derivative(th - h, camera.f_px, camera.alpha)) / (2 * h)
+    r = np.maximum(radius(th, camera.f_px, camera.alpha), 1.0)
+    # with F = exp f: F_θ/F = f′, F_θθ/F = f″ + f′²; in the image F_r = F_θ/r′ and
+    # F_rr = (F_θθ − F_θ·r″/r′)/r′²; the 2-D Laplacian of a radial F is F_rr + F_r/r
+    lap = ((f2 + f1 * f1) - f1 * r2 / r1) / (r1 * r1) + f1 / (r1 * r)
+    return np.nan_to_num(0.5 * sigma_px ** 2 * np.abs(lap))
 
 
 # --------------------------------------------------------------------------- public
@@ -897,6 +929,10 @@ def fit_illumination(planes: Sequence, rotations_rad: Sequence[float], camera, *
     f_hat = M @ fit.beta
     wall_cell = math.radians(wall_cell_deg)
     sd = np.sqrt(_robust_variance(fit, s_fit, M, wall_cell_rad=wall_cell))
+    # the image is blurred (PSF ≈ the field stop's measured edge σ): where F bends
+    # sharply the blurred falloff differs from F by σ²/2·∇²F; that is added to the σ
+    blur_px = edge["edge_sigma_px"] or 0.0
+    sd = np.hypot(sd, _blur_bias(design, fit.beta, th_all, camera, blur_px))
     F_hat = np.exp(f_hat)
     ci68 = np.exp(f_hat[:, None] + np.outer(sd, [-1.0, 1.0]))
     ci95 = np.exp(f_hat[:, None] + np.outer(sd, [-_Z95, _Z95]))
