@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import tomllib
+from pathlib import Path
 
 import exifread
 import numpy as np
@@ -71,9 +72,18 @@ def nikon8():
     return S.Lens(illumination_knots=S.PAPER_LENSES["nikon-8mm"][1].illumination_knots)
 
 
-def test_edges_agree_with_rendered_image(nikon8):
+@pytest.fixture(scope="module")
+def strip(nikon8):
+    """The default strip rendered once, all three channels (shared by several tests)."""
     cam = _strip_camera()
-    found, et = _measured_vs_truth(nikon8, cam, S.Scene())
+    return cam, S.render_linear("mapping", nikon8, cam, S.Scene())
+
+
+def test_edges_agree_with_rendered_image(nikon8, strip):
+    cam, img = strip
+    et = S.edge_truth(nikon8, cam, S.Scene())
+    et = et[et["visible"] & (et["theta_deg"] < 88.0)]
+    found = _half_level_edges(_row_through(img["green"], cam.centre_px[1]), et["x_px"])
     assert len(et) > 60
     assert_allclose(found, et["x_px"], rtol=0, atol=EDGE_TOL_PX)
     # radii from the centre, signed along the line, as the truth states them
@@ -280,9 +290,8 @@ def test_response_truth_inverts_capture(kind):
     assert np.all(np.diff(resp["relative_exposure"]) > 0)
 
 
-def test_lateral_colour_moves_red_and_blue(nikon8):
-    cam = _strip_camera()
-    img = S.render_linear("mapping", nikon8, cam, S.Scene(), channels=("red", "blue"))
+def test_lateral_colour_moves_red_and_blue(nikon8, strip):
+    cam, img = strip
     et = S.edge_truth(nikon8, cam, S.Scene())
     et = et[et["visible"] & (et["theta_deg"] > 60) & (et["theta_deg"] < 88)]
     red = _half_level_edges(_row_through(img["red"], cam.centre_px[1]), et["x_px"])
@@ -341,7 +350,7 @@ def test_manifest_reuse_and_jpeg_session(tmp_path):
 RENDER_TOL_PX = 0.005     # renderer accuracy with a model-based (erf) estimator
 
 
-def test_edge_positions_to_a_few_thousandths_with_an_erf_fit(nikon8):
+def test_edge_positions_to_a_few_thousandths_with_an_erf_fit(nikon8, strip):
     """A sharper check of the renderer itself: fit each edge with a pixel-integrated
     Gaussian step (free position, width, levels); the half-level crossing above is limited
     by its own linear interpolation (~0.03 px), this one is not. Edges beyond 86° are left
@@ -349,8 +358,8 @@ def test_edge_positions_to_a_few_thousandths_with_an_erf_fit(nikon8):
     from scipy.optimize import curve_fit
     from scipy.special import erf
 
-    cam = _strip_camera()
-    img = S.render_linear("mapping", nikon8, cam, S.Scene(), channels=("green",))["green"]
+    cam, img = strip
+    img = img["green"]
     et = S.edge_truth(nikon8, cam, S.Scene())
     et = et[et["visible"] & (et["theta_deg"] < 86)]
     row = _row_through(img, cam.centre_px[1])
@@ -388,3 +397,26 @@ def test_cli_options_write_a_session(tmp_path):
     assert t["camera"]["roll_deg"] == 1.5 and t["mapping"]["alpha"] == 0.34
     with pytest.raises(MeasureError, match=r"no f/2\.8 row"):
         S.paper_lens("peleng-8mm", 2.8)
+
+
+SAMPLE_DATA = Path(__file__).resolve().parents[1] / "sample_data"
+SAMPLE_BUDGET_MB = 20.0
+
+
+def test_sample_data_sessions_are_complete():
+    from measure.session import load_session
+
+    manifests = sorted(SAMPLE_DATA.rglob("session.toml"))
+    names = {m.parent.relative_to(SAMPLE_DATA).as_posix() for m in manifests}
+    assert "nikon-8mm-f5.6" in names
+    assert sum(n.startswith("paper/") for n in names) == 12          # table 4.1's rows
+    for m in manifests:
+        session = load_session(m.parent)
+        shots = (*session.bracket, *session.mapping, *session.illumination)
+        assert all(s.path.is_file() for s in shots), m
+        t = json.loads((m.parent / "truth.json").read_text())
+        assert {i["file"] for i in t["images"]} == {s.file for s in shots}
+        assert session.mapping or session.reuse_mapping is not None
+        assert session.bracket or session.reuse_response is not None
+    total = sum(f.stat().st_size for f in SAMPLE_DATA.rglob("*") if f.is_file())
+    assert total / 1e6 <= SAMPLE_BUDGET_MB
