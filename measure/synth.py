@@ -142,7 +142,12 @@ class Lens:
         return 0.01 / float(radius(th, self.f_mm, self.alpha))
 
     def relative_illumination(self, theta_rad) -> np.ndarray:
-        """F(θ): relative illumination (1 on the axis) at field angles ``theta_rad`` (any shape)."""
+        """F(θ): relative illumination (1 on the axis) at field angles ``theta_rad`` (any shape).
+
+        >>> lens = PAPER_LENSES["nikon-8mm"][0]                      # f/2.8: 80, 73, 64 %
+        >>> np.round(lens.relative_illumination(np.radians([0, 80, 88, 90])), 3).tolist()
+        [1.0, 0.8, 0.73, 0.64]
+        """
         from scipy.interpolate import PchipInterpolator
 
         th, va = _mirror_knots(self.illumination_knots)
@@ -644,7 +649,11 @@ def _render_band(kind, lens, scene, model, a0, a1, W, s, pan, wall, sig, k_pix, 
 
 # ---------------------------------------------------------------------- the exposure
 def true_exposure_s(nominal_s: float) -> float:
-    """The true shutter time of a nominal speed: the nearest power of two (1/15 → 1/16)."""
+    """The true shutter time of a nominal speed: the nearest power of two (1/15 → 1/16).
+
+    >>> [true_exposure_s(t) for t in (1 / 15, 1 / 125, 0.5)]
+    [0.0625, 0.0078125, 0.5]
+    """
     if not nominal_s > 0:
         raise SynthError(f"exposure_s must be > 0 (got {nominal_s})")
     return float(2.0 ** round(math.log2(nominal_s)))
@@ -872,7 +881,11 @@ def write_tiff16(path, data: np.ndarray, *, exposure_s: float | None = None,
 
 # ---------------------------------------------------------------------------- truths
 def compression_square(lens: Lens) -> float:
-    """(r(90°) − r(88°)) / (r(1°) − r(−1°)) of the lens's mapping."""
+    """(r(90°) − r(88°)) / (r(1°) − r(−1°)) of the lens's mapping.
+
+    >>> round(compression_square(PAPER_LENSES["coastal-7.45mm"][1]), 6)   # table 4.2: 108 %
+    1.08
+    """
     r = lambda d: float(radius(d * DEG, lens.f_mm, lens.alpha))  # noqa: E731
     return (r(90) - r(88)) / (r(1) - r(-1))
 
