@@ -463,9 +463,30 @@ def test_inputs_unchanged(tmp_path, mosaic):
 # --------------------------------------------------------------------------- a rendered session
 
 
+SAMPLE_DATA = Path(__file__).resolve().parents[1] / "sample_data"
+
+
+@pytest.mark.parametrize("session", ["nikon-8mm-f5.6", "paper/nikon-6mm-f5.6"])
+def test_sample_session_ingests(session):
+    """The committed sample sessions (JPEG; film-scan TIFF) decode, one size, EXIF agreeing."""
+    from measure.session import load_session
+
+    folder = SAMPLE_DATA / session
+    if not (folder / "session.toml").is_file():
+        pytest.skip(f"sample session {session} not present")
+    s = load_session(folder)
+    ims = [read_image(sh.path, name=sh.file, exposure_s=sh.exposure_s, f_number=s.f_number)
+           for sh in s.shots]
+    w, h = check_same_size(ims)
+    assert w > 0 and h > 0
+    assert all(im.notes == () and im.exposure_source == "manifest" for im in ims)
+    assert all(im.sha256 == sha(sh.path) for sh, im in zip(s.shots, ims, strict=True))
+
+
 @pytest.fixture(scope="module")
 def synth_sessions(tmp_path_factory):
-    """Two tiny sessions written by the renderer (DNG and JPEG capture), rendered once."""
+    """Two tiny sessions written by the renderer (DNG and JPEG capture), rendered once
+    (slow: rendering costs more than the ingest it checks; the committed samples are fast)."""
     try:
         from measure import synth
     except ImportError as exc:
@@ -481,6 +502,7 @@ def synth_sessions(tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("capture", ["dng", "jpeg"])
 def test_rendered_session_loads_and_ingests(synth_sessions, capture):
     from measure.session import load_session

@@ -372,14 +372,13 @@ def test_bundled_protocol_resolves_from_built_wheel(tmp_path):
     import sys
     import zipfile
 
-    pytest.importorskip("hatchling", reason="hatchling is needed to build the wheel")
+    wheel_builder = pytest.importorskip("hatchling.builders.wheel",
+                                        reason="hatchling is needed to build the wheel")
     repo = Path(__file__).resolve().parents[1]
-    out = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps",
-                          "--no-build-isolation", "--no-index", "-q", "-w", str(tmp_path),
-                          str(repo)], capture_output=True, text=True, timeout=300)
-    if out.returncode != 0:
-        pytest.skip(f"wheel build not possible here: {out.stderr.strip()[-200:]}")
-    wheel, = tmp_path.glob("measure-*.whl")
+    # the build backend of pyproject.toml, in-process (pip would add seconds of start-up)
+    built = list(wheel_builder.WheelBuilder(str(repo)).build(directory=str(tmp_path),
+                                                             versions=["standard"]))
+    wheel = Path(built[0])
     site = tmp_path / "site"
     with zipfile.ZipFile(wheel) as zf:
         zf.extractall(site)
