@@ -633,7 +633,7 @@ def _factor(H):
                                 "usable pixels for the wall and falloff model)") from None
 
 
-def _irls(s: _Samples, design: _Design, *, lam_f: float, lam_w: float, n_iter: int = 4,
+def _irls(s: _Samples, design: _Design, *, lam_f: float, lam_w: float, n_iter: int = 3,
           init_weights: np.ndarray | None = None, init_scale: float = 0.01) -> _Fit:
     """Robust (Huber, then Cauchy) iteratively reweighted penalised least squares.
 
@@ -643,6 +643,7 @@ def _irls(s: _Samples, design: _Design, *, lam_f: float, lam_w: float, n_iter: i
     from scipy import sparse
 
     A = design.matrix(s)
+    At = A.T.tocsr()                           # once: the transpose is reused every step
     width = A.indptr[1] - A.indptr[0] if A.shape[0] else 0
     y = s.log_value
     w0 = s.weight
@@ -653,9 +654,9 @@ def _irls(s: _Samples, design: _Design, *, lam_f: float, lam_w: float, n_iter: i
     for it in range(n_iter + 1):
         Aw = sparse.csr_array((A.data * np.repeat(w, width), A.indices, A.indptr),
                               shape=A.shape)
-        H = (A.T @ Aw) + P * scale ** 2
+        H = (At @ Aw) + P * scale ** 2
         lu = _factor(H)
-        beta = lu.solve(np.asarray(Aw.T @ y))
+        beta = lu.solve(np.asarray(At @ (w * y)))
         r = y - A @ beta
         if it == n_iter:
             break
@@ -949,7 +950,7 @@ def fit_illumination(planes: Sequence, rotations_rad: Sequence[float], camera, *
     if fit_halves and n_left >= 100 and n_right >= 100:
         d_lr = _make_design(s_fit, reach_rad=reach, n_sides=2, knot_f_rad=knot_f,
                             knot_w_rad=knot_w, n_images=used.size, has_wall=corrected, **kf)
-        fit_lr = _irls(s_fit, d_lr, lam_f=smooth_falloff, lam_w=smooth_wall, n_iter=2,
+        fit_lr = _irls(s_fit, d_lr, lam_f=smooth_falloff, lam_w=smooth_wall, n_iter=1,
                        init_weights=fit.weights, init_scale=fit.scale)
         for side, arr in ((0, left), (1, right)):
             ok = grid <= reach_side[side] + 1e-12
