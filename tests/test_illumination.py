@@ -188,8 +188,9 @@ def test_inputs_not_modified():
 
 def test_blurred_field_stop_ring_is_not_falloff():
     cam, size = _camera(scale=0.5)
-    planes, _ = render(cam, size, PANS, seed=2, blur_px=4.0)
-    prof = fit_illumination(planes, np.radians(PANS), cam, fit_halves=False)
+    pans = (-60, -30, 0, 30, 60)
+    planes, _ = render(cam, size, pans, seed=2, blur_px=4.0)
+    prof = fit_illumination(planes, np.radians(pans), cam, fit_halves=False)
     assert prof.diagnostics["margin_px"] > 8.0          # ~2.9 σ of the measured blur
     assert prof.reach_deg < LENS.field_stop_deg - 0.5
     hi = max(a for a in (80, 88, 90) if a <= prof.reach_deg)
@@ -200,8 +201,9 @@ def test_blurred_field_stop_ring_is_not_falloff():
 
 def test_robust_to_specks():
     cam, size = _camera(scale=0.5)
-    planes, _ = render(cam, size, PANS, seed=3, specks=60)
-    prof = fit_illumination(planes, np.radians(PANS), cam, fit_halves=False)
+    pans = (-60, -30, 0, 30, 60)
+    planes, _ = render(cam, size, pans, seed=3, specks=60)
+    prof = fit_illumination(planes, np.radians(pans), cam, fit_halves=False)
     for a in (80, 88, 90):
         assert abs(prof.at_angles[f"{a}"]["value"] - truth(a)) * 100 <= ERR_PP
 
