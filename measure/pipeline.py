@@ -159,7 +159,10 @@ class StageCache:
 class ImageStore:
     """Decodes each image once, in parallel across the cores, only the planes asked for."""
 
-    def __init__(self, *, workers: int | None = None, progress=None):
+    def __init__(self, *, workers: int | None = None, progress=None,
+                 f_number: float | None = None):
+        self.f_number = f_number
+        self.notes: list[str] = []
         self._decoded: dict[tuple[Path, tuple[str, ...]], Any] = {}
         self._hashes: dict[Path, str] = {}
         self._size: tuple[int, int, str] | None = None
@@ -178,13 +181,15 @@ class ImageStore:
 
         def one(s):
             return ingest.read_image(s.path, name=s.file, channels=channels,
-                                     exposure_s=s.exposure_s)
+                                     exposure_s=s.exposure_s, f_number=self.f_number)
 
         if todo:
             bar = self.progress(total=len(todo), desc=f"decode {label}") if self.progress else None
             with ThreadPoolExecutor(max_workers=self.workers) as pool:
                 for s, img in zip(todo, pool.map(one, todo)):
                     self._decoded[(s.path, channels)] = img
+                    self.notes.extend(n for n in (getattr(img, "notes", ()) or ())
+                                      if n not in self.notes)
                     self._hashes.setdefault(s.path, img.sha256)
                     self._check_size(img)
                     if bar is not None:
@@ -618,7 +623,7 @@ def run(session, out=None, *, use_cache: bool = True, quiet: bool = True,
     out_dir.mkdir(parents=True, exist_ok=True)
     cache = StageCache(out_dir / CACHE_DIR, enabled=use_cache)
     progress = _progress_factory(quiet)
-    ctx = _Context(s, cache, ImageStore(progress=progress),
+    ctx = _Context(s, cache, ImageStore(progress=progress, f_number=s.f_number),
                    {"allow_uncorrected": allow_uncorrected, "response_method": response_method,
                     "seed": seed, "knobs": {k: dict(v) for k, v in (stage_options or {}).items()}},
                    progress)
@@ -686,7 +691,7 @@ def run(session, out=None, *, use_cache: bool = True, quiet: bool = True,
     results = {"schema": SCHEMA, "session": _session_block(s, ctx), "stages": stages,
                **{k: v for k, v in results.items() if k != "schema"}}
     stages.setdefault("report", "pending")
-    notes = tuple(cache.notes)
+    notes = tuple(cache.notes) + tuple(ctx.images.notes)
 
     _write_tables(out_dir, ctx, prof, results)
 
