@@ -83,7 +83,7 @@ DEFAULT_METHOD = debevec1997.NAME
 DEFAULT = DEFAULT_METHOD
 
 _CHANNEL_ORDER = ("green", "red", "blue")
-_MIN_USABLE_FRACTION = 0.002  # a frame with fewer usable pixels is not used
+_MIN_USABLE_FRACTION = 0.01  # a frame with fewer usable pixels (1 %) is not used
 _HALF_STOP = 0.5 * math.log(2.0)
 
 
@@ -342,6 +342,30 @@ def _pileup_limits(hist: np.ndarray, zmax: int) -> tuple[int, int]:
     return lo, hi
 
 
+def _black_floor(codes: np.ndarray, zmax: int) -> int | None:
+    """Code of a black pedestal: the two darkest frames share one dominant mode.
+
+    ``codes`` has shape (n, P), frames sorted by time. Returns the highest code that is
+    still black (mode + 3 × the mode's low-side spread), or None where there is no floor.
+    """
+    if codes.shape[1] < 2:
+        return None
+    modes = []
+    for j in (0, 1):
+        h = np.bincount(codes[:, j], minlength=zmax + 1)
+        h[0] = 0
+        h[zmax] = 0
+        modes.append((int(np.argmax(h)), h.max() / max(codes.shape[0], 1)))
+    (m0, f0), (m1, f1) = modes
+    tol = max(1, zmax // 255)
+    if m0 < 1 or abs(m0 - m1) > tol or f0 < 0.15 or f1 < 0.1 or m0 > 0.25 * zmax:
+        return None
+    z = codes[:, 0]
+    low = z[(z > 0) & (z <= m0)]
+    spread = float(m0 - np.percentile(low, 16)) if low.size else 0.0
+    return round(m0 + 3 * max(spread, tol))
+
+
 def _stratify(key: np.ndarray, eligible: np.ndarray, n_fit: int, rng) -> np.ndarray:
     """Indices of up to n_fit eligible candidates spread evenly over the key's range."""
     idx = np.flatnonzero(eligible)
@@ -381,7 +405,9 @@ def _fmt_s(t: float) -> str:
 def solve_response(frames: dict, exposures_s: Sequence[float], *, bits: int,
                    method: str = DEFAULT_METHOD, names: Sequence[str] | None = None,
                    channels: Sequence[str] | None = None, n_pixels: int | None = None,
-                   seed: int = 0, snap_tolerance: float = 0.03) -> ResponseCurve:
+                   seed: int = 0, snap_tolerance: float = 0.08,
+                   plausible_deviation: float = 0.10, time_margin: float = 0.0
+                   ) -> ResponseCurve:
     """Recover the camera response from a bracket.
 
     Parameters
@@ -406,6 +432,12 @@ def solve_response(frames: dict, exposures_s: Sequence[float], *, bits: int,
     snap_tolerance : float
         When every refined time lies within this relative distance of the chosen series,
         the times are snapped to the series exactly and the curve refitted (0: never snap).
+    plausible_deviation : float
+        Refined times further than this from the series (but within half a stop, beyond
+        which the frame is called mislabelled) are not believed: the series is kept, noted.
+    time_margin : float
+        The exposure times are estimated on codes inside this fraction of the usable range
+        from either end (the curve itself is fitted on the whole range).
 
     Returns
     -------
@@ -451,6 +483,12 @@ def solve_response(frames: dict, exposures_s: Sequence[float], *, bits: int,
             for p in ps], axis=1).astype(np.int64)
         hist = np.bincount(codes.ravel(), minlength=zmax + 1)
         lo, hi = _pileup_limits(hist, zmax)
+        floor = _black_floor(codes, zmax)
+        if floor is not None and floor + 1 > lo:
+            lo = floor + 1
+            if c == ref:
+                notes.append(f"black floor: the darkest frames sit at code ~{floor} where the "
+                             f"scene is dark (a pedestal); codes ≤ {floor} not used")
         valid = (codes >= lo) & (codes <= hi) & (nb <= hi)
         cand[c] = (codes, valid, lo, hi)
 
@@ -481,14 +519,18 @@ def solve_response(frames: dict, exposures_s: Sequence[float], *, bits: int,
         if t_sorted[b] / t_sorted[a] < 1.05:
             continue
         both = valid[:, a] & valid[:, b]
-        up = (codes[both, b] > codes[both, a]).mean() if both.sum() >= 50 else np.nan
-        down = (codes[both, b] < codes[both, a]).mean() if both.sum() >= 50 else np.nan
+        d = codes[both, b] - codes[both, a]
+        step = max(2, int(0.01 * zmax))  # a change beyond the noise
+        clear = np.abs(d) >= step
+        up = (d[clear] > 0).mean() if clear.sum() >= 50 else np.nan
+        down = (d[clear] < 0).mean() if clear.sum() >= 50 else np.nan
+        changed = clear.mean() if both.sum() >= 50 else np.nan
         darker = (down > up) if np.isfinite(up) else (mean_code[b] < mean_code[a])
         if darker:
             raise ResponseError(f"bracket: {n_sorted[b]} ({_fmt_s(t_sorted[b])}) is darker "
                                 f"than {n_sorted[a]} ({_fmt_s(t_sorted[a])}): a frame out of "
                                 "order or a wrong exposure_s")
-        if np.isfinite(up) and up < 0.05:
+        if np.isfinite(changed) and changed < 0.01:
             raise ResponseError(f"bracket: codes do not change between {n_sorted[a]} and "
                                 f"{n_sorted[b]} although the time changes "
                                 f"×{t_sorted[b] / t_sorted[a]:.3g}: frames identical or "
@@ -514,9 +556,7 @@ def solve_response(frames: dict, exposures_s: Sequence[float], *, bits: int,
     free = np.zeros(P, dtype=bool)
     if distinct_t >= 3:
         free[uj] = True
-        free[uj[0]] = free[uj[-1]] = False
-        if np.isclose(lt_std[uj[-1]], lt_std[uj[0]]):
-            free[uj] = False
+        free[uj[0]] = free[uj[-1]] = False  # the temporary gauge: the two end frames
 
     def samples_for(c):
         cc, vv, _, _ = cand[c]
@@ -528,17 +568,44 @@ def solve_response(frames: dict, exposures_s: Sequence[float], *, bits: int,
         return Samples(codes=z, valid=v, zmax=zmax, lo_code=int(zz.min()), hi_code=int(zz.max()))
 
     s_ref = samples_for(ref)
-    fit_ref = fit_fn(s_ref, lt_std.copy(), free)
+    if free.any():
+        # the times are estimated on the middle of the code range: the toe and shoulder,
+        # where g' is steep and the codes noisy, bias the darkest and brightest frames' times
+        # (measured: up to 5 % on a film-scan S-curve); the curve is refitted on the full
+        # range with the times fixed below
+        span = s_ref.hi_code - s_ref.lo_code
+        mlo = int(s_ref.lo_code + time_margin * span)
+        mhi = int(s_ref.hi_code - time_margin * span)
+        inr = s_ref.valid & (s_ref.codes >= mlo) & (s_ref.codes <= mhi)
+        inr &= (inr.sum(axis=1) >= 2)[:, None]
+        n_mid = inr.sum(axis=0)
+        timed = np.flatnonzero(used & (n_mid >= 200))  # frames whose time the data can tell
+        free[:] = False
+        if np.unique(np.round(lt_std[timed], 3)).size >= 3:
+            free[timed] = True
+            free[timed[0]] = free[timed[-1]] = False
+            s_mid = Samples(codes=s_ref.codes, valid=s_ref.valid, zmax=zmax, lo_code=mlo,
+                            hi_code=mhi)
+            fit_ref = fit_fn(s_mid, lt_std.copy(), free)
+            uj_t = timed
+        else:
+            fit_ref = fit_fn(s_ref, lt_std.copy(), free)
+            uj_t = uj
+    else:
+        fit_ref = fit_fn(s_ref, lt_std.copy(), free)
+        uj_t = uj
     a, gamma, series = 0.0, 1.0, ("standard" if not std_is_nom else "given")
     lt_fit = fit_ref.log_t
     if free.any():
-        x = lt_fit[uj]
+        x = lt_fit[uj_t]
         rms = {}
         coef = {}
-        for nm, h in (("standard", lt_std[uj]), ("nominal", lt_nom[uj])):
+        # frames weigh by their usable pixels: the gauge rests on the well-exposed ones
+        wf = np.sqrt(valid.mean(axis=0)[uj_t])
+        for nm, h in (("standard", lt_std[uj_t]), ("nominal", lt_nom[uj_t])):
             Amat = np.c_[np.ones_like(h), h]
-            cf, *_ = np.linalg.lstsq(Amat, x, rcond=None)
-            rms[nm] = float(np.sqrt(np.mean((x - Amat @ cf) ** 2)))
+            cf, *_ = np.linalg.lstsq(Amat * wf[:, None], x * wf, rcond=None)
+            rms[nm] = float(np.sqrt(np.sum(wf ** 2 * (x - Amat @ cf) ** 2) / np.sum(wf ** 2)))
             coef[nm] = cf
         if not std_is_nom and rms["nominal"] < 0.5 * rms["standard"] and rms["standard"] > 0.005:
             series = "nominal"
@@ -563,25 +630,40 @@ def solve_response(frames: dict, exposures_s: Sequence[float], *, bits: int,
     lt_final = (lt_fit - a) / gamma
     hyp = lt_nom if series == "nominal" else lt_std
     lt_final[~used] = hyp[~used]
+    untimed = np.setdiff1d(uj, uj_t)
+    if free.any() and untimed.size:
+        lt_final[untimed] = hyp[untimed]
+        notes.append("too few mid-range codes to refine the time of "
+                     + ", ".join(n_sorted[j] for j in untimed) + f"; kept on the {series} series")
     dev = lt_final - hyp
-    for j in uj:
+    for j in uj_t:
         if abs(dev[j]) > _HALF_STOP:
             raise ResponseError(f"bracket: {n_sorted[j]} is given as {_fmt_s(t_sorted[j])} but "
                                 f"the data put it at {_fmt_s(float(np.exp(lt_final[j])))}: a "
                                 "frame out of order or a wrong exposure_s")
 
-    if free.any() and snap_tolerance > 0:
-        worst = float(np.max(np.abs(dev[uj])))
-        if worst <= snap_tolerance:
+    if free.any():
+        worst = float(np.max(np.abs(dev[uj_t])))
+        if snap_tolerance > 0 and worst <= snap_tolerance:
             notes.append(f"exposure times snapped to the {series} series (the data put every "
                          f"frame within {100 * worst:.1f} % of it; tolerance "
                          f"{100 * snap_tolerance:.1f} %)")
             lt_final = hyp.copy()
             fit_ref = fit_fn(s_ref, lt_final.copy(), np.zeros(P, dtype=bool))
             a, gamma = 0.0, 1.0
+        elif worst > plausible_deviation:
+            notes.append(f"exposure times kept on the {series} series: the free fit put a frame "
+                         f"{100 * worst:.1f} % off it, more than a shutter or lamp plausibly "
+                         f"errs ({100 * plausible_deviation:.0f} %); the data (dark or few "
+                         "usable pixels) cannot refine them")
+            lt_final = hyp.copy()
+            fit_ref = fit_fn(s_ref, lt_final.copy(), np.zeros(P, dtype=bool))
+            a, gamma = 0.0, 1.0
         else:
             notes.append(f"exposure times refined: the data put frames up to {100 * worst:.1f} % "
                          f"off the {series} series (flicker or a non-standard shutter)")
+            fit_ref = fit_fn(s_ref, lt_final.copy(), np.zeros(P, dtype=bool))
+            a, gamma = 0.0, 1.0
 
     def curve_of(fitres, lo_c, hi_c, shift, scale):
         codes_all = np.arange(zmax + 1, dtype=np.float64)
@@ -812,7 +894,7 @@ def read_response_csv(path) -> ResponseCurve:
 
 def pair_consistency(frames: Sequence[np.ndarray], exposures_s: Sequence[float],
                      linearize: Callable[[np.ndarray], np.ndarray], *, bits: int,
-                     lo_frac: float = 0.05, hi_frac: float = 0.95,
+                     lo_frac: float = 0.1, hi_frac: float = 0.9,
                      min_pixels: int = 200) -> list[tuple[int, int, float, int]]:
     """Median log-ratio error of consecutive frames, linearised: a check that needs no truth.
 

@@ -1,0 +1,92 @@
+"""The response stage on real brackets (../shared/real/brackets): self-consistency.
+
+No true curve is known for a real camera, but one check needs none: linearised with the
+recovered curve, frames i and i+1 must differ by their exposure ratio on pixels well
+exposed (codes 10–90 %) in both. We measure the median log-ratio error of each pair.
+
+Measured (benchmarks/bench_response.py prints them with OpenCV's beside):
+- canon-5d2-exif (3 frames, 1/8, 1, 8 s): worst pair well under 1 % — asserted < 2 %.
+- memorial (16 PNG frames, a black pedestal at code ~18, the shortest frames nearly black)
+  and canon-s3-exif (4 frames 6–10× apart, 15 s with the camera's own long-exposure
+  processing): worst pair above 2 % (the data are not consistent with one curve at any set
+  of times our fit finds) — marked xfail with the reason, so a fix shows up as XPASS.
+"""
+
+from __future__ import annotations
+
+import glob
+from fractions import Fraction
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from measure.response import pair_consistency, solve_response
+
+pytestmark = pytest.mark.real
+
+TARGET = 0.02  # worst pair median log-ratio error (issue 3)
+
+
+def _exif_time_s(path) -> float:
+    import exifread
+
+    with open(path, "rb") as fh:
+        tags = exifread.process_file(fh, details=False)
+    v = tags["EXIF ExposureTime"].values[0]
+    return float(v.num) / float(v.den)
+
+
+def _load(real_dir: Path, name: str):
+    d = real_dir / "brackets" / name
+    if name == "memorial":
+        files = sorted(glob.glob(str(d / "*.png")))
+        times = [float(Fraction(x)) for x in (d / "shutter_times.txt").read_text().split()]
+    else:
+        files = sorted(glob.glob(str(d / "*.jpg")))
+        times = [_exif_time_s(f) for f in files]
+    if not files:
+        pytest.skip(f"no frames in {d}")
+    imgs = [cv2.imread(f, cv2.IMREAD_COLOR) for f in files]
+    frames = {"green": [i[..., 1] for i in imgs]}
+    return frames, times, [Path(f).name for f in files]
+
+
+def _worst(real_dir, name):
+    frames, times, names = _load(real_dir, name)
+    curve = solve_response(frames, times, bits=8, names=names)
+    lo, hi = curve.valid_range["green"]
+    e = curve.exposure["green"][lo:hi + 1]
+    assert np.all(np.diff(e) >= 0)
+    pc = pair_consistency(frames["green"], curve.exposures_refined_s, curve.linearize, bits=8)
+    assert pc, "no pair of frames has pixels well exposed in both"
+    return max(abs(err) for *_, err, _ in pc), curve
+
+
+def test_canon_5d2_self_consistent(real_dir):
+    worst, curve = _worst(real_dir, "canon-5d2-exif")
+    assert worst < TARGET, worst
+    assert len(curve.exposures_refined_s) == 3
+
+
+@pytest.mark.xfail(reason="measured worst pair ~8 % (the near-black 1/1024 s frame) and "
+                          "3-4 % elsewhere: target < 2 % not met yet", strict=False)
+def test_memorial_self_consistent(real_dir):
+    worst, _ = _worst(real_dir, "memorial")
+    assert worst < TARGET, worst
+
+
+@pytest.mark.xfail(reason="measured worst pair ~17 % (2.5 s / 15 s): target < 2 % not met",
+                   strict=False)
+def test_canon_s3_self_consistent(real_dir):
+    worst, _ = _worst(real_dir, "canon-s3-exif")
+    assert worst < TARGET, worst
+
+
+def test_real_brackets_parse(real_dir):
+    """Times from the text file (longest first, fractions) and from EXIF are read right."""
+    _, t_mem, _ = _load(real_dir, "memorial")
+    assert t_mem[0] == 32.0 and t_mem[-1] == pytest.approx(1 / 1024) and len(t_mem) == 16
+    _, t_5d, _ = _load(real_dir, "canon-5d2-exif")
+    assert t_5d == pytest.approx([1 / 8, 1.0, 8.0])
