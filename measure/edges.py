@@ -3,16 +3,17 @@
 Every black/white transition of the tape is located by fitting a model of the blurred
 step to the plane's own pixels (no interpolated profile, no threshold crossing):
 
-    I(s, t) = a + g·(s − s_c)/h_w + b·B(s − s0 − λ·t − κ·t²; w, A)
+    I(s, t) = [a + b·B(s − s0 − λ·t − κ·t²; w, A)]·(1 + g·(s − s_c)/h_w)
 
 where (s, t) are a pixel centre's coordinates along and across the tape line (sensor px),
 ``B(u; w, A) = (1/A)∫_{u−A/2}^{u+A/2} erf(v / (√2·w)) dv`` is a Gaussian-blurred unit step
 integrated over the pixel's footprint A (the plane's step, sensor px) in closed form,
-``a, b, g`` are the levels and a linear shading slope across the window of half-width
-``h_w``, ``w`` the blur and ``s0`` the edge's crossing of the tape's mid-line. The tape's
-vertical edges are images of vertical world lines: they cross the mid-line perpendicularly
-but bend away from it, so the crossing s0 is extrapolated to t = 0 with the quadratic term
-``κ·t²`` rather than averaged over the rows (λ absorbs a small error in the line's roll).
+``a, b`` are the levels and ``g`` the lens's falloff (multiplicative, linear) across the
+window of half-width ``h_w``, ``w`` the blur and ``s0`` the edge's crossing of the tape's
+mid-line. The tape's vertical edges are images of vertical world lines: they cross the
+mid-line perpendicularly but bend away from it, so the crossing s0 is extrapolated to
+t = 0 with the quadratic term ``κ·t²`` rather than averaged over the rows (λ absorbs a
+small error in the line's roll).
 κ changes smoothly along the tape: it is fitted per edge first, then replaced by a robust
 smooth trend κ(s) over all edges and the edges refitted with it fixed (the same result
 with a much smaller variance of s0).
@@ -50,7 +51,8 @@ _SQRT2_PI = np.sqrt(2.0 / np.pi)
 _ROW_FRACTION = 0.8        # rows used: |t| ≤ this × the tape's half-height (away from borders)
 _PROFILE_FRACTION = 0.6    # rows averaged for detection
 _MIN_EDGES = 6             # fewer accepted edges than this: no tape
-_LEVEL_TOL_LOG = 0.25      # |log bright level − its trend| above this (or 5 MAD): not the tape
+_LEVEL_TOL_LOG = 0.7       # |log bright level − its trend| above this (or 5 MAD): not the tape
+                           # (loose: a steep falloff knee near the stop bends the trend)
 _RATIO_TOL = 0.05          # |dark/bright − its trend| above this (or 5 MAD): not the tape
 _MAX_SIGMA_PX = 0.5        # edges less certain than this are dropped
 
@@ -174,7 +176,7 @@ def _steps(u, w, foot):
     return big_b, (ep - em) / foot, _SQRT2_PI * (gp - gm) / foot
 
 
-def _model_and_jac(p, s, t, sc, hw, foot, s_prev, s_next):
+def _model_and_jac(p, s, t, sc, hw, foot, s_prev, s_next, mult):
     """Model and Jacobian, batched. ``p`` shape (E, 7): s0, λ, log w, a, b, g, κ; s, t
     shape (E, n). The neighbouring edges (opposite polarity, at the fixed positions
     ``s_prev``, ``s_next``, shape (E,)) are part of the model, so their blur tails inside
@@ -183,25 +185,40 @@ def _model_and_jac(p, s, t, sc, hw, foot, s_prev, s_next):
     w = np.exp(lw)
     bend = lam * t + kap * t * t
     b0, d0, w0 = _steps(s - s0 - bend, w, foot)
-    bp, _dp, wp = _steps(s - s_prev[:, None] - bend, w, foot)
-    bn, _dn, wn = _steps(s - s_next[:, None] - bend, w, foot)
-    shape_ = b0 - bp - bn
+    # the neighbours: +1 and −1 far away; computed only where their tails reach the window
+    shape_ = b0.copy()
+    wsum = w0.copy()
+    near = hw < 4.5 * w[:, 0] + foot
+    if near.any():
+        wn_ = w[near]
+        bp, _dp, wp = _steps(s[near] - s_prev[near, None] - bend[near], wn_, foot)
+        bn, _dn, wn = _steps(s[near] - s_next[near, None] - bend[near], wn_, foot)
+        shape_[near] = b0[near] - bp - bn
+        wsum[near] = w0[near] - wp - wn
     x = (s - sc[:, None]) / hw[:, None]
-    model = a + g * x + b * shape_
-    cols = [-b * d0, -b * d0 * t, b * (w0 - wp - wn) * w, np.ones_like(s), shape_, x,
-            -b * d0 * t * t]
+    # the lens's falloff multiplies the pattern: levels × (1 + g·x), not levels + g·x (an
+    # additive slope would leave a V-shaped misfit that pulls s0 where the falloff is steep)
+    # (windows narrower than 4 plane pixels cannot tell the falloff's product term from the
+    # step, and take the additive slope: ``mult`` 0)
+    m = mult[:, None]
+    shade = 1.0 + m * g * x
+    pattern = a + b * shape_
+    model = pattern * shade + (1.0 - m) * g * x
+    cols = [-b * d0 * shade, -b * d0 * t * shade, b * wsum * w * shade, shade,
+            shape_ * shade, (m * pattern + 1.0 - m) * x, -b * d0 * t * t * shade]
     return model, np.stack(cols, axis=-1)
 
 
-def _fit_batch(p0, s, t, z, wt, sc, hw, foot, s_prev, s_next, free, n_iter=30):
+def _fit_batch(p0, s, t, z, wt, sc, hw, foot, s_prev, s_next, free, n_iter=30, mult=None):
     """Levenberg–Marquardt over a batch of edges, for the parameters ``free`` (indices into
     s0, λ, log w, a, b, g, κ; the others stay at ``p0``). Returns (p, cov, rss, dof, ok)
     with ``cov`` over the free parameters."""
     p = p0.copy()
+    mult = np.ones(p.shape[0]) if mult is None else mult
     free = list(free)
     n_par = len(free)
     mu = np.full(p.shape[0], 1e-3)
-    model, jac = _model_and_jac(p, s, t, sc, hw, foot, s_prev, s_next)
+    model, jac = _model_and_jac(p, s, t, sc, hw, foot, s_prev, s_next, mult)
     res = (z - model) * wt
     cost = np.einsum("en,en->e", res, res)
     eye = np.eye(n_par)
@@ -225,7 +242,7 @@ def _fit_batch(p0, s, t, z, wt, sc, hw, foot, s_prev, s_next, free, n_iter=30):
         dp[:, 0] = np.clip(dp[:, 0], -0.5 * hw, 0.5 * hw)
         dp[:, 2] = np.clip(dp[:, 2], -1.0, 1.0)
         p_new = p + dp
-        m_new, j_new = _model_and_jac(p_new, s, t, sc, hw, foot, s_prev, s_next)
+        m_new, j_new = _model_and_jac(p_new, s, t, sc, hw, foot, s_prev, s_next, mult)
         r_new = (z - m_new) * wt
         c_new = np.einsum("en,en->e", r_new, r_new)
         better = np.isfinite(c_new) & (c_new <= cost)
@@ -344,6 +361,25 @@ def _neighbours(s, sign):
     prev[1:][sign[:-1] == sign[1:]] = -far
     nxt[:-1][sign[1:] == sign[:-1]] = far
     return prev, nxt
+
+
+def _running_line(s, y, half):
+    """Each y predicted from a straight line through its ±half neighbours (itself left out;
+    the median of the two-point slopes through the neighbours' median, robust to one or
+    two occluded neighbours)."""
+    n = y.size
+    out = np.empty(n)
+    for i in range(n):
+        j = np.r_[max(0, i - half):i, i + 1:min(n, i + half + 1)]
+        if j.size < 2:
+            out[i] = y[j].mean() if j.size else y[i]
+            continue
+        sm, ym = np.median(s[j]), np.median(y[j])
+        ds = s[j] - sm
+        ok = np.abs(ds) > 1e-9
+        slope = float(np.median((y[j][ok] - ym) / ds[ok])) if ok.any() else 0.0
+        out[i] = ym + slope * (s[i] - sm)
+    return out
 
 
 def _running_median(x, half):
@@ -489,8 +525,9 @@ def find_edges(plane, geometry: ImageGeometry, *, image: str = "mapping/m00.jpg"
     Zn = Z / scale
     p0 = start(S, Zn, W, sign, s_det)
     s_prev, s_next = _neighbours(s_det, sign)
+    mult = (hw >= 4.0 * step).astype(float)
     p1, cov1, _rss1, _dof1, ok1 = _fit_batch(p0, S, T, Zn, W, s_det, hw, foot, s_prev, s_next,
-                                             free=range(7))
+                                             free=range(7), mult=mult)
     sig_k = np.sqrt(np.abs(cov1[:, 6, 6]))
     sig_w = np.sqrt(np.abs(cov1[:, 2, 2]))
     good1 = ok1 & (frac >= 0.8) & (np.abs(p1[:, 0] - s_det) < 0.5 * hw) & \
@@ -517,12 +554,12 @@ def find_edges(plane, geometry: ImageGeometry, *, image: str = "mapping/m00.jpg"
     Zn = Z / scale
     p0 = start(S, Zn, W, sign, s_c)
     p0[good1, :6] = p1[good1, :6]
-    p0[good1, 3] = p1[good1, 3] + p1[good1, 5] * (s_det[good1] - s_c[good1]) / hw[good1]
+    # (a start only: the shading slope refers to the old window centre)
     p0[:, 2] = lw_all
     p0[:, 6] = kap_all
     s_prev, s_next = _neighbours(s_c, sign)
     p2, cov2, rss2, _dof2, ok2 = _fit_batch(p0, S, T, Zn, W, s_c, hw, foot, s_prev, s_next,
-                                            free=(0, 1, 3, 4, 5))
+                                            free=(0, 1, 3, 4, 5), mult=mult)
     s0 = p2[:, 0]
     sig = np.sqrt(np.abs(cov2[:, 0, 0]))
     wfit = np.exp(p2[:, 2])
@@ -560,7 +597,7 @@ def find_edges(plane, geometry: ImageGeometry, *, image: str = "mapping/m00.jpg"
         lh = np.log(np.maximum(lv_hi[idx], 1e-30))
         off = np.zeros(s0.size, bool)
         dq = q_db - _running_median(q_db, half)
-        dl = lh - _running_median(lh, half)
+        dl = lh - _running_line(s0[idx], lh, half)
         tol_q = max(_RATIO_TOL, 5 * 1.4826 * float(np.median(np.abs(dq))))
         tol_l = max(_LEVEL_TOL_LOG, 5 * 1.4826 * float(np.median(np.abs(dl))))
         off[idx] = (np.abs(dq) > tol_q) | (np.abs(dl) > tol_l)
