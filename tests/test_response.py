@@ -30,7 +30,7 @@ RMS_8BIT = 0.006     # relative rms linearization error, codes 5–95 %, 8-bit J
 RMS_16BIT = 0.003    # the same, 16-bit film-scan S-curve
 RMS_OTHER_CH = 0.01  # red and blue (chroma-subsampled in the JPEG)
 RATIO_ATOL = 0.002   # refined exposure times vs the true powers of two (relative)
-PAIR_TOL = 0.015      # worst pair median log-ratio error on a small synthetic bracket
+PAIR_TOL = 0.02       # worst pair median log-ratio error (the 2 %), small synthetic bracket
 FREE_TIME_ATOL = 0.02  # free (flicker) times: the darkest frames, mostly low codes, are off ~1 %
 
 

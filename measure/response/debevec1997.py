@@ -99,8 +99,9 @@ def fit(samples: Samples, log_t: np.ndarray, free: np.ndarray, *, n_segments: in
     free : ndarray, shape (P,), bool
         Which times to estimate. At least two must be pinned (the gauge of the problem).
     n_segments : int, optional
-        Spline segments (default 10: JPEG artefacts put wiggles into more flexible curves;
-        measured on synthetic brackets, see benchmarks/bench_response.py).
+        Spline segments (default 8 for 8-bit codes, 10 for deeper ones: JPEG artefacts put
+        wiggles into more flexible curves; on six synthetic JPEG brackets 8 segments gave
+        0.33–0.42 % rms, 10 gave 0.33–0.54 %, 16 gave 0.38–0.67 %).
     smoothing : float
         Weight of the second-difference penalty on the spline coefficients, relative to the
         mean data weight per coefficient.
@@ -124,7 +125,7 @@ def fit(samples: Samples, log_t: np.ndarray, free: np.ndarray, *, n_segments: in
     fidx = np.flatnonzero(free)
     nf = fidx.size
 
-    nseg = n_segments or 10
+    nseg = n_segments or (8 if zmax <= 255 else 10)
     s_lo, s_hi = float(_warp(lo, zmax)), float(_warp(hi, zmax))
     inner = np.linspace(s_lo, s_hi, nseg + 1)
     knots = np.r_[[s_lo] * 3, inner, [s_hi] * 3]
