@@ -96,8 +96,8 @@ class IlluminationProfile:
         ``{"80": estimate, ...}`` at the requested angles; None beyond ``reach_deg``.
     left_right_difference : dict[str, dict | None]
         Estimates of F_left − F_right at the requested angles (None beyond either reach).
-    wall : WallMap
-        The wall's estimated relative radiance.
+    wall : WallMap or None
+        The wall's estimated relative radiance (None for an uncorrected result).
     gains : ndarray, shape (N,)
         Per-image gains g_i (geometric mean 1).
     table : pandas.DataFrame
@@ -125,7 +125,7 @@ class IlluminationProfile:
     reach_deg: float
     at_angles: dict
     left_right_difference: dict
-    wall: WallMap
+    wall: WallMap | None
     gains: np.ndarray
     table: pd.DataFrame
     block: dict
@@ -975,7 +975,7 @@ def fit_illumination(planes: Sequence, rotations_rad: Sequence[float], camera, *
         notes.append("left/right halves not fitted: one half has too few usable pixels")
 
     gains = _gains(fit, used, n_img)
-    wall = _wall_map(fit, s_fit) if corrected else _empty_wall()
+    wall = _wall_map(fit, s_fit) if corrected else None
     t_total = time.perf_counter() - t0
 
     table = pd.DataFrame({"theta_deg": grid_deg, "value": F_hat[:ng],
@@ -1075,7 +1075,3 @@ def _wall_map(fit: _Fit, s: _Samples, step_deg: float = 1.0) -> WallMap:
     w = np.exp(logw)
     w = np.where(seen, w / np.median(w[seen]), np.nan)
     return WallMap(np.degrees(psi), np.degrees(el), w)
-
-
-def _empty_wall() -> WallMap:
-    return WallMap(np.zeros(0), np.zeros(0), np.zeros((0, 0)))

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import pytest
+from scipy.ndimage import gaussian_filter
 from scipy.special import erfc
 
 from measure import synth as S
@@ -56,7 +57,7 @@ def _wall(v, seed, amp):
 
 
 def render(cam, size, pans, *, lens=LENS, seed=0, amp=0.2, flicker=0.03, noise=0.003,
-           blur_px=0.8, decentre_px=0.0, specks=0, raw=True):
+           blur_px=0.8, stop_blur_px=0.0, decentre_px=0.0, specks=0, raw=True):
     """Linear green planes of a gray wall (raw-like: half-resolution green plane)."""
     rng = np.random.default_rng(seed)
     w, h = size
@@ -71,7 +72,10 @@ def render(cam, size, pans, *, lens=LENS, seed=0, amp=0.2, flicker=0.03, noise=0
     th_f = theta_from_radius(np.hypot(ux - decentre_px, uy), cam.f_px, cam.alpha)
     F = np.nan_to_num(lens.relative_illumination(np.nan_to_num(th_f, nan=3.0)), nan=0.0)
     r_stop = radius(math.radians(lens.field_stop_deg), cam.f_px, cam.alpha)
-    T = 0.5 * erfc((r - r_stop) / (math.sqrt(2) * blur_px)) + 0.002
+    if stop_blur_px > 0:      # a soft field stop (out of focus), besides the PSF
+        T = 0.5 * erfc((r - r_stop) / (math.sqrt(2) * stop_blur_px))
+    else:
+        T = (r <= r_stop).astype(float)
     fwd, left, up = d[..., 2], -d[..., 0], -d[..., 1]
     planes, gains = [], []
     for p in pans:
@@ -79,7 +83,9 @@ def render(cam, size, pans, *, lens=LENS, seed=0, amp=0.2, flicker=0.03, noise=0
         v = np.stack([c * fwd - s * left, s * fwd + c * left, up], axis=-1)
         g = 1 + rng.uniform(-flicker, flicker)
         E = 0.5 * _wall(v, seed, amp) * F * T * g
-        E = np.where(np.isfinite(E), E, 0.001)
+        E = np.where(np.isfinite(E), E, 0.0)
+        # the lens's PSF blurs the whole image (the field stop's ring included)
+        E = gaussian_filter(E, blur_px / step, mode="nearest") + 0.001
         for _ in range(specks):
             cy, cx = rng.integers(0, E.shape[0]), rng.integers(0, E.shape[1])
             m = (yy - cy) ** 2 + (xx - cx) ** 2 < rng.uniform(1, 4) ** 2
@@ -189,7 +195,7 @@ def test_inputs_not_modified():
 def test_blurred_field_stop_ring_is_not_falloff():
     cam, size = _camera(scale=0.5)
     pans = (-60, -30, 0, 30, 60)
-    planes, _ = render(cam, size, pans, seed=2, blur_px=4.0)
+    planes, _ = render(cam, size, pans, seed=2, stop_blur_px=4.0)
     prof = fit_illumination(planes, np.radians(pans), cam, fit_halves=False)
     assert prof.diagnostics["margin_px"] > 8.0          # ~2.9 σ of the measured blur
     assert prof.reach_deg < LENS.field_stop_deg - 0.5
@@ -246,6 +252,7 @@ def test_single_image_uncorrected_is_labelled(small):
     cam, planes = small
     prof = fit_illumination(planes[:1], [0.0], cam, allow_uncorrected=True)
     assert prof.corrected is False
+    assert prof.wall is None
     assert prof.block["corrected"] is False
     assert "uncorrected" in prof.block["method"]
     assert any("UNCORRECTED" in n for n in prof.notes)
