@@ -8,8 +8,9 @@ Measured (benchmarks/bench_response.py prints them with OpenCV's beside):
 - canon-5d2-exif (3 frames, 1/8, 1, 8 s): worst pair well under 1 % — asserted < 2 %.
 - memorial (16 PNG frames, a black pedestal at code ~18, the shortest frames nearly black)
   and canon-s3-exif (4 frames 6–10× apart, 15 s with the camera's own long-exposure
-  processing): worst pair above 2 % (the data are not consistent with one curve at any set
-  of times our fit finds) — marked xfail with the reason, so a fix shows up as XPASS.
+  processing): worst pair above 2 % for every method tried, OpenCV's included (the data are
+  not consistent with one curve at the times our fit finds) — marked xfail with the
+  reason, so a fix shows up as XPASS.
 """
 
 from __future__ import annotations
@@ -77,7 +78,8 @@ def test_memorial_self_consistent(real_dir):
     assert worst < TARGET, worst
 
 
-@pytest.mark.xfail(reason="measured worst pair ~17 % (2.5 s / 15 s): target < 2 % not met",
+@pytest.mark.xfail(reason="measured worst pair ~21 % (1/4 s / 2.5 s; OpenCV 40 %): target "
+                          "< 2 % not met",
                    strict=False)
 def test_canon_s3_self_consistent(real_dir):
     worst, _ = _worst(real_dir, "canon-s3-exif")

@@ -27,8 +27,20 @@ two hypotheses for the true times, each up to the ambiguity (an affine map of ln
 
 The standard series is taken unless the nominal times fit the measured pattern clearly
 better (half the rms and more than 0.5 % rms). The chosen hypothesis fixes γ and the offset
-(least squares over all frames); the refined times are the data's, in that gauge, and both
-are reported. Why this and not the nominal times as a prior: the span of the nominal series
+(least squares over the frames, weighted by their usable pixels). Then:
+
+- every frame within ``snap_tolerance`` (8 %) of the series: the times are **snapped** to
+  it and the curve refitted with them fixed. 8 % because the free times of the darkest
+  frames (mostly toe codes) carry a measured bias of up to ~5 % (film-scan S-curve), so
+  smaller deviations are no evidence against the series, while a rounded dial speed
+  (1/15 → 1/16 s) is 6.7 % and is caught by the pattern test above, not by this one;
+- a frame beyond half a stop: ResponseError (out of order or mislabelled);
+- a frame beyond ``plausible_deviation`` (10 %): the times stay on the series, noted;
+- otherwise the data's times are kept (lamp flicker), noted, and the curve refitted.
+
+Nominal, standard and refined times are all reported.
+
+Why this and not the nominal times as a prior: the span of the nominal series
 is itself wrong (1/2 … 1/250 s is 125×, the shutter gives 128×), and γ is set by the span:
 using nominal times would bend the curve by up to 2 % over its range. With two frames, or
 two distinct times, no pattern can be measured: the standard series is used, and noted.
