@@ -55,6 +55,7 @@ _LEVEL_TOL_LOG = 0.7       # |log bright level − its trend| above this (or 5 M
                            # (loose: a steep falloff knee near the stop bends the trend)
 _RATIO_TOL = 0.05          # |dark/bright − its trend| above this (or 5 MAD): not the tape
 _MAX_SIGMA_PX = 0.5        # edges less certain than this are dropped
+_SIGMA_RATIO = 5.0         # ... and those this much less certain than their neighbours
 
 
 @dataclass(frozen=True)
@@ -602,6 +603,15 @@ def find_edges(plane, geometry: ImageGeometry, *, image: str = "mapping/m00.jpg"
         tol_l = max(_LEVEL_TOL_LOG, 5 * 1.4826 * float(np.median(np.abs(dl))))
         off[idx] = (np.abs(dq) > tol_q) | (np.abs(dl) > tol_l)
         flag(off, "levels unlike the tape's squares (occluded?)")
+        # a tape edge fits about as well as its neighbours; a boundary of some other object
+        # next to a square (a board, a cable) fits the step model far worse
+        cand = reasons == ""
+        idx = np.nonzero(cand)[0]
+        if idx.size >= 5:
+            sig_tr = _running_median(sig[idx], 4)
+            bad = np.zeros(s0.size, bool)
+            bad[idx] = sig[idx] > _SIGMA_RATIO * sig_tr
+            flag(bad, "fits far worse than its neighbours")
     keep = reasons == ""
     for v, why in zip(s0[~keep], reasons[~keep], strict=True):
         rejected_s.append(float(v))

@@ -214,3 +214,23 @@ def test_frame_edges_give_no_edges(frames):
     assert float(np.sqrt(np.mean(err ** 2))) <= RMS_TOL_PX["tiff16"]
     inside = tr[(tr.x_px > j0 + 8) & (tr.x_px < j0 + w - 9)]
     assert es.n >= len(inside) - 2
+
+
+def test_one_side_of_the_tape_only(frames):
+    """The tape covered left of the centre (a gray board): the line and the right-hand edges
+    are still found, nothing on the covered side."""
+    lens, camera, scene = CASES["tiff16"]
+    pl, _g = frames["tiff16"]
+    data = np.array(pl.data, dtype=np.float32)
+    cam = S.camera_model(lens, camera)
+    yy, xx = np.mgrid[0:data.shape[0], 0:data.shape[1]]
+    cover = (xx < cam.centre_x_px - 20) & (np.abs(yy - cam.centre_y_px) < 60)
+    data[cover] = 0.25 * np.nanmax(data)
+    mod = Plane(data, None, 0.0, 0.0, 1.0)
+    g = find_geometry(mod, width_px=camera.width_px, height_px=camera.height_px)
+    assert abs(math.degrees(g.roll_rad - cam.roll_rad)) < 0.05
+    es = find_edges(mod, g)
+    err, tr, _j = edge_errors(es, lens, camera, scene)
+    assert np.abs(err).max() <= MAX_TOL_PX
+    assert np.all(es.xy_px()[:, 0] > cam.centre_x_px - 20)
+    assert es.n >= int((tr.x_px > cam.centre_x_px - 10).sum()) - MISSED_MAX
