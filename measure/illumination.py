@@ -53,6 +53,7 @@ _Z95 = 1.959964
 # uniform wall and plain least squares). The σ is scaled by this factor, which the
 # coverage test (tests, slow) and the benchmark validate on other walls and formats.
 _SANDWICH_INFLATION = 1.4
+_PLACE_PX = 0.1            # uncertainty of a sample's radius (sensor px): a systematic σ
 
 
 # --------------------------------------------------------------------------- results
@@ -744,7 +745,17 @@ def _blur_bias(design: _Design, beta: np.ndarray, theta: np.ndarray, camera,
     # with F = exp f: F_θ/F = f′, F_θθ/F = f″ + f′²; in the image F_r = F_θ/r′ and
     # F_rr = (F_θθ − F_θ·r″/r′)/r′²; the 2-D Laplacian of a radial F is F_rr + F_r/r
     lap = ((f2 + f1 * f1) - f1 * r2 / r1) / (r1 * r1) + f1 / (r1 * r)
-    return np.nan_to_num(0.5 * sigma_px ** 2 * np.abs(lap))
+    smooth = 0.5 * sigma_px ** 2 * np.abs(lap)
+    # a bend sharper than the PSF (a kink in slope Δs per px) is blurred by up to
+    # Δs·σ/√(2π); Δs is the change of the fitted slope over ±2σ
+    w = 2.0 * sigma_px / r1
+    hi = np.clip(th + w, design.t_f[0], design.t_f[-1])
+    lo = np.clip(th - w, design.t_f[0], design.t_f[-1])
+    slope = lambda t: spl.derivative(1)(t) / radius_derivative(t, camera.f_px, camera.alpha)  # noqa: E731
+    kink = np.abs(slope(hi) - slope(lo)) * sigma_px / math.sqrt(2 * math.pi)
+    # and a bin's place is uncertain by ~0.1 px (bin centroids, the mapping's centre)
+    place = np.abs(f1 / r1) * _PLACE_PX
+    return np.nan_to_num(np.hypot(np.maximum(smooth, kink), place))
 
 
 # --------------------------------------------------------------------------- public
