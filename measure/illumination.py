@@ -15,14 +15,21 @@ least squares with a Cauchy loss (specks, reflections, glare) and a light second
 penalty on the spline coefficients. A second fit gives the left and right halves of the
 picture each their own falloff; their difference reveals a decentred or tilted lens.
 
-Intervals come from a wild cluster bootstrap of the linearised problem: residual scores
-are summed over tiles of each image (so spatially correlated misfit counts once per tile),
-flipped with random signs and mapped through the inverse normal matrix; each draw gives
-a curve F. Coverage is validated on seeded synthetic sessions (tests, benchmark).
+Intervals come from the linearised problem: a two-way cluster-robust (sandwich) covariance
+over image tiles and wall patches, scaled by a factor calibrated on seeded synthetic
+sessions (the sandwich has fewer clusters than the model has coefficients), plus two
+systematic terms: the PSF's blur of sharp bends of F (σ from the field stop's edge) and a
+0.1 px uncertainty of each sample's radius. Coverage is checked on seeded synthetic
+sessions (tests, slow; benchmarks/bench_illumination.py).
 
-Dark pixels (the field stop and beyond) are masked with a margin, so the blurred ring of
-the field stop is never taken as falloff; ``reach_deg`` is the largest field angle actually
-measured, and angles beyond it are reported as null, never extrapolated.
+Sampling: pixels are averaged over square blocks inside the field, and over thin polar
+bins (1 px deep) in the last degrees before its edge, where fisheye falloff bends fastest;
+there the falloff spline has knots every 0.25°, elsewhere every 4° (on whole degrees).
+
+Dark pixels (the field stop and beyond) are masked with a margin measured from the pooled
+radial profile (a smooth trend times a blurred step is fitted at the edge), so the blurred
+ring of the field stop is never taken as falloff; ``reach_deg`` is the largest field angle
+actually measured, and angles beyond it are reported as null, never extrapolated.
 """
 
 from __future__ import annotations
