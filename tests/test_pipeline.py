@@ -1,0 +1,155 @@
+"""The orchestrator end to end on small rendered sessions: contract, cache, skips, errors."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from measure import pipeline
+from measure.errors import MeasureError
+from measure.synth import Camera, Lens, Scene, make_session
+
+SMALL = dict(width_px=640, height_px=420, pixel_pitch_mm=0.0118 * 3.1, supersample=3)
+
+
+def _tree_hashes(root: Path) -> dict[str, str]:
+    return {p.relative_to(root).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="session")
+def session_dir(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("pipeline") / "small-f5.6"
+    make_session(root, lens=Lens(field_stop_deg=94.0), camera=Camera(capture="jpeg", **SMALL),
+                 scene=Scene(),
+                 mapping_pans_deg=(0.0,), illumination_pans_deg=(-40, -20, 0, 20, 40), seed=3)
+    return root
+
+
+@pytest.fixture(scope="session")
+def first_run(session_dir, tmp_path_factory):
+    before = _tree_hashes(session_dir)
+    out = tmp_path_factory.mktemp("out") / "r"
+    res = pipeline.run(session_dir, out=out)
+    return res, before
+
+
+def test_run_follows_the_contract(first_run, session_dir):
+    res, _ = first_run
+    assert res.exit_code == 0, res.error_line
+    doc = json.loads((res.out_dir / "results.json").read_text())
+    assert doc["schema"] == "measure.results/1"
+    assert set(doc["stages"]) == {"ingest", "response", "mapping", "illumination", "report"}
+    assert all(v in ("ran", "cached") or v.startswith("skipped") for v in doc["stages"].values())
+    for key in ("name", "lens", "camera", "f_number", "pixel_pitch_mm"):
+        assert key in doc["session"]
+    m = doc["mapping"]
+    for key in ("focal_length_mm", "alpha", "c_mm", "compression_90", "edges_used",
+                "edge_residual_rms_px", "edges"):
+        assert key in m, key
+    for e in (m["focal_length_mm"], m["alpha"], m["compression_90"]["derivative"]):
+        assert set(e) == {"value", "ci68", "ci95"}
+        assert e["ci95"][0] <= e["ci68"][0] <= e["value"] <= e["ci68"][1] <= e["ci95"][1]
+    il = doc["illumination"]
+    assert set(il["relative"]) == {"80", "88", "90", "100"}
+    assert il["relative"]["100"] is None          # the field stops at 94°
+    assert il["curve"] == "illumination.csv" and il["reach_deg"] < 95
+    assert doc["response"]["curve"] == "response.csv"
+    for name in ("report.html", "edges.csv", "illumination.csv", "response.csv"):
+        assert (res.out_dir / name).is_file(), name
+    truth = json.loads((session_dir / "truth.json").read_text())
+    assert abs(m["alpha"]["value"] - truth["mapping"]["alpha"]) < 0.02
+    assert abs(m["focal_length_mm"]["value"] / truth["mapping"]["focal_length_mm"] - 1) < 0.01
+    for a in ("80", "88", "90"):
+        assert abs(il["relative"][a]["value"] - truth["illumination"]["relative"][a]) < 0.03, a
+
+
+def test_inputs_are_never_modified(first_run, session_dir):
+    _, before = first_run
+    assert _tree_hashes(session_dir) == before
+
+
+def test_api_returns_tables(first_run):
+    res, _ = first_run
+    assert {"k", "theta_deg", "r_px", "sigma_px", "residual_px", "used"} <= set(res.edges.columns)
+    assert {"theta_deg", "value"} <= set(res.illumination_curve.columns)
+
+
+def test_rerun_is_cached_and_one_changed_image_reruns_only_illumination(first_run, session_dir,
+                                                                        tmp_path):
+    res, _ = first_run
+    again = pipeline.run(session_dir, out=res.out_dir)
+    assert again.stages["response"] == "cached"
+    assert again.stages["mapping"] == "cached"
+    assert again.stages["illumination"] == "cached"
+    assert again.timings_s["total"] < res.timings_s["total"]
+
+    copy = tmp_path / "changed"
+    shutil.copytree(session_dir, copy)
+    out = tmp_path / "out"
+    shutil.copytree(res.out_dir, out)
+    wall = sorted((copy / "illumination").iterdir())[1]
+    other = sorted((copy / "illumination").iterdir())[2]
+    wall.write_bytes(other.read_bytes())  # one illumination image changed
+    changed = pipeline.run(copy, out=out)
+    assert changed.stages["mapping"] == "cached"
+    assert changed.stages["response"] == "cached"
+    assert changed.stages["illumination"] == "ran"
+
+
+def test_corrupt_cache_is_recomputed_with_a_note(first_run, session_dir, tmp_path):
+    res, _ = first_run
+    out = tmp_path / "out"
+    shutil.copytree(res.out_dir, out)
+    for p in (out / ".cache").glob("mapping-*.pkl"):
+        p.write_bytes(b"not a pickle")
+    again = pipeline.run(session_dir, out=out)
+    assert again.stages["mapping"] == "ran"
+    assert any("unreadable" in n for n in again.results.get("notes", []))
+
+
+def test_mapping_only_session_skips_with_reasons(tmp_path):
+    root = tmp_path / "map-only"
+    # raw: the green plane is half resolution, so the squares need a larger frame
+    make_session(root, lens=Lens(), scene=Scene(), bracket=False, mapping_pans_deg=(0.0,),
+                 camera=Camera(capture="dng", width_px=1400, height_px=920,
+                               pixel_pitch_mm=0.0118 * 2000 / 1400, supersample=3),
+                 illumination_pans_deg=(), seed=1)
+    res = pipeline.run(root, out=tmp_path / "out")
+    assert res.exit_code == 0, res.error_line
+    assert res.stages["response"] == "skipped: raw files are linear"
+    assert res.stages["illumination"] == "skipped: no illumination images"
+    assert "illumination" not in res.results
+
+
+def test_illumination_without_geometry_fails_with_one_line(tmp_path):
+    root = tmp_path / "wall-only"
+    make_session(root, lens=Lens(), camera=Camera(capture="dng", **SMALL), scene=Scene(),
+                 bracket=False, mapping_pans_deg=(), illumination_pans_deg=(-20, 0, 20), seed=1)
+    res = pipeline.run(root, out=tmp_path / "out")
+    assert res.exit_code == 1
+    assert res.stages["illumination"].startswith("failed: session.toml: illumination needs")
+    assert (tmp_path / "out" / "results.json").is_file()   # what succeeded is still written
+
+
+def test_cli_bad_manifest_is_one_line_exit_2(tmp_path):
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / "session.toml").write_text("schema = 1\n[camera]\npixel_pitch_mm = -1\n")
+    proc = subprocess.run([sys.executable, "-m", "measure.cli", "run", str(tmp_path / "bad"),
+                           "--out", str(tmp_path / "o"), "--quiet"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "pixel_pitch_mm" in lines[0], proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
+def test_output_inside_session_is_refused(session_dir):
+    with pytest.raises(MeasureError, match="must not be inside the session"):
+        pipeline.run(session_dir, out=session_dir / "out")
