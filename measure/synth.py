@@ -556,7 +556,8 @@ def render_linear(kind: str, lens: Lens, camera: Camera, scene: Scene, *, pan_de
             band = _render_band(kind, lens, scene, model, a0, a1, W, s, pan, wall, sig, k_pix,
                                 halo)
             img[r0:r1] = band[r0 - a0:r0 - a0 + (r1 - r0)]
-        out[ch] = img
+        # pixels beyond the model's largest radius (f/α for α > 0) receive no light
+        out[ch] = np.nan_to_num(img, nan=0.0, posinf=0.0, neginf=0.0)
     return out
 
 
