@@ -40,7 +40,7 @@ def render_pans(lens, camera, scene, pans):
 
 def planes_from(lins, camera, scene, rng):
     """Capture one session from noise-free irradiances: linear green planes."""
-    peak = scene.light_level * scene.wall_reflectance * (1 + scene.wall_unevenness)
+    peak = max(float(np.max(lin["green"])) for lin in lins)     # exposed to 75 % of full well
     t = 0.75 * camera.full_well_e / (peak * camera.sensitivity_e)
     cal = S.response_curve_truth(camera)
     out = []

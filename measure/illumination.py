@@ -24,7 +24,7 @@ sessions (tests, slow; benchmarks/bench_illumination.py).
 
 Sampling: pixels are averaged over square blocks inside the field, and over thin polar
 bins (1 px deep) in the last degrees before its edge, where fisheye falloff bends fastest;
-there the falloff spline has knots every 0.25°, elsewhere every 4° (on whole degrees).
+there the falloff spline has knots every 0.25°, elsewhere every 2° (on whole degrees).
 
 Dark pixels (the field stop and beyond) are masked with a margin measured from the pooled
 radial profile (a smooth trend times a blurred step is fitted at the edge), so the blurred
@@ -795,7 +795,7 @@ def fit_illumination(planes: Sequence, rotations_rad: Sequence[float], camera, *
                      bin_px: float = 16.0, band_deg: float = 35.0,
                      dark_fraction: float = 0.1, margin_px: float | None = None,
                      zone_deg: float = 7.0, ring_px: float = 1.0, sector_px: float = 48.0,
-                     knot_falloff_deg: float = 4.0, knot_edge_deg: float = 0.25,
+                     knot_falloff_deg: float = 2.0, knot_edge_deg: float = 0.25,
                      edge_zone_deg: float = 6.0, knot_wall_deg: float = 8.0,
                      smooth_falloff: float = 1.0, smooth_wall: float = 1.0,
                      tile_px: float = 96.0, min_samples_at_reach: int = 20,

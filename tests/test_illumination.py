@@ -331,11 +331,11 @@ def test_synth_session_raw_green_plane():
     rng = np.random.default_rng(0)
     planes = []
     pans = (-60, -30, 0, 30, 60)
-    for p in pans:
-        lin = S.render_linear("wall", lens, camera, scene, pan_deg=p)
+    lins = [S.render_linear("wall", lens, camera, scene, pan_deg=p) for p in pans]
+    peak = max(float(np.max(lin["green"])) for lin in lins)
+    for lin in lins:
         g = 1 + rng.uniform(-scene.flicker, scene.flicker)
-        t = 0.7 * camera.full_well_e / (scene.light_level * scene.wall_reflectance * 1.2
-                                        * camera.sensitivity_e)
+        t = 0.7 * camera.full_well_e / (peak * camera.sensitivity_e)
         m = S.capture(lin, camera, exposure_s=t, rng=rng, gain=g).astype(np.float32)
         g1, g2 = m[0::2, 1::2], m[1::2, 0::2]
         wl, bl = camera.white_level, camera.black_level
