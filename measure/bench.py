@@ -206,7 +206,7 @@ def run_from_args(args) -> int:
         print(f"  one image changed      {t_one:8.2f} s  = {100 * t_one / t_cold:.1f} % of cold"
               f"  ({', '.join(f'{k}: {v}' for k, v in one.stages.items())})")
         print(f"  peak memory (cold run) {rss:8.0f} MB")
-        print(f"  default errors: " + ", ".join(f"{k} {v:.4g}" for k, v in err.items()))
+        print("  default errors: " + ", ".join(f"{k} {v:.4g}" for k, v in err.items()))
         summary = {"decode_floor_s": floor, "cold_s": t_cold, "warm_s": t_warm,
                    "one_changed_s": t_one, "peak_rss_mb": rss, "errors": err,
                    "stages_cold": cold.timings_s, "n_images": n_images, "sweeps": {}}
@@ -262,15 +262,15 @@ def _plot(summary: dict, path: Path) -> None:
 
     fams = summary["sweeps"]
     fig, axes = plt.subplots(1, len(fams), figsize=(4.2 * len(fams), 3.6), squeeze=False)
-    for ax, (fam, d) in zip(axes[0], fams.items()):
+    for ax, (fam, d) in zip(axes[0], fams.items(), strict=False):
         pts = d["points"]
         xs = [p["time_s"] for p in pts]
         ys = [p["error"].get(d["error"], math.nan) for p in pts]
         ax.scatter(xs, ys, c=["C3" if p["is_default"] else "C0" for p in pts], zorder=3)
         fr = sorted((xs[i], ys[i]) for i in d["front"])
         if fr:
-            ax.plot(*zip(*fr), "k--", lw=0.8, label="Pareto front")
-        for x, y, p in zip(xs, ys, pts):
+            ax.plot(*zip(*fr, strict=False), "k--", lw=0.8, label="Pareto front")
+        for x, y, p in zip(xs, ys, pts, strict=False):
             ax.annotate(p["setting"].replace(" (default)", "*"), (x, y), fontsize=7,
                         xytext=(3, 3), textcoords="offset points")
         ax.set_xlabel(f"{d['stage']} stage time (s)")

@@ -16,8 +16,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["radius", "radius_derivative", "theta_from_radius", "max_theta", "CameraModel",
-           "direction_from_azimuth_elevation"]
+__all__ = [
+    "CameraModel",
+    "direction_from_azimuth_elevation",
+    "max_theta",
+    "radius",
+    "radius_derivative",
+    "theta_from_radius",
+]
 
 _SERIES_Q = 1e-3  # below |q| the series is used (5 terms: error < 1e-16)
 

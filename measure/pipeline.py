@@ -16,6 +16,7 @@ handed to LibRaw), so that a cached run decides without decoding anything.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import datetime as _dt
 import hashlib
@@ -34,8 +35,14 @@ import numpy as np
 
 from measure import __version__
 from measure.errors import ImageError, MeasureError, StageError
-from measure.results import (SCHEMA, atomic_write_bytes, atomic_write_csv, atomic_write_json,
-                             atomic_write_text, dumps_json)
+from measure.results import (
+    SCHEMA,
+    atomic_write_bytes,
+    atomic_write_csv,
+    atomic_write_json,
+    atomic_write_text,
+    dumps_json,
+)
 
 RASTER_SUFFIXES = {".jpg", ".jpeg", ".png", ".tif", ".tiff"}
 STAGES = ("ingest", "response", "mapping", "illumination", "report")
@@ -127,13 +134,11 @@ class StageCache:
         try:
             with open(p, "rb") as fh:
                 return True, pickle.load(fh)
-        except Exception as exc:  # noqa: BLE001 - any unpickling failure means "recompute"
+        except Exception as exc:
             self.notes.append(f"cache entry {p.name} was unreadable ({type(exc).__name__}); "
                               f"recomputed {stage}")
-            try:
+            with contextlib.suppress(OSError):
                 p.unlink()
-            except OSError:
-                pass
             return False, None
 
     def store(self, stage: str, key: str, value) -> None:
@@ -141,15 +146,13 @@ class StageCache:
             return
         try:
             data = pickle.dumps(value, protocol=pickle.HIGHEST_PROTOCOL)
-        except Exception as exc:  # noqa: BLE001 - an unpicklable result is just not cached
+        except Exception as exc:
             self.notes.append(f"{stage} result not cached ({type(exc).__name__})")
             return
         for old in self.folder.glob(f"{stage}-*.pkl"):
             if old.name != self._path(stage, key).name:
-                try:
+                with contextlib.suppress(OSError):
                     old.unlink()
-                except OSError:
-                    pass
         atomic_write_bytes(self._path(stage, key), data)
 
 
@@ -186,7 +189,7 @@ class ImageStore:
         if todo:
             bar = self.progress(total=len(todo), desc=f"decode {label}") if self.progress else None
             with ThreadPoolExecutor(max_workers=self.workers) as pool:
-                for s, img in zip(todo, pool.map(one, todo)):
+                for s, img in zip(todo, pool.map(one, todo), strict=False):
                     self._decoded[(s.path, channels)] = img
                     self.notes.extend(n for n in (getattr(img, "notes", ()) or ())
                                       if n not in self.notes)
@@ -361,7 +364,7 @@ class MappingOutcome:
 def _camera_entries(cameras, shots) -> list[dict]:
     return [{"image": sh.file, "centre_x_px": float(m.centre_x_px),
              "centre_y_px": float(m.centre_y_px), "roll_deg": math.degrees(m.roll_rad)}
-            for m, sh in zip(cameras, shots)]
+            for m, sh in zip(cameras, shots, strict=False)]
 
 
 def _fit_tape(ctx, session, curve) -> MappingOutcome:
@@ -738,7 +741,7 @@ def _session_block(s, ctx) -> dict:
             "camera_kind": s.camera_kind, "protocol": s.protocol.name,
             "pupil_offset_mm": s.pupil_offset_mm, "files": files,
             "measure_version": __version__,
-            "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")}
+            "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")}
 
 
 def _write_tables(out_dir: Path, ctx, prof, results) -> None:
@@ -784,7 +787,8 @@ def summary(result: RunResult) -> str:
                   f"    focal length  {_fmt(m.get('focal_length_mm'))} mm",
                   f"    alpha         {_fmt(m.get('alpha'))}",
                   f"    c             {_fmt(m.get('c_mm'))} mm",
-                  f"    compression90 {_fmt((m.get('compression_90') or {}).get('square'), True)} %"]
+                  "    compression90 "
+                  f"{_fmt((m.get('compression_90') or {}).get('square'), True)} %"]
     il = r.get("illumination")
     if il:
         lines += ["", f"  relative illumination (reach {il.get('reach_deg', float('nan')):.1f}°)"]

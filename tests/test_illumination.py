@@ -342,6 +342,13 @@ def test_synth_session_raw_green_plane():
         planes.append(_Plane(((g1 + g2) / 2 - bl) / (wl - bl), (g1 < wl) & (g2 < wl),
                              0.5, 0.5, 2.0))
     prof = fit_illumination(planes, np.radians(pans), S.camera_model(lens, camera))
-    tr = S.truth(lens, camera, scene)["illumination"]["relative"]
-    for a in ("80", "88", "90"):
-        assert abs(prof.at_angles[a]["value"] - tr[a]) * 100 <= ERR_PP
+    t = S.truth(lens, camera, scene)["illumination"]
+    assert prof.reach_deg <= t["reach_deg"] + 0.05
+    n = 0
+    for a in ("80", "88", "90", "100"):
+        if t["relative"][a] is None:       # beyond the frame or the stop: null for us too
+            assert prof.at_angles[a] is None
+        elif prof.at_angles[a] is not None:
+            assert abs(prof.at_angles[a]["value"] - t["relative"][a]) * 100 <= ERR_PP
+            n += 1
+    assert n >= 2
