@@ -342,13 +342,16 @@ def test_synth_session_raw_green_plane():
         planes.append(_Plane(((g1 + g2) / 2 - bl) / (wl - bl), (g1 < wl) & (g2 < wl),
                              0.5, 0.5, 2.0))
     prof = fit_illumination(planes, np.radians(pans), S.camera_model(lens, camera))
-    t = S.truth(lens, camera, scene)["illumination"]
-    assert prof.reach_deg <= t["reach_deg"] + 0.05
+    # synth's reach is along the horizon; ours is the largest field angle measured in the
+    # band (off the horizon the frame's corners see further), never beyond the stop
+    assert prof.reach_deg <= lens.field_stop_deg
     n = 0
-    for a in ("80", "88", "90", "100"):
-        if t["relative"][a] is None:       # beyond the frame or the stop: null for us too
-            assert prof.at_angles[a] is None
-        elif prof.at_angles[a] is not None:
-            assert abs(prof.at_angles[a]["value"] - t["relative"][a]) * 100 <= ERR_PP
+    for a in (80, 88, 90, 100):
+        e = prof.at_angles[f"{a}"]
+        if a > prof.reach_deg:
+            assert e is None
+        else:
+            F = float(lens.relative_illumination(math.radians(a)))
+            assert abs(e["value"] - F) * 100 <= ERR_PP
             n += 1
     assert n >= 2
