@@ -46,6 +46,8 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quick", action="store_true",
                    help="a 1000×656 session with 8 pans and short sweeps (a few minutes)")
     p.add_argument("--no-sweeps", action="store_true", help="only the decode floor and re-runs")
+    p.add_argument("--repeats", type=int, default=2,
+                   help="runs per sweep setting; the fastest is kept (the machine is noisy)")
     p.add_argument("--session", default=None,
                    help="bench this already rendered session (with truth.json) instead")
 
@@ -228,10 +230,12 @@ def run_from_args(args) -> int:
                                        for i in range(k)})
                         src = _subset_session(sdir, work / f"pans{k}", keep)
                         opts = {}
-                    res = pipeline.run(src, out=work / f"sweep-{len(pts)}-{fam[:4]}",
-                                       use_cache=False, stage_options=opts)
-                    pts.append(Point(fam, label, is_def, res.timings_s.get(stage, math.nan),
-                                     _errors(res.results, truth)))
+                    best = math.inf
+                    for _ in range(max(1, args.repeats)):
+                        res = pipeline.run(src, out=work / f"sweep-{len(pts)}-{fam[:4]}",
+                                           use_cache=False, stage_options=opts)
+                        best = min(best, res.timings_s.get(stage, math.nan))
+                    pts.append(Point(fam, label, is_def, best, _errors(res.results, truth)))
                 front = _pareto(pts, key)
                 print(f"\n== {fam} (time of the {stage} stage against {key})")
                 for i, p in enumerate(pts):

@@ -699,9 +699,19 @@ def run(session, out=None, *, use_cache: bool = True, quiet: bool = True,
     _write_tables(out_dir, ctx, prof, results)
 
     def report():
-        html = _render_report(ctx, results, prof, stages, notes)
+        # keyed by everything the page shows except timings and dates; a stage that was
+        # cached counts as the run that made it, so an unchanged re-run re-renders nothing
+        shown = {k: v for k, v in results.items() if k not in ("timings_s",)}
+        shown["session"] = {k: v for k, v in shown["session"].items() if k != "created"}
+        shown["stages"] = {k: ("ran" if v == "cached" else v) for k, v in stages.items()
+                           if k != "report"}
+        key = cache.key("report", dumps_json(shown), notes)
+        hit, html = cache.load("report", key)
+        if not hit or not isinstance(html, str):
+            html = _render_report(ctx, results, prof, stages, notes)
+            cache.store("report", key, html)
         atomic_write_text(out_dir / "report.html", html)
-        stages["report"] = "ran"
+        stages["report"] = "cached" if hit else "ran"
     attempt("report", report)
 
     results["stages"] = dict(stages)
