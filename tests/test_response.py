@@ -24,6 +24,7 @@ from measure.response import (
     write_response_csv,
 )
 from measure.response.synthetic import TRUE_SPEEDS_S, linearization_error, make_bracket
+from measure import synth
 
 # named tolerances (small frames here; the benchmark measures full-size ones)
 RMS_8BIT = 0.006     # relative rms linearization error, codes 5–95 %, 8-bit JPEG
@@ -89,9 +90,14 @@ def test_other_channels(curve8, br8, channel):
 
 
 def test_exposures_refined_to_powers_of_two(curve8, curve16):
+    # the times snap to the series only where the data put every frame within 1 % of it
+    # (flicker of a few % is measured, not snapped away); the 16-bit S-curve's darkest
+    # frame (toe codes only) is ~1.9 % off here, so it stays refined: FREE_TIME_ATOL
     for c in (curve8, curve16):
         assert c.series == "standard"
-        assert_allclose(c.exposures_refined_s, TRUE_SPEEDS_S, rtol=RATIO_ATOL)
+        snapped = any("snapped" in n for n in c.notes)
+        assert_allclose(c.exposures_refined_s, TRUE_SPEEDS_S,
+                        rtol=RATIO_ATOL if snapped else FREE_TIME_ATOL)
         assert c.exposures_nominal_s[3] == pytest.approx(1 / 15)
         assert any("standard series" in n for n in c.notes)
 
@@ -280,7 +286,9 @@ def test_shuffled_frames_are_sorted(small):
     g, t = small
     perm = [3, 1, 0, 2, 7, 5, 6, 4]
     c = solve_response({"green": [g[i] for i in perm]}, [t[i] for i in perm], bits=8)
-    assert_allclose(c.exposures_refined_s, [TRUE_SPEEDS_S[i] for i in perm], rtol=RATIO_ATOL)
+    # not snapped (the darkest frame's free time is 1.3 % off, beyond the 1 % snap tolerance)
+    assert_allclose(c.exposures_refined_s, [TRUE_SPEEDS_S[i] for i in perm],
+                    rtol=FREE_TIME_ATOL)
     assert any("not in order" in n for n in c.notes)
 
 
@@ -366,3 +374,46 @@ def test_linearity_bad_input():
         check_linearity(frames[:1], t[:1])
     with pytest.raises(ResponseError, match="must be > 0"):
         check_linearity(frames, [0, *t[1:]])
+
+
+# --------------------------------------------------------------------------- renderer brackets
+
+RENDER_TIME_RTOL = 0.015  # refined vs true effective times (flicker ±3 % included)
+RENDER_RMS_8BIT = 0.005   # linearization rms, codes 5–95 %, vs the renderer's true curve
+
+
+@pytest.fixture(scope="session")
+def rendered_bracket(tmp_path_factory):
+    """An 8-frame JPEG bracket of measure.synth's bracket scene (fisheye circle, black
+    surround, lamp flicker ±3 %), 400×300 px, and its truth."""
+    import json
+
+    from measure.ingest import read_image
+
+    out = tmp_path_factory.mktemp("rendered-bracket")
+    cam = synth.Camera(width_px=400, height_px=300, pixel_pitch_mm=0.059, capture="jpeg",
+                       full_well_e=160000.0, sensitivity_e=160000.0 * 0.8 * 60.0,
+                       read_noise_e=24.0, centre_offset_px=(3.2, -2.1), roll_deg=0.8)
+    synth.make_session(out, lens=synth.paper_lens("nikon-8mm", 5.6), camera=cam,
+                       scene=synth.Scene(), mapping_pans_deg=(), illumination_pans_deg=(),
+                       seed=1)
+    truth = json.loads((out / "truth.json").read_text())
+    shots = [x for x in truth["images"] if x["kind"] == "bracket"]
+    frames = [np.asarray(read_image(out / x["file"]).planes["green"].data) for x in shots]
+    nominal = [x["exposure_nominal_s"] for x in shots]
+    effective = np.array([x["exposure_s"] * x["flicker_gain"] for x in shots])
+    return frames, nominal, effective, truth["response"]
+
+
+def test_rendered_bracket_times_and_curve(rendered_bracket):
+    frames, nominal, effective, resp = rendered_bracket
+    c = solve_response({"green": frames}, nominal, bits=8)
+    # the black surround of the image circle is recognised and left out
+    assert any("do not respond" in n for n in c.notes)
+    assert_allclose(c.exposures_refined_s, effective, rtol=RENDER_TIME_RTOL)
+    codes = np.asarray(resp["codes"])
+    sel = (codes >= 0.05 * 255) & (codes <= 0.95 * 255)
+    e = c.exposure["green"][codes[sel]]
+    lr = np.log(e / np.asarray(resp["relative_exposure"])[sel])
+    rel = np.exp(lr - lr.mean()) - 1
+    assert np.sqrt(np.mean(rel ** 2)) <= RENDER_RMS_8BIT

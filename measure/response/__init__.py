@@ -378,6 +378,46 @@ def _black_floor(codes: np.ndarray, zmax: int) -> int | None:
     return round(m0 + 3 * max(spread, tol))
 
 
+def _responds(codes: np.ndarray, valid: np.ndarray, log_t: np.ndarray, zmax: int
+              ) -> np.ndarray:
+    """Per pixel: its code rises with the exposure (False: unlit, noise only).
+
+    A pixel that receives no light (the black surround of a fisheye's image circle, a
+    masked border) sits at noise codes in every frame, however long: each of its
+    observations says "g(Z) does not grow with t", which no response obeys. Left in, the
+    few % of such pixels tilt the free exposure times and make the noise reweighting
+    oscillate (measured on the renderer's brackets: times off by up to 9 %). A lit pixel
+    seen over two stops or more rises clearly: a response whose code climbs less than 2 %
+    of the range over ×4 in exposure is flat enough to carry no information there anyway.
+
+    Parameters
+    ----------
+    codes, valid : ndarray, shape (n, P)
+        Codes and usability, frames sorted by time.
+    log_t : ndarray, shape (P,)
+        Log times (sorted), ln s.
+    zmax : int
+        Largest code.
+
+    Returns
+    -------
+    ndarray of bool, shape (n,)
+        False for pixels whose valid frames span ×4 or more in time and whose code in the
+        longest of them exceeds that in the shortest by less than max(3, 0.02·zmax).
+    """
+    n, P = codes.shape
+    frame = np.arange(P)
+    first = np.where(valid, frame, P).min(axis=1)
+    last = np.where(valid, frame, -1).max(axis=1)
+    ok = last > first
+    f0, f1 = np.clip(first, 0, P - 1), np.clip(last, 0, P - 1)
+    rows = np.arange(n)
+    rise = codes[rows, f1] - codes[rows, f0]
+    span = log_t[f1] - log_t[f0]
+    step = max(3.0, 0.02 * zmax)
+    return ~(ok & (span >= math.log(4.0) - 1e-6) & (rise < step))
+
+
 def _stratify(key: np.ndarray, eligible: np.ndarray, n_fit: int, rng) -> np.ndarray:
     """Indices of up to n_fit eligible candidates spread evenly over the key's range."""
     idx = np.flatnonzero(eligible)
@@ -417,7 +457,7 @@ def _fmt_s(t: float) -> str:
 def solve_response(frames: dict, exposures_s: Sequence[float], *, bits: int,
                    method: str = DEFAULT_METHOD, names: Sequence[str] | None = None,
                    channels: Sequence[str] | None = None, n_pixels: int | None = None,
-                   seed: int = 0, snap_tolerance: float = 0.08,
+                   seed: int = 0, snap_tolerance: float = 0.01,
                    plausible_deviation: float = 0.10, time_margin: float = 0.0
                    ) -> ResponseCurve:
     """Recover the camera response from a bracket.
@@ -554,8 +594,14 @@ def solve_response(frames: dict, exposures_s: Sequence[float], *, bits: int,
 
     # ---- the fit sample (stratified over brightness), shared by all channels
     nvalid = (valid & used).sum(axis=1)
+    lit = _responds(codes, valid & used, np.log(t_sorted), zmax)
+    n_unlit = int(((nvalid >= 2) & ~lit).sum())
+    if n_unlit > 0.005 * max(int((nvalid >= 2).sum()), 1):
+        notes.append(f"{100 * n_unlit / codes.shape[0]:.1f} % of the sampled pixels do not "
+                     "respond to the exposure (unlit: outside the image circle or a black "
+                     "surround); not used")
     key = np.where(valid & used, codes, np.where(codes > hi, 1.3 * zmax, 0)).sum(axis=1)
-    pick = _stratify(key.astype(np.float64), nvalid >= 2, n_fit, rng)
+    pick = _stratify(key.astype(np.float64), (nvalid >= 2) & lit, n_fit, rng)
     if pick.size < 50:
         raise ResponseError(f"bracket: only {pick.size} pixels are usable in two frames or "
                             "more; frames too far apart in exposure or the scene is flat")
