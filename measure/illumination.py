@@ -54,6 +54,7 @@ _CAUCHY_C = 2.385     # Cauchy loss tuning constant (95 % efficiency at the norm
 _HUBER_C = 1.345
 _MAD_TO_SIGMA = 1.4826
 _Z95 = 1.959964
+CORE_FIELD_DEG = 60.0     # the wall must be told from the lens at least this far out
 # The two-way sandwich has fewer clusters than the model has parameters (~500 tiles for
 # ~600 spline coefficients), and its scores are shrunk by the fit: on seeded synthetic
 # sessions the scatter of the estimates is 1.3-1.5 times the sandwich σ (even with a
@@ -795,7 +796,7 @@ def fit_illumination(planes: Sequence, rotations_rad: Sequence[float], camera, *
                      bin_px: float = 16.0, band_deg: float = 35.0,
                      dark_fraction: float = 0.1, margin_px: float | None = None,
                      zone_deg: float = 7.0, ring_px: float = 1.0, sector_px: float = 48.0,
-                     knot_falloff_deg: float = 2.0, knot_edge_deg: float = 0.25,
+                     knot_falloff_deg: float = 4.0, knot_edge_deg: float = 0.25,
                      edge_zone_deg: float = 6.0, knot_wall_deg: float = 8.0,
                      smooth_falloff: float = 1.0, smooth_wall: float = 1.0,
                      tile_px: float = 96.0, min_samples_at_reach: int = 20,
@@ -918,8 +919,17 @@ def fit_illumination(planes: Sequence, rotations_rad: Sequence[float], camera, *
         fit = _irls(s_fit, design, lam_f=smooth_falloff, lam_w=smooth_wall)
         chk = np.radians(np.linspace(1.0, reach_deg, 40))
         sd_chk, infl = _noise_sd_and_confounding(fit, chk)
-        k = int(np.argmax(sd_chk))
         confounding = float(np.max(infl))
+        # the wall and the lens must be told apart over the core of the field; toward
+        # the rim fewer pixels and fewer pans see each direction, so there a large σ only
+        # widens the intervals (it is in them) and is noted, it does not void the result
+        core = np.degrees(chk) <= min(CORE_FIELD_DEG, reach_deg)
+        k = int(np.argmax(np.where(core, sd_chk, -np.inf)))
+        k_all = int(np.argmax(sd_chk))
+        if sd_chk[k] <= max_model_sd and not sd_chk[k_all] <= max_model_sd:
+            notes.append(f"the falloff is poorly determined toward the rim (noise-only σ "
+                         f"{100 * sd_chk[k_all]:.1f} percentage points at "
+                         f"{math.degrees(chk[k_all]):.1f}°): its intervals are wide there")
         if not sd_chk[k] <= max_model_sd:
             why = (f"the pans do not overlap enough to tell the wall from the lens (the "
                    f"falloff's noise-only σ reaches {100 * sd_chk[k]:.1f} percentage points at "
