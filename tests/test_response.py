@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
+from measure import synth
 from measure.errors import MeasureError, ResponseError
 from measure.response import (
     DEFAULT_METHOD,
@@ -24,7 +25,6 @@ from measure.response import (
     write_response_csv,
 )
 from measure.response.synthetic import TRUE_SPEEDS_S, linearization_error, make_bracket
-from measure import synth
 
 # named tolerances (small frames here; the benchmark measures full-size ones)
 RMS_8BIT = 0.006     # relative rms linearization error, codes 5–95 %, 8-bit JPEG
@@ -121,9 +121,17 @@ def test_flicker_is_refined_not_snapped():
     assert any("refined" in n for n in c.notes)
     # the effective times (flicker included) are recovered, up to the gauge (an affine map
     # of ln t fixed on the standard series)
-    lt = np.log(c.exposures_refined_s)
-    le = np.log(br.exposures_effective_s)
-    A = np.c_[np.ones(8), le]
+    # frames seen almost only at toe codes (here the two darkest) are not refined but kept
+    # on the series, noted: their free times would carry the toe's bias (several %)
+    untimed = [n for n in c.notes if n.startswith("too few mid-range codes")]
+    kept = [i for i in range(8) if untimed and f"frame {i}" in untimed[0]]
+    assert len(kept) <= 2
+    assert_allclose(np.asarray(c.exposures_refined_s)[kept],
+                    np.asarray(c.exposures_standard_s)[kept], rtol=1e-9)
+    timed = [i for i in range(8) if i not in kept]
+    lt = np.log(c.exposures_refined_s)[timed]
+    le = np.log(br.exposures_effective_s)[timed]
+    A = np.c_[np.ones(len(timed)), le]
     coef, *_ = np.linalg.lstsq(A, lt, rcond=None)
     assert coef[1] == pytest.approx(1.0, abs=0.02)
     assert np.max(np.abs(lt - A @ coef)) < FREE_TIME_ATOL

@@ -7,6 +7,9 @@ several shutter times. The published method that fits the curve is picked from
 
 - **masks**: black and saturated codes (code 0, the top code, and any pile-up at the ends
   of the histogram) are never used; pixels next to a saturated one are dropped (JPEG ringing);
+  pixels that do not respond to the exposure (the black surround of a fisheye's image
+  circle: noise codes in every frame however long) are dropped — left in, a few % of them
+  tilted the free times by up to 9 % and made the noise reweighting oscillate;
 - **pixel sampling**: a fixed-seed sample stratified over scene brightness, so the time does
   not grow with the frame size (8 frames of 2000×1312 in well under 0.5 s);
 - **exposure ratios refined from the data**, with the exponential ambiguity fixed as below;
@@ -29,16 +32,25 @@ The standard series is taken unless the nominal times fit the measured pattern c
 better (half the rms and more than 0.5 % rms). The chosen hypothesis fixes γ and the offset
 (least squares over the frames, weighted by their usable pixels). Then:
 
-- every frame within ``snap_tolerance`` (8 %) of the series: the times are **snapped** to
-  it and the curve refitted with them fixed. 8 % because the free times of the darkest
-  frames (mostly toe codes) carry a measured bias of up to ~5 % (film-scan S-curve), so
-  smaller deviations are no evidence against the series, while a rounded dial speed
-  (1/15 → 1/16 s) is 6.7 % and is caught by the pattern test above, not by this one;
+- every frame within ``snap_tolerance`` (1 %) of the series: the times are **snapped** to
+  it and the curve refitted with them fixed. 1 % because the free times are unbiased to
+  ~0.2 % (measured on the renderer's brackets, where they match the true effective times up
+  to the gauge below), so a larger deviation is the lamp's (flicker) and snapping it away
+  would put it into the curve; a rounded dial speed (1/15 → 1/16 s, 6.7 %) is caught by
+  the pattern test above;
+- a frame seen almost only at toe or shoulder codes (fewer than 5 % of the sampled pixels
+  within the middle 60 % of the usable codes) is not refined but kept on the series,
+  noted: its noisy codes regress toward where the frame's exposures are dense, and its
+  free time carries that bias (measured: 4–7 % on the darkest frame of a 2000×1312
+  ``make_bracket``);
 - a frame beyond half a stop: ResponseError (out of order or mislabelled);
 - a frame beyond ``plausible_deviation`` (10 %): the times stay on the series, noted;
 - otherwise the data's times are kept (lamp flicker), noted, and the curve refitted.
 
-Nominal, standard and refined times are all reported.
+Nominal, standard and refined times are all reported. The gauge is a least-squares fit over
+the frames, so with flicker the refined times inherit its projection on ln t: with ±3 %
+flicker on 8 frames, γ is uncertain by ~0.3 % (the times by up to ~1–2 % at the bracket's
+ends, the curve by ~0.3–0.7 % rms over 8-bit codes); no bracket can tell that apart.
 
 Why this and not the nominal times as a prior: the span of the nominal series
 is itself wrong (1/2 … 1/250 s is 125×, the shutter gives 128×), and γ is set by the span:
@@ -97,6 +109,8 @@ DEFAULT = DEFAULT_METHOD
 _CHANNEL_ORDER = ("green", "red", "blue")
 _MIN_USABLE_FRACTION = 0.01  # a frame with fewer usable pixels (1 %) is not used
 _HALF_STOP = 0.5 * math.log(2.0)
+_QUIET_MARGIN = 0.2     # a frame's time is refined from codes 20 … 80 % of the usable range,
+_QUIET_FRACTION = 0.05  # and only if 5 % of the sampled pixels are seen there in the frame
 
 
 def validate_method(method: str) -> Callable[..., MethodFit]:
@@ -483,7 +497,8 @@ def solve_response(frames: dict, exposures_s: Sequence[float], *, bits: int,
         Seed of the pixel sample.
     snap_tolerance : float
         When every refined time lies within this relative distance of the chosen series,
-        the times are snapped to the series exactly and the curve refitted (0: never snap).
+        the times are snapped to the series exactly and the curve refitted (0: never snap;
+        1 %: flicker of a few % is measured, not snapped away).
     plausible_deviation : float
         Refined times further than this from the series (but within half a stop, beyond
         which the frame is called mislabelled) are not believed: the series is kept, noted.
@@ -634,10 +649,23 @@ def solve_response(frames: dict, exposures_s: Sequence[float], *, bits: int,
         span = s_ref.hi_code - s_ref.lo_code
         mlo = int(s_ref.lo_code + time_margin * span)
         mhi = int(s_ref.hi_code - time_margin * span)
+        # a frame's time is told by its observations clear of the toe and the shoulder
+        # (the middle 60 % of the usable codes): a frame seen almost only at toe codes
+        # (noise comparable to the signal) has a time biased by several % (the noisy codes
+        # regress toward where the frame's exposures are dense), so it is not refined but
+        # kept on the series (measured: the darkest frame of make_bracket 2000×1312, 99 %
+        # below code 20, came out 4–7 % off)
+        qlo = s_ref.lo_code + _QUIET_MARGIN * span
+        qhi = s_ref.hi_code - _QUIET_MARGIN * span
+        quiet = s_ref.valid & (s_ref.codes >= qlo) & (s_ref.codes <= qhi)
+        quiet &= (s_ref.valid.sum(axis=1) >= 2)[:, None]
+        n_quiet = quiet.sum(axis=0)
         inr = s_ref.valid & (s_ref.codes >= mlo) & (s_ref.codes <= mhi)
         inr &= (inr.sum(axis=1) >= 2)[:, None]
         n_mid = inr.sum(axis=0)
-        timed = np.flatnonzero(used & (n_mid >= 200))  # frames whose time the data can tell
+        # frames whose time the data can tell
+        timed = np.flatnonzero(used & (n_mid >= 200)
+                               & (n_quiet >= max(200, _QUIET_FRACTION * s_ref.codes.shape[0])))
         free[:] = False
         if np.unique(np.round(lt_std[timed], 3)).size >= 3:
             free[timed] = True
