@@ -295,6 +295,10 @@ def grid() -> list[Case]:
     C.append(Case("reuse-folder-dng", reuse="folder", capture="dng", **RAW))
     C.append(Case("combo-scan16-roll-offset-cut", capture="scan16", roll_deg=-4.0,
                   offset_px=(-12.0, 9.0), circle_scale=1.3, stop_deg=100.0, alpha=0.2))
+    C.append(Case("dng-sinh", capture="dng", alpha=-0.3, **RAW))
+    C.append(Case("dng-sinh-pupil-30", capture="dng", alpha=-0.3, pupil_offset_mm=-30.0, **RAW))
+    C.append(Case("combo-jpeg-sinh-pupil", alpha=-0.3, pupil_offset_mm=-30.0,
+                  roll_deg=3.0, offset_px=(15.0, -7.0)))
     C.append(Case("combo-dng-sinh-pupil", capture="dng", alpha=-0.3, pupil_offset_mm=-30.0,
                   roll_deg=3.0, offset_px=(15.0, -7.0), **RAW))
     return C

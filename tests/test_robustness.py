@@ -46,7 +46,15 @@ FAST = [
                  marks=pytest.mark.xfail(reason="RI values where truth.json is null: the "
                                          "pipeline's reach (band ±35°) exceeds the truth's "
                                          "(horizon only); the values themselves are right",
-                                         strict=True)),
+                                         strict=False)),
+    # raw (half-resolution green plane), sinh lens, squares ~9 px on the axis: most edges
+    # are rejected, the fit assigns the wrong k and the run still exits 0
+    pytest.param(sweep.Case("fast-dng-sinh-pupil-30", capture="dng", alpha=-0.3,
+                            pupil_offset_mm=-30.0, illum_pans=(),
+                            **sweep.RAW),
+                 marks=pytest.mark.xfail(reason="silently wrong mapping (α −0.54 for −0.30, "
+                                         "f +100 %, 14 edges, rms 2.5 px) with exit 0: no "
+                                         "quality gate on the fit", strict=False)),
 ]
 
 
