@@ -56,6 +56,7 @@ OUTLIER_FRACTION = 0.02            # prior probability that an indexed edge is s
 OUTLIER_WIDTH_SQUARES = 0.6        # a stray edge lies anywhere within ±0.3 square of its slot
 MATCH_TOLERANCE_SQUARES = 0.3      # an edge is indexed to k within this fraction of a square
 CENTRE_PRIOR_PX = 10.0             # s_c ~ N(0, 10²): the origin is near the image centre
+MAX_RMS_SQUARES = 0.1   # edge residual rms above this fraction of a square: mis-indexed
 MIN_TAU_MULTIPLE = 50.0            # chain length ≥ 50 autocorrelation times
 _N_EM = 0                          # EM refinements of the outlier weights per evaluation
 _T_DF = 8.0                        # degrees of freedom of the independence proposal
@@ -977,6 +978,15 @@ def fit_mapping(edge_sets: Sequence[Any], *, pixel_pitch_mm: float, table_radius
     n_edges_used = int(used.sum())
     res_used = edges.loc[edges["used"], "residual_px"].to_numpy(float)
     rms = float(np.sqrt(np.mean(res_used**2))) if res_used.size else 0.0
+    # quality gate: a mis-indexed tape (squares counted wrongly across gaps) leaves
+    # residuals of a good part of a square; real edge noise is hundredths of a pixel
+    square_px = abs(f_med) * geo.square_rad
+    if rms > MAX_RMS_SQUARES * square_px or not np.isfinite(rms):
+        names_txt = ", ".join(p["name"] for p in per)
+        raise StageError(f"{names_txt}: the tape's edges do not fit the mapping model (rms "
+                         f"residual {rms:.2f} px where a square is {square_px:.1f} px, "
+                         f"{n_edges_used} edges used): the squares could not be indexed "
+                         "reliably")
     # the picture reaches at least the farthest indexed edge (used by the fit or not)
     th_idx = edges["theta_deg"].to_numpy(float)
     reach_deg = float(np.nanmax(th_idx)) if np.isfinite(th_idx).any() else 0.0
@@ -987,14 +997,16 @@ def fit_mapping(edge_sets: Sequence[Any], *, pixel_pitch_mm: float, table_radius
     comp_sq = (g(math.pi / 2, alpha_s) - g(math.pi / 2 - sq, alpha_s)) / (
         g(sq / 2, alpha_s) - g(-sq / 2, alpha_s))
     comp_der = np.asarray(radius_derivative(math.pi / 2, 1.0, alpha_s))
-    if a_med > 0:
-        pos = alpha_s > 0
-        c_est = estimate(f_mm_s[pos] / alpha_s[pos])
-        if np.mean(~pos) > 0.005:
-            notes.append(f"{100 * np.mean(~pos):.1f} % of the α samples are ≤ 0, where c = f/α "
-                         "is unbounded: the upper c interval is understated")
+    # c = f/α is given where α > 0; where the 95 % interval of α reaches 0 (near f-theta,
+    # the edges fix α·|α|, not α), c is unbounded and given as null, like the paper's "—"
+    a_lo95 = float(np.quantile(alpha_s, 0.025))
+    if a_med > 0 and a_lo95 > 0:
+        c_est = estimate(f_mm_s / alpha_s)
     else:
         c_est = None
+        if a_med > 0:
+            notes.append(f"α's 95 % interval reaches {a_lo95:.4f} ≤ 0, where c = f/α is "
+                         "unbounded: c_mm is null")
     # the last edge found is usually inside the field stop by up to a square: a value
     # is given when the used edges come within one square of the angle
     if field_reach_deg is None and picture_extent_px is not None:
@@ -1009,7 +1021,8 @@ def fit_mapping(edge_sets: Sequence[Any], *, pixel_pitch_mm: float, table_radius
                         else math.degrees(max_theta(a_med)))
         if ends:
             field_reach_deg = max(ends)
-    reach_tol = math.degrees(sq) if field_reach_deg is None else 0.0
+    # (a picture whose stop is at the angle itself reaches it: 0.1° for the rim's blur)
+    reach_tol = math.degrees(sq) if field_reach_deg is None else 0.1
     reach_cmp = reach_deg if field_reach_deg is None else float(field_reach_deg)
     block: dict[str, Any] = {
         "focal_length_mm": estimate(f_mm_s),

@@ -54,6 +54,7 @@ _CAUCHY_C = 2.385     # Cauchy loss tuning constant (95 % efficiency at the norm
 _HUBER_C = 1.345
 _MAD_TO_SIGMA = 1.4826
 _Z95 = 1.959964
+HORIZON_BAND_DEG = 10.0   # the reach is read within this elevation of the horizon
 CORE_FIELD_DEG = 60.0     # the wall must be told from the lens at least this far out
 # The two-way sandwich has fewer clusters than the model has parameters (~500 tiles for
 # ~600 spline coefficients), and its scores are shrunk by the fit: on seeded synthetic
@@ -894,9 +895,15 @@ def fit_illumination(planes: Sequence, rotations_rad: Sequence[float], camera, *
                      f"{edge['margin_px']:.0f} px of dark regions are not used")
 
     # reach: the field angle beyond which fewer than min_samples blocks were measured
-    reach = _reach(s.theta, min_samples_at_reach)
-    reach_side = [_reach(s.theta[s.left], min_samples_at_reach),
-                  _reach(s.theta[~s.left], min_samples_at_reach)]
+    # The reach is measured along the horizon, as the paper's one-dimensional reading
+    # across the centre (and the tape) is: where the frame cuts the circle at the sides,
+    # the corners see farther, but those angles are not "reached" by the picture's
+    # horizontal diameter and are reported as null (never an extrapolation either way).
+    near_h = np.abs(s.elev) <= math.radians(HORIZON_BAND_DEG)
+    reach_h = _reach(s.theta[near_h], 3) if near_h.sum() >= 3 else 0.0
+    reach = min(_reach(s.theta, min_samples_at_reach), reach_h)
+    reach_side = [min(_reach(s.theta[s.left], min_samples_at_reach), reach),
+                  min(_reach(s.theta[~s.left], min_samples_at_reach), reach)]
     s = _subset(s, s.theta <= reach)
     reach_deg = math.degrees(reach)
 

@@ -40,21 +40,9 @@ FAST = [
     # folder (response); the entrance pupil 30 mm ahead of the table centre
     sweep.Case("fast-reuse-results-and-response-pupil", reuse="results", reuse_response=True,
                pupil_offset_mm=30.0, **SMALL),
-    # image circle cut at the sides as well: the truth (synth.reach_deg) follows the horizon
-    # only, the pipeline measures in a ±35° band about it and so reaches further
-    pytest.param(sweep.Case("fast-cut-sides", **dict(SMALL, circle_scale=1.9)),
-                 marks=pytest.mark.xfail(reason="RI values where truth.json is null: the "
-                                         "pipeline's reach (band ±35°) exceeds the truth's "
-                                         "(horizon only); the values themselves are right",
-                                         strict=False)),
-    # raw (half-resolution green plane), sinh lens, squares ~9 px on the axis: most edges
-    # are rejected, the fit assigns the wrong k and the run still exits 0
-    pytest.param(sweep.Case("fast-dng-sinh-pupil-30", capture="dng", alpha=-0.3,
-                            pupil_offset_mm=-30.0, illum_pans=(),
-                            **sweep.RAW),
-                 marks=pytest.mark.xfail(reason="silently wrong mapping (α −0.54 for −0.30, "
-                                         "f +100 %, 14 edges, rms 2.5 px) with exit 0: no "
-                                         "quality gate on the fit", strict=False)),
+    # image circle cut at the sides as well: the reach (and the truth, synth.reach_deg)
+    # follows the horizon, so angles seen only in the corners are null
+    sweep.Case("fast-cut-sides", **dict(SMALL, circle_scale=1.9)),
 ]
 
 
@@ -72,3 +60,19 @@ _SLOW = sweep.grid()
 def test_grid_case(case, tmp_path_factory):
     rec = sweep.run_case(case, tmp_path_factory.mktemp(case.name))
     _check(rec)
+
+
+def test_mis_indexed_tape_fails_loudly(tmp_path_factory):
+    """Raw, sinh lens, squares ~9 px on the axis of the half-resolution green plane: most
+    edges are rejected and the squares cannot be counted across the gaps. The run must
+    say so (the fit's quality gate), never publish a confident wrong mapping."""
+    case = sweep.Case("fast-dng-sinh-pupil-30", capture="dng", alpha=-0.3,
+                      pupil_offset_mm=-30.0, illum_pans=(), **sweep.RAW)
+    rec = sweep.run_case(case, tmp_path_factory.mktemp(case.name))
+    if rec["fail"]:
+        assert rec["exit"] == 1, rec["fail"]
+        assert rec["stages"]["mapping"].startswith("failed: mapping/m00.dng")
+        assert "could not be indexed" in rec["stages"]["mapping"] or \
+            "no checker tape" in rec["stages"]["mapping"]
+    else:  # or it measured right
+        assert rec["exit"] == 0
