@@ -374,7 +374,7 @@ def _fit_tape(ctx, session, curve) -> MappingOutcome:
     channels = ("green", "red", "blue")
     imgs = ctx.images.load(session.mapping, channels, label="mapping")
     sets = {ch: [] for ch in channels}
-    extents = []
+    extents, geos = [], []
     for im in imgs:
         green = _linear_plane(im, "green", curve, per_second=False)
         geo = geometry.find_geometry(green, width_px=im.width_px, height_px=im.height_px,
@@ -382,6 +382,7 @@ def _fit_tape(ctx, session, curve) -> MappingOutcome:
         eopts = ctx.options["knobs"].get("edges", {})
         sets["green"].append(edg.find_edges(green, geo, image=im.file, channel="green", **eopts))
         extents.append(picture_extent(geo, sets["green"][-1]))
+        geos.append(geo)
         for ch in ("red", "blue"):
             try:
                 plane = _linear_plane(im, ch, curve, per_second=False)
@@ -399,8 +400,52 @@ def _fit_tape(ctx, session, curve) -> MappingOutcome:
         blue_sets=sets["blue"] if all(sets["blue"]) else None, picture_extent_px=extents,
         **ctx.options["knobs"].get("fit", {}))
     block = dict(post.block)
-    block.setdefault("cameras", _camera_entries(post.cameras, session.mapping))
-    return MappingOutcome(block=block, cameras=tuple(post.cameras), posterior=post)
+    cameras, notes = _centres_for_other_stages(post, geos)
+    if notes and isinstance(block.get("images"), list):
+        from measure.results import estimate_from_normal
+
+        imgs_block = [dict(e) for e in block["images"]]
+        for j, (cam, old) in enumerate(zip(cameras, post.cameras, strict=False)):
+            if cam is not old and j < len(imgs_block):
+                # the image circle's centre, to about a pixel (docs/method.md)
+                imgs_block[j]["centre_x_px"] = estimate_from_normal(cam.centre_x_px, 1.0)
+                imgs_block[j]["centre_y_px"] = estimate_from_normal(cam.centre_y_px, 1.0)
+                imgs_block[j]["centre_source"] = "image circle"
+        block["images"] = imgs_block
+    block.setdefault("cameras", _camera_entries(cameras, session.mapping))
+    if notes:
+        block["notes"] = list(block.get("notes", [])) + notes
+    return MappingOutcome(block=block, cameras=tuple(cameras), posterior=post)
+
+
+CENTRE_TRUST_PX = 3.0   # s_c's 95 % interval wider than this: the tape cannot place the centre
+
+
+def _centres_for_other_stages(post, geos) -> tuple[list, list[str]]:
+    """The image centre each image's camera model gives the other stages.
+
+    Near f-theta (α ≈ 0) with the pupil at the table's centre, equally spaced squares make
+    the centre along the tape and the pattern phase one parameter: the edges cannot place
+    the centre (f and α are unaffected). Where the posterior of s_c is that wide and the
+    image circle shows, the circle's centre (projected onto the tape line) is used for the
+    illumination's field angles instead, and said so.
+    """
+    import dataclasses as _dc
+
+    cams, notes = list(post.cameras), []
+    for j, (cam, geo) in enumerate(zip(cams, geos, strict=False)):
+        name = f"s_c_px[{j}]"
+        if name not in post.param_names or not math.isfinite(geo.circle_radius_px):
+            continue
+        sc = post.samples[:, list(post.param_names).index(name)]
+        lo, hi = np.quantile(sc, [0.025, 0.975])
+        if hi - lo > CENTRE_TRUST_PX:
+            cams[j] = _dc.replace(cam, centre_x_px=float(geo.line_x_px),
+                                  centre_y_px=float(geo.line_y_px))
+            notes.append(f"image {j + 1}: the tape's edges place the centre only to "
+                         f"±{(hi - lo) / 2:.1f} px (α near 0); the image circle's centre is "
+                         "used for the field angles")
+    return cams, notes
 
 
 def picture_extent(geo, edge_set) -> tuple[float, float]:

@@ -43,6 +43,9 @@ FAST = [
     # image circle cut at the sides as well: the reach (and the truth, synth.reach_deg)
     # follows the horizon, so angles seen only in the corners are null
     sweep.Case("fast-cut-sides", **dict(SMALL, circle_scale=1.9)),
+    # f-theta (α = 0): the edges cannot place the centre along the tape (it trades with the
+    # pattern phase); the illumination's field angles take the image circle's centre
+    sweep.Case("fast-ftheta-illumination", alpha=0.0, stop_deg=95.0, **SMALL),
 ]
 
 
