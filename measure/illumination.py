@@ -54,6 +54,7 @@ _CAUCHY_C = 2.385     # Cauchy loss tuning constant (95 % efficiency at the norm
 _HUBER_C = 1.345
 _MAD_TO_SIGMA = 1.4826
 _Z95 = 1.959964
+EXTRA_MARGIN_PX = 1.0     # beyond the step-deficit margin: the first dark pixel is a pixel late
 HORIZON_BAND_DEG = 10.0   # the reach is read within this elevation of the horizon
 CORE_FIELD_DEG = 60.0     # the wall must be told from the lens at least this far out
 # The two-way sandwich has fewer clusters than the model has parameters (~500 tiles for
@@ -349,7 +350,7 @@ def _collect(planes, rotations_rad, camera, *, bin_px: float, band_rad: float,
     r_dark, edge_px = _stop_margin_px(prof_sum, prof_n, dark_fraction=dark_fraction)
     edge_sigma = _stop_margin_px.last_sigma_px
     if margin_px is None:
-        margin_px = 0.0 if edge_px is None else edge_px + 1.0
+        margin_px = 0.0 if edge_px is None else edge_px + EXTRA_MARGIN_PX
 
     cols: list[list[np.ndarray]] = [[] for _ in range(8)]
     n_rows = []
@@ -796,7 +797,7 @@ def fit_illumination(planes: Sequence, rotations_rad: Sequence[float], camera, *
                      allow_uncorrected: bool = False, seed: int = 0,
                      bin_px: float = 16.0, band_deg: float = 35.0,
                      dark_fraction: float = 0.1, margin_px: float | None = None,
-                     zone_deg: float = 7.0, ring_px: float = 1.0, sector_px: float = 48.0,
+                     zone_deg: float = 7.0, ring_px: float = 0.5, sector_px: float = 48.0,
                      knot_falloff_deg: float = 4.0, knot_edge_deg: float = 0.25,
                      edge_zone_deg: float = 6.0, knot_wall_deg: float = 8.0,
                      smooth_falloff: float = 1.0, smooth_wall: float = 1.0,
