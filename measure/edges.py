@@ -42,7 +42,7 @@ from scipy import ndimage, signal
 from scipy.special import erf
 
 from measure.errors import TapeNotFound
-from measure.geometry import ImageGeometry, plane_arrays
+from measure.geometry import ImageGeometry, plane_arrays, resample_line_frame
 
 __all__ = ["EdgeSet", "find_edges", "step_model"]
 
@@ -276,21 +276,12 @@ def _fit_batch(p0, s, t, z, wt, sc, hw, foot, s_prev, s_next, free, n_iter=30, m
 
 def _profile(data_f, ok_f, plane, geometry, s):
     """Mean of the plane over the middle of the tape's height at along-line positions s."""
-    c, sn = np.cos(geometry.roll_rad), np.sin(geometry.roll_rad)
     hh = geometry.halfheight_at(s)
     fr = np.linspace(-_PROFILE_FRACTION, _PROFILE_FRACTION, 7)
     tt = hh[None, :] * fr[:, None]                  # shape (7, ns)
     ss = np.broadcast_to(s[None, :], tt.shape)
-    x = geometry.line_x_px + c * ss - sn * tt
-    y = geometry.line_y_px + sn * ss + c * tt
-    j = (x - plane.x0_px) / plane.step_px
-    i = (y - plane.y0_px) / plane.step_px
-    h, w = data_f.shape
-    out = (i < 0) | (i > h - 1) | (j < 0) | (j > w - 1)
-    v = ndimage.map_coordinates(data_f, [i, j], order=1, mode="nearest")
-    if ok_f is not None:
-        out |= ndimage.map_coordinates(ok_f, [i, j], order=1, mode="nearest") < 0.999
-    v[out] = np.nan
+    v = resample_line_frame(data_f, ok_f, plane, geometry.line_x_px, geometry.line_y_px,
+                            geometry.roll_rad, ss, tt)
     with np.errstate(invalid="ignore"), warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)     # all-invalid columns → NaN
         # the mean, and the means of the rows on either side of the mid-line (their

@@ -477,8 +477,15 @@ def _coarse_line(small: np.ndarray, valid_s: np.ndarray, cx: float, cy: float,
 def _strip(data_f: np.ndarray, ok_f: np.ndarray, plane, ox, oy, roll, s, t):
     """Resample the plane on the line frame: values shape (len(t), len(s)), NaN where any
     interpolation neighbour is invalid. ``s, t`` in sensor px from origin (ox, oy)."""
-    c, sn = np.cos(roll), np.sin(roll)
     ss, tt = np.meshgrid(s, t)
+    return resample_line_frame(data_f, ok_f, plane, ox, oy, roll, ss, tt)
+
+
+def resample_line_frame(data_f: np.ndarray, ok_f, plane, ox, oy, roll, ss, tt) -> np.ndarray:
+    """Bilinear values of the plane at line-frame points (s along the line, t across it,
+    sensor px from the origin (ox, oy)); any shape of ``ss``/``tt``; NaN outside the plane
+    or where an interpolation neighbour is invalid (``ok_f`` < 1)."""
+    c, sn = np.cos(roll), np.sin(roll)
     x = ox + c * ss - sn * tt
     y = oy + sn * ss + c * tt
     j = (x - plane.x0_px) / plane.step_px

@@ -237,10 +237,6 @@ def _status_of(exc: BaseException) -> str:
     return f"failed: {exc}"
 
 
-def _angle_key(a: float) -> str:
-    return f"{a:g}"
-
-
 # --------------------------------------------------------------------------- stages
 
 
