@@ -11,7 +11,9 @@ Prints, side by side, on the same synthetic brackets (8 frames, 2000×1312, nomi
 and, on the real brackets of ../shared/real/brackets (no truth known), the self-consistency:
 linearised, frames i and i+1 must differ by their exposure ratio on pixels well exposed
 (codes 10–90 %) in both; the worst pair's median log-ratio error, ours (refined times) and
-OpenCV's (the times it was given).
+OpenCV's (the times it was given). The check's own floor is printed too: the same check with
+the exact curve and times on the synthetic brackets (it is not zero: choosing pixels by the
+codes compared selects on their noise), and the variant that chooses them by a third frame.
 
 Run:  /work/venv/bin/python benchmarks/bench_response.py [--seeds 0 1] [--no-real]
 """
@@ -90,6 +92,19 @@ def synthetic(seeds):
     ocv = np.mean([r[0] for r in rows[(8, "opencv Debevec")]])
     o16 = np.mean([r[0] for r in rows[(16, "debevec1997 (green)")]])
     cpu = np.mean([r[3] for r in rows[(8, "debevec1997 (green)")]])
+    print("-- the self-consistency check's own floor: the EXACT curve and times, same frames")
+    print(f"{'bits':>4} {'seed':>4} {'selection':<12} {'worst %':>8}  per pair %")
+    for bits in (8, 16):
+        for seed in seeds:
+            br = make_bracket(shape=(1312, 2000), bits=bits, seed=seed)
+            te = br.true_exposure(np.arange(2 ** bits)).astype(np.float64)
+            t_true = 2.0 ** np.round(np.log2(br.exposures_nominal_s))
+            for sel in ("pair", "independent"):
+                pc = pair_consistency(br.frames["green"], t_true,
+                                      lambda z, te=te: np.interp(z, np.arange(te.size), te),
+                                      bits=bits, selection=sel)
+                print(f"{bits:>4} {seed:>4} {sel:<12} {100 * max(abs(e) for *_, e, _ in pc):8.2f}"
+                      "  " + " ".join(f"{100 * e:+.2f}" for *_, e, _ in pc))
     print(f"targets: 16-bit rms {100 * o16:.3f} % "
           f"(<= 0.3 %: {'met' if o16 <= 0.003 else 'NOT met'})"
           f"; 8-bit rms {100 * ours:.3f} % (<= 0.5 %: {'met' if ours <= 0.005 else 'NOT met'})"
@@ -129,10 +144,16 @@ def exif_time_s(path) -> float:
     return float(v.num) / float(v.den)
 
 
+def _worst(pc):
+    return max(abs(e) for *_, e, _ in pc) if pc else float("nan")
+
+
 def real():
-    print("\n== real brackets: worst pair median log-ratio error (codes 10-90 % in both)")
-    print(f"{'bracket':<16} {'method':<16} {'worst %':>8} {'worst used %':>13} {'wall s':>7}"
-          "  per pair %")
+    print("\n== real brackets: worst pair median log-ratio error (codes 10-90 % of the range)")
+    print("   pair: pixels chosen by the two frames compared (the issue's check);")
+    print("   indep: chosen by a third frame (not biased by the noise it measures; see above)")
+    print(f"{'bracket':<16} {'method':<16} {'pair %':>7} {'used %':>7} {'indep %':>8} "
+          f"{'wall s':>7}  per pair % (pair selection)")
     for name, frames, times, names, imgs in load_real():
         for m in METHODS:
             try:
@@ -143,17 +164,24 @@ def real():
                 continue
             pc = pair_consistency(frames["green"], curve.exposures_refined_s,
                                   curve.linearize, bits=8)
+            pi = pair_consistency(frames["green"], curve.exposures_refined_s,
+                                  curve.linearize, bits=8, selection="independent")
             used = [e for a, b, e, _ in pc if curve.frames_used[a] and curve.frames_used[b]]
-            worst = max(abs(e) for *_, e, _ in pc)
             wu = max(abs(e) for e in used) if used else float("nan")
-            print(f"{name:<16} {m:<16} {100 * worst:8.2f} {100 * wu:13.2f} {wall:7.2f}  "
+            print(f"{name:<16} {m:<16} {100 * _worst(pc):7.2f} {100 * wu:7.2f} "
+                  f"{100 * _worst(pi):8.2f} {wall:7.2f}  "
                   + " ".join(f"{100 * e:+.1f}" for *_, e, _ in pc))
         resp, wall, _ = _timed(lambda imgs=imgs, t=times: cv2.createCalibrateDebevec().process(
             imgs, np.asarray(t, dtype=np.float32)))
         lut = resp[:, 0, 1].astype(np.float64)
-        pc = pair_consistency(frames["green"], times, lambda z, lut=lut: lut[z], bits=8)
-        worst = max(abs(e) for *_, e, _ in pc)
-        print(f"{name:<16} {'opencv Debevec':<16} {100 * worst:8.2f} {'':>13} {wall:7.2f}  "
+
+        def lin(z, lut=lut):
+            return np.interp(z, np.arange(lut.size), lut)
+
+        pc = pair_consistency(frames["green"], times, lin, bits=8)
+        pi = pair_consistency(frames["green"], times, lin, bits=8, selection="independent")
+        print(f"{name:<16} {'opencv Debevec':<16} {100 * _worst(pc):7.2f} {'':>7} "
+              f"{100 * _worst(pi):8.2f} {wall:7.2f}  "
               + " ".join(f"{100 * e:+.1f}" for *_, e, _ in pc))
 
 

@@ -8,9 +8,14 @@ Measured (benchmarks/bench_response.py prints them with OpenCV's beside):
 - canon-5d2-exif (3 frames, 1/8, 1, 8 s): worst pair well under 1 % — asserted < 2 %.
 - memorial (16 PNG frames, a black pedestal at code ~18, the shortest frames nearly black)
   and canon-s3-exif (4 frames 6–10× apart, 15 s with the camera's own long-exposure
-  processing): worst pair above 2 % for every method tried, OpenCV's included (the data are
-  not consistent with one curve at the times our fit finds) — marked xfail with the
-  reason, so a fix shows up as XPASS.
+  processing): worst pair above 2 % for every method tried, OpenCV's included — marked
+  xfail with the reason, so a fix shows up as XPASS.
+
+The check has a floor of its own: with the exact curve and times of a synthetic bracket it
+reports up to 2–3 % (the pixels are chosen by the very codes whose noise it measures). The
+variant that chooses them by a third frame (``selection="independent"``) reports ≤ 0.3 %
+on the same 16-bit frames; on canon-s3 ours is 0.8 % there (OpenCV's 19 %), on Memorial
+11.8 % (OpenCV's 5.1 %: the 1/1024 s frame, which our fit leaves out as 99 % black).
 """
 
 from __future__ import annotations
@@ -78,7 +83,7 @@ def test_memorial_self_consistent(real_dir):
     assert worst < TARGET, worst
 
 
-@pytest.mark.xfail(reason="measured worst pair ~21 % (1/4 s / 2.5 s; OpenCV 40 %): target "
+@pytest.mark.xfail(reason="measured worst pair ~16 % (1/4 s / 2.5 s; OpenCV 40 %): target "
                           "< 2 % not met",
                    strict=False)
 def test_canon_s3_self_consistent(real_dir):
@@ -92,3 +97,13 @@ def test_real_brackets_parse(real_dir):
     assert t_mem[0] == 32.0 and t_mem[-1] == pytest.approx(1 / 1024) and len(t_mem) == 16
     _, t_5d, _ = _load(real_dir, "canon-5d2-exif")
     assert t_5d == pytest.approx([1 / 8, 1.0, 8.0])
+
+
+def test_canon_s3_independent_selection(real_dir):
+    """Chosen by a third frame, canon-s3's measurable pair is consistent (measured 0.8 %)."""
+    frames, times, names = _load(real_dir, "canon-s3-exif")
+    curve = solve_response(frames, times, bits=8, names=names)
+    pc = pair_consistency(frames["green"], curve.exposures_refined_s, curve.linearize, bits=8,
+                          selection="independent")
+    assert pc, "no pair measurable with a third frame"
+    assert max(abs(e) for *_, e, _ in pc) < TARGET

@@ -196,6 +196,27 @@ def test_pair_consistency_of_synthetic(curve8, br8):
     assert max(abs(e) for *_, e, _ in pairs) < PAIR_TOL
 
 
+def test_pair_consistency_floor_with_the_exact_curve():
+    """The check itself is biased when the compared codes choose the pixels; a third frame
+    choosing them removes most of it (measured on 300×450 16-bit: 2.3–2.6 % vs 0.1–0.2 %)."""
+    br = make_bracket(shape=(300, 450), bits=16, seed=0)
+    te = br.true_exposure(np.arange(2 ** 16)).astype(np.float64)
+    t_true = 2.0 ** np.round(np.log2(br.exposures_nominal_s))
+
+    def lin(z):
+        return np.interp(z, np.arange(te.size), te)
+
+    pair = pair_consistency(br.frames["green"], t_true, lin, bits=16)
+    indep = pair_consistency(br.frames["green"], t_true, lin, bits=16, selection="independent")
+    assert len(pair) == len(indep) == 7
+    worst_pair = max(abs(e) for *_, e, _ in pair)
+    worst_indep = max(abs(e) for *_, e, _ in indep)
+    assert worst_pair > 0.01  # the floor is real, and documented
+    assert worst_indep < 0.006 < worst_pair
+    with pytest.raises(ValueError, match="selection"):
+        pair_consistency(br.frames["green"], t_true, lin, bits=16, selection="both")
+
+
 def test_standard_series():
     assert_allclose(standard_series_s([1 / 15, 1 / 30, 1 / 125, 15, 2.5, 1 / 3]),
                     [1 / 16, 1 / 32, 1 / 128, 16, 2 ** (4 / 3), 2 ** (-5 / 3)])

@@ -981,11 +981,23 @@ def read_response_csv(path) -> ResponseCurve:
 def pair_consistency(frames: Sequence[np.ndarray], exposures_s: Sequence[float],
                      linearize: Callable[[np.ndarray], np.ndarray], *, bits: int,
                      lo_frac: float = 0.1, hi_frac: float = 0.9,
-                     min_pixels: int = 200) -> list[tuple[int, int, float, int]]:
+                     min_pixels: int = 200, selection: str = "pair"
+                     ) -> list[tuple[int, int, float, int]]:
     """Median log-ratio error of consecutive frames, linearised: a check that needs no truth.
 
     Linearised with the recovered curve, frames i and i+1 (sorted by time) must differ by
     their exposure ratio on every pixel well exposed in both.
+
+    The check has a floor of its own. Choosing the pixels by their codes in the two frames
+    compared (``selection="pair"``, the check as the issue states it) selects on the
+    noise it then measures: near the window's edges a pixel is let in when its noise is
+    favourable, and where the scene's pixels crowd toward one edge the median moves.
+    Measured with the *exact* curve and times on the renderer's brackets
+    (``benchmarks/bench_response.py``): up to 2.2 % (8-bit) and 2.9 % (16-bit film scan),
+    always the same sign. ``selection="independent"`` chooses the pixels by a third frame
+    instead (the next longer one, else the next shorter): its radiance estimate, times the
+    two frames' times, must fall in the window; the noise of the frames compared is then
+    not selected on. Brackets of two frames have no third frame: no pairs.
 
     Parameters
     ----------
@@ -1001,6 +1013,8 @@ def pair_consistency(frames: Sequence[np.ndarray], exposures_s: Sequence[float],
         "Well exposed": codes within this fraction of the range in both frames.
     min_pixels : int
         Pairs with fewer such pixels are skipped.
+    selection : {"pair", "independent"}
+        Which codes choose the pixels (see above).
 
     Returns
     -------
@@ -1008,16 +1022,31 @@ def pair_consistency(frames: Sequence[np.ndarray], exposures_s: Sequence[float],
         Frame indices (order given), the median of ln(E_j / E_i) − ln(t_j / t_i) as a
         relative error (exp − 1), and the number of pixels.
     """
+    if selection not in ("pair", "independent"):
+        raise ValueError(f"selection must be 'pair' or 'independent', not {selection!r}")
     t = np.asarray(exposures_s, dtype=np.float64)
     order = np.argsort(t, kind="stable")
     zmax = 2 ** bits - 1
     out = []
-    for a, b in itertools.pairwise(order):
+    if selection == "independent":
+        e_win = np.asarray(linearize(np.array([lo_frac * zmax, hi_frac * zmax])),
+                           dtype=np.float64)
+        if not np.all(np.isfinite(e_win)):
+            e_win = None
+    for k, (a, b) in enumerate(itertools.pairwise(order)):
         if t[b] / t[a] < 1.05:
             continue
         za, zb = np.asarray(frames[a]), np.asarray(frames[b])
-        ok = ((za >= lo_frac * zmax) & (za <= hi_frac * zmax) & (zb >= lo_frac * zmax)
-              & (zb <= hi_frac * zmax))
+        if selection == "pair":
+            ok = ((za >= lo_frac * zmax) & (za <= hi_frac * zmax) & (zb >= lo_frac * zmax)
+                  & (zb <= hi_frac * zmax))
+        else:
+            if e_win is None or order.size < 3:
+                continue
+            sel = order[k + 2] if k + 2 < order.size else order[k - 1]
+            es = np.asarray(linearize(np.asarray(frames[sel])), dtype=np.float64) / t[sel]
+            with np.errstate(invalid="ignore"):
+                ok = (es * t[a] >= e_win[0]) & (es * t[b] <= e_win[1])
         ea = np.asarray(linearize(za[ok]), dtype=np.float64)
         eb = np.asarray(linearize(zb[ok]), dtype=np.float64)
         fin = np.isfinite(ea) & np.isfinite(eb) & (ea > 0) & (eb > 0)
