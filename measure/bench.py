@@ -43,6 +43,9 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--capture", default="jpeg", choices=("jpeg", "dng", "tiff16", "scan16"))
     p.add_argument("--pans", type=int, default=DEFAULT_PANS, help="illumination images")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seeds", type=int, default=1,
+                   help="sweeps run on this many sessions (seeds seed, seed+1, …); errors "
+                        "are averaged over them, times are their median")
     p.add_argument("--quick", action="store_true",
                    help="a 1000×656 session with 8 pans and short sweeps (a few minutes)")
     p.add_argument("--no-sweeps", action="store_true", help="only the decode floor and re-runs")
@@ -61,7 +64,11 @@ class Point:
     error: dict
 
 
-def _render(folder: Path, args) -> Path:
+#: How close the default must come to the slowest (most thorough) setting of a sweep.
+TOLERANCE = {"alpha_abs": 1e-4, "f_rel_pct": 0.01, "illum_max_pp": 0.05}
+
+
+def _render(folder: Path, args, seed: int | None = None) -> Path:
     from measure import synth
 
     width, height = (1000, 656) if args.quick else (args.width, args.height)
@@ -72,7 +79,8 @@ def _render(folder: Path, args) -> Path:
                        camera=synth.Camera(capture=args.capture, width_px=width,
                                            height_px=height, pixel_pitch_mm=pitch),
                        scene=synth.Scene(), mapping_pans_deg=(0.0, 35.0),
-                       illumination_pans_deg=pan_list, seed=args.seed)
+                       illumination_pans_deg=pan_list,
+                       seed=args.seed if seed is None else seed)
     return folder
 
 
@@ -143,6 +151,10 @@ def _pareto(points: list[Point], key: str) -> set[int]:
 
 SWEEPS = {
     # family: (stage timed, error key, [(setting label, stage_options, is_default)])
+    "edge-model sampling": ("mapping", "alpha_abs", [
+        ("row_fraction=0.3", {"edges": {"row_fraction": 0.3}}, False),
+        ("row_fraction=0.5", {"edges": {"row_fraction": 0.5}}, False),
+        ("row_fraction=0.8 (default)", {}, True)]),
     "posterior length": ("mapping", "alpha_abs", [
         ("n_steps=80", {"fit": {"n_steps": 80}}, False),
         ("n_steps=160 (default)", {}, True),
@@ -220,31 +232,56 @@ def run_from_args(args) -> int:
             fams["number of pans"] = ("illumination", "illum_max_pp", [
                 (f"pans={k}" + (" (default)" if k == n_ill else ""), {"pans": k}, k == n_ill)
                 for k in pan_sets])
+            sessions = [(sdir, truth)]
+            for k in range(1, max(1, args.seeds) if not args.session else 1):
+                t0 = time.perf_counter()
+                d = _render(work / f"session-{k}", args, seed=args.seed + k)
+                sessions.append((d, json.loads((d / "truth.json").read_text())))
+                print(f"rendered {d} in {time.perf_counter() - t0:.1f} s")
+            print(f"\nsweeps on {len(sessions)} session(s): errors averaged, times median")
             for fam, (stage, key, settings) in fams.items():
                 pts = []
-                for label, opts, is_def in settings:
-                    src = sdir
-                    if "pans" in opts:
-                        k = opts["pans"]
-                        keep = sorted({round(i * (n_ill - 1) / max(k - 1, 1))
-                                       for i in range(k)})
-                        src = _subset_session(sdir, work / f"pans{k}", keep)
-                        opts = {}
-                    best = math.inf
-                    for _ in range(max(1, args.repeats)):
-                        res = pipeline.run(src, out=work / f"sweep-{len(pts)}-{fam[:4]}",
-                                           use_cache=False, stage_options=opts)
-                        best = min(best, res.timings_s.get(stage, math.nan))
-                    pts.append(Point(fam, label, is_def, best, _errors(res.results, truth)))
+                for label, opts0, is_def in settings:
+                    times, errs = [], []
+                    for si, (sd, tr) in enumerate(sessions):
+                        src, opts = sd, opts0
+                        if "pans" in opts0:
+                            k = opts0["pans"]
+                            keep = sorted({round(i * (n_ill - 1) / max(k - 1, 1))
+                                           for i in range(k)})
+                            src = _subset_session(sd, work / f"pans{k}-{si}", keep)
+                            opts = {}
+                        best = math.inf
+                        for _ in range(max(1, args.repeats)):
+                            res = pipeline.run(src, out=work / f"sweep-{len(pts)}-{fam[:4]}",
+                                               use_cache=False, stage_options=opts)
+                            best = min(best, res.timings_s.get(stage, math.nan))
+                        times.append(best)
+                        errs.append(_errors(res.results, tr))
+                    keys = sorted({k for e in errs for k in e})
+                    mean = {k: float(sum(e.get(k, math.nan) for e in errs) / len(errs))
+                            for k in keys}
+                    times.sort()
+                    pts.append(Point(fam, label, is_def, times[len(times) // 2], mean))
                 front = _pareto(pts, key)
                 print(f"\n== {fam} (time of the {stage} stage against {key})")
                 for i, p in enumerate(pts):
                     mark = "*" if i in front else " "
-                    print(f"  {mark} {p.setting:<24} {p.time_s:7.2f} s   {key} "
+                    print(f"  {mark} {p.setting:<28} {p.time_s:7.2f} s   {key} "
                           f"{p.error.get(key, math.nan):.4g}")
                 on = any(pts[i].is_default for i in front)
-                print(f"  default on the Pareto front: {'yes' if on else 'NO'}")
+                slow = max(pts, key=lambda q: q.time_s)
+                dflt = next(q for q in pts if q.is_default)
+                gap = dflt.error.get(key, math.nan) - slow.error.get(key, math.nan)
+                close = gap <= TOLERANCE[key]
+                print(f"  default on the Pareto front: {'yes' if on else 'NO'}; default − "
+                      f"slowest ({slow.setting}) = {gap:+.3g} (tolerance {TOLERANCE[key]:g}: "
+                      f"{'within' if close else 'NOT within'})")
                 summary["sweeps"][fam] = {"stage": stage, "error": key, "default_on_front": on,
+                                          "default_minus_slowest": gap,
+                                          "within_tolerance": close,
+                                          "tolerance": TOLERANCE[key],
+                                          "n_sessions": len(sessions),
                                           "points": [p.__dict__ for p in pts],
                                           "front": sorted(front)}
             _plot(summary, out / "pareto.png")

@@ -383,7 +383,7 @@ def _running_median(x, half):
 
 
 def find_edges(plane, geometry: ImageGeometry, *, image: str = "mapping/m00.jpg",
-               channel: str = "green") -> EdgeSet:
+               channel: str = "green", row_fraction: float = _ROW_FRACTION) -> EdgeSet:
     """Every black/white transition along the tape, to a fraction of a pixel.
 
     Parameters
@@ -395,6 +395,10 @@ def find_edges(plane, geometry: ImageGeometry, *, image: str = "mapping/m00.jpg"
         From :func:`measure.geometry.find_geometry`.
     image, channel : str
         Names carried into the result and the messages.
+    row_fraction : float
+        The edge model's sampling across the tape: pixel rows with |t| up to this fraction
+        of the tape's half-height enter each edge fit (``measure bench`` sweeps it; more
+        rows, more pixels per edge, slower fits).
 
     Returns
     -------
@@ -406,6 +410,8 @@ def find_edges(plane, geometry: ImageGeometry, *, image: str = "mapping/m00.jpg"
     TapeNotFound
         Fewer than a handful of transitions survive.
     """
+    if not 0.05 <= float(row_fraction) <= 0.95:
+        raise ValueError(f"row_fraction must be within 0.05 … 0.95, not {row_fraction}")
     data, valid = plane_arrays(plane)
     step = float(plane.step_px)
     all_valid = bool(valid.all())
@@ -458,7 +464,7 @@ def find_edges(plane, geometry: ImageGeometry, *, image: str = "mapping/m00.jpg"
         """Pixels of each window: arrays (E, n) of s, t, z, weight (0 = padding)."""
         rows = []
         for sc, hwi, hhi in zip(s_centre, halfw, hh, strict=True):
-            tmax = _ROW_FRACTION * hhi
+            tmax = row_fraction * hhi
             # bounding box in plane indices
             cx_ = ox + c * sc
             cy_ = oy + sn * sc

@@ -11,6 +11,7 @@ The module never imports the pipeline or the stages except :mod:`measure.model`.
 
 from __future__ import annotations
 
+import functools
 import io
 import itertools
 import re
@@ -148,14 +149,26 @@ def _figure(height_in: float, *, ncols: int = 1, nrows: int = 1, width_in: float
 
 
 def _styled(func):
-    """Run a drawing function under the report's rc style."""
+    """Run a drawing function under the report's rc style (picklable by name: the report
+    draws its figures in worker processes)."""
+    @functools.wraps(func)
     def wrapper(*args, **kwargs):
         with plt.rc_context(_STYLE):
             return func(*args, **kwargs)
-    wrapper.__doc__ = func.__doc__
-    wrapper.__name__ = func.__name__
-    wrapper.__wrapped__ = func
     return wrapper
+
+
+def ready() -> bool:
+    """A no-op for a worker process: calling it imports this module (matplotlib)."""
+    return True
+
+
+def draw_numbered(number: int, make, args, kwargs) -> str:
+    """Draw one figure with its SVG ids tagged from ``number`` (unique per page), so that
+    figures drawn in different processes never share an id."""
+    global _counter
+    _counter = itertools.count(number * 1000 + 1)
+    return make(*args, **kwargs)
 
 
 def _no_offset(ax) -> None:

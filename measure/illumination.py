@@ -314,6 +314,19 @@ def _stop_margin_px(prof_sum: np.ndarray, prof_n: np.ndarray, *, dark_fraction: 
 _PROFILE_BIN_PX = 0.25
 
 
+def _map(fn, items: list) -> list:
+    """``[fn(x) for x in items]`` on two threads (the per-image numpy work releases the
+    GIL), in order."""
+    import os
+    from concurrent.futures import ThreadPoolExecutor
+
+    n = min(2, os.cpu_count() or 1, len(items))
+    if n < 2:
+        return [fn(x) for x in items]
+    with ThreadPoolExecutor(max_workers=n) as pool:
+        return list(pool.map(fn, items))
+
+
 def _collect(planes, rotations_rad, camera, *, bin_px: float, band_rad: float,
              dark_fraction: float, margin_px: float | None, tile_px: float,
              zone_deg: float, ring_px: float, sector_px: float):
@@ -324,8 +337,8 @@ def _collect(planes, rotations_rad, camera, *, bin_px: float, band_rad: float,
     ``sector_px`` long, so the steep falloff near the edge is sampled finely in θ, and
     each sector is cut ``margin`` short of its first dark pixel.
     """
-    imgs = [_first_pass(p, k, camera, bin_px=bin_px, dark_fraction=dark_fraction)
-            for k, p in enumerate(planes)]
+    imgs = _map(lambda kp: _first_pass(kp[1], kp[0], camera, bin_px=bin_px,
+                                       dark_fraction=dark_fraction), list(enumerate(planes)))
     # where the field ends: the dark blocks beyond 30 % of the frame, pooled
     r_dark_blocks = np.concatenate([im.rmax[im.nbad > 0.5 * im.b * im.b] for im in imgs])
     r_frame = max(float(im.rmax.max()) for im in imgs)
@@ -335,13 +348,11 @@ def _collect(planes, rotations_rad, camera, *, bin_px: float, band_rad: float,
     r_z = min(float(radius(max(th_e0 - math.radians(zone_deg), 0.0), camera.f_px,
                            camera.alpha)), r_e0 - 80.0)
     r_z = max(r_z, 0.2 * r_e0)
-    zones = []
     prof_n_bins = int(r_frame / _PROFILE_BIN_PX) + 4
     prof_sum = np.zeros(prof_n_bins)
     prof_n = np.zeros(prof_n_bins)
-    for im in imgs:
-        z = _zone_pixels(im, camera, r_z)
-        zones.append(z)
+    zones = _map(lambda im: _zone_pixels(im, camera, r_z), imgs)
+    for im, z in zip(imgs, zones, strict=True):
         rb = np.minimum((z["r"] / _PROFILE_BIN_PX).astype(np.int64), prof_n_bins - 1)
         g = z["good"]
         prof_sum += np.bincount(rb[g], weights=z["v"][g] / im.level, minlength=prof_n_bins)
@@ -352,9 +363,8 @@ def _collect(planes, rotations_rad, camera, *, bin_px: float, band_rad: float,
     if margin_px is None:
         margin_px = 0.0 if edge_px is None else edge_px + EXTRA_MARGIN_PX
 
-    cols: list[list[np.ndarray]] = [[] for _ in range(8)]
-    n_rows = []
-    for k, (im, z) in enumerate(zip(imgs, zones, strict=True)):
+    def rows_of(k):
+        im, z = imgs[k], zones[k]
         hb, wb = im.mean.shape
         X, Y, Z = im.dirs[..., 0], im.dirs[..., 1], im.dirs[..., 2]
         elev = np.arcsin(np.clip(-Y, -1.0, 1.0))
@@ -380,11 +390,13 @@ def _collect(planes, rotations_rad, camera, *, bin_px: float, band_rad: float,
             (tile[keep] + k * (hb * wb + 1), ztile + k * (hb * wb + 1)),
             (im.n[keep] / float(im.b * im.b), zr["n"] / float(im.b * im.b)),
         )
-        for c, (a, bz) in zip(cols, parts, strict=True):
-            c.append(np.concatenate([np.asarray(a, dtype=np.float64),
-                                     np.asarray(bz, dtype=np.float64)]))
-        n_rows.append(int(keep.sum()) + zr["mean"].size)
-    cat = [np.concatenate(c) for c in cols]
+        return ([np.concatenate([np.asarray(a, dtype=np.float64),
+                                 np.asarray(bz, dtype=np.float64)]) for a, bz in parts],
+                int(keep.sum()) + zr["mean"].size)
+
+    per_image = _map(rows_of, list(range(len(imgs))))
+    n_rows = [n for _, n in per_image]
+    cat = [np.concatenate([cols[c] for cols, _ in per_image]) for c in range(8)]
     cluster = np.unique(cat[6].astype(np.int64), return_inverse=True)[1]
     samples = _Samples(log_value=cat[0], theta=cat[1], psi=cat[2], elev=cat[3],
                        left=cat[4].astype(bool), image=cat[5].astype(np.int64),

@@ -369,22 +369,31 @@ def _fit_tape(ctx, session, curve) -> MappingOutcome:
 
     channels = ("green", "red", "blue")
     imgs = ctx.images.load(session.mapping, channels, label="mapping")
-    sets = {ch: [] for ch in channels}
-    extents, geos = [], []
+    eopts = ctx.options["knobs"].get("edges", {})
+    geos = []
     for im in imgs:
         green = _linear_plane(im, "green", curve, per_second=False)
-        geo = geometry.find_geometry(green, width_px=im.width_px, height_px=im.height_px,
-                                     image=im.file)
-        eopts = ctx.options["knobs"].get("edges", {})
-        sets["green"].append(edg.find_edges(green, geo, image=im.file, channel="green", **eopts))
-        extents.append(picture_extent(geo, sets["green"][-1]))
-        geos.append(geo)
-        for ch in ("red", "blue"):
-            try:
-                plane = _linear_plane(im, ch, curve, per_second=False)
-                sets[ch].append(edg.find_edges(plane, geo, image=im.file, channel=ch, **eopts))
-            except MeasureError:
-                sets[ch].append(None)
+        geos.append(geometry.find_geometry(green, width_px=im.width_px,
+                                           height_px=im.height_px, image=im.file))
+
+    def edges_of(job):
+        j, ch = job
+        im = imgs[j]
+        try:
+            plane = _linear_plane(im, ch, curve, per_second=False)
+            return edg.find_edges(plane, geos[j], image=im.file, channel=ch, **eopts)
+        except MeasureError:
+            if ch == "green":
+                raise
+            return None
+
+    # the edge fits of every image and channel are independent: two threads (the numpy
+    # and ndimage work in them runs without the GIL)
+    jobs = [(j, ch) for ch in channels for j in range(len(imgs))]
+    with ThreadPoolExecutor(max_workers=min(2, os.cpu_count() or 1)) as pool:
+        found = list(pool.map(edges_of, jobs))
+    sets = {ch: [found[jobs.index((j, ch))] for j in range(len(imgs))] for ch in channels}
+    extents = [picture_extent(geo, es) for geo, es in zip(geos, sets["green"], strict=True)]
     p = session.protocol
     post = fit.fit_mapping(
         sets["green"], pixel_pitch_mm=session.pixel_pitch_mm,
@@ -482,6 +491,7 @@ def _mapping_stage(ctx) -> tuple[str, MappingOutcome | None]:
         key = _mapping_key(ctx, s)
         hit, out = ctx.cache.load("mapping", key)
         if not hit:
+            ctx.warm_figures()
             out = _fit_tape(ctx, s, ctx.response)
             ctx.cache.store("mapping", key, out)
         return ("cached" if hit else "ran"), out
@@ -585,6 +595,7 @@ def _illumination_stage(ctx) -> tuple[str, Any]:
                         ctx.response_key, opts)
     hit, prof = ctx.cache.load("illumination", key)
     if not hit:
+        ctx.warm_figures()
         imgs = ctx.images.load(s.illumination, ("green",), label="illumination")
         planes = [_linear_plane(im, "green", ctx.response, per_second=True) for im in imgs]
         prof = ill.fit_illumination(
@@ -608,6 +619,30 @@ class _Context:
     response: Any = None
     response_key: str = ""
     mapping: MappingOutcome | None = None
+    figure_pool: Any = None
+
+    def warm_figures(self) -> None:
+        """Start the report's figure workers now, in the background (idempotent).
+
+        Called when a stage has to compute: its result will change the report, and the
+        workers' start (forked, then importing matplotlib: ~0.5 s) overlaps the stage
+        instead of delaying the report. ``MEASURE_FIGURE_WORKERS=1`` draws the
+        figures in this process instead.
+        """
+        if self.figure_pool is not None:
+            return
+        from measure.report import figure_pool
+
+        n = int(os.environ.get("MEASURE_FIGURE_WORKERS", "0") or 0) or None
+        pool = figure_pool(n) if n != 1 else None
+        if pool is None:
+            self.figure_pool = False
+            return
+        from measure import figures
+
+        for _ in range(pool._max_workers):
+            pool.submit(figures.ready)  # starts the workers; they import matplotlib now
+        self.figure_pool = pool
 
 
 def default_out_dir(session) -> Path:
@@ -749,11 +784,16 @@ def run(session, out=None, *, use_cache: bool = True, quiet: bool = True,
         key = cache.key("report", dumps_json(shown), notes)
         hit, html = cache.load("report", key)
         if not hit or not isinstance(html, str):
+            ctx.warm_figures()
             html = _render_report(ctx, results, prof, stages, notes)
             cache.store("report", key, html)
         atomic_write_text(out_dir / "report.html", html)
         stages["report"] = "cached" if hit else "ran"
-    attempt("report", report)
+    try:
+        attempt("report", report)
+    finally:
+        if ctx.figure_pool:
+            ctx.figure_pool.shutdown(wait=True, cancel_futures=True)
 
     results["stages"] = dict(stages)
     timings["total"] = time.perf_counter() - t_start
@@ -813,7 +853,7 @@ def _render_report(ctx, results, prof, stages, notes) -> str:
 
     return report.render_report(results, report.inputs_from_run(
         session=ctx.session, response=ctx.response, mapping=ctx.mapping, illumination=prof,
-        images=ctx.images, notes=notes))
+        images=ctx.images, notes=notes), executor=ctx.figure_pool or None)
 
 
 # --------------------------------------------------------------------------- summary

@@ -16,6 +16,7 @@ import html
 import math
 import re
 from collections.abc import Mapping, Sequence
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -312,19 +313,65 @@ def _section(sid: str, title: str, body: str) -> str:
 
 
 class _Page:
-    """Collects the sections and the problems met while drawing."""
+    """Collects the sections and the problems met while drawing.
 
-    def __init__(self):
+    With an ``executor`` (a process pool), :meth:`fig` only submits the drawing and returns
+    a placeholder; :meth:`resolve` then waits and puts each SVG in its place. Matplotlib
+    is single-threaded, so the figures of a report (2–3 s for a full session) are drawn on
+    as many cores as the pool has.
+    """
+
+    def __init__(self, executor=None):
         self.problems: list[str] = []
+        self.executor = executor
+        self._pending: dict[str, tuple[str, Any]] = {}
+        self._calls: dict[str, tuple[Any, tuple, dict]] = {}
 
     def fig(self, what: str, make, *args, **kwargs) -> str | None:
         """Draw one figure; a failure becomes a visible note instead of a lost report."""
+        number = len(self._pending) + 1
+        if self.executor is not None:
+            token = f"\x00figure-{number}\x00"
+            try:
+                fut = self.executor.submit(F.draw_numbered, number, make, args, kwargs)
+            except (BrokenProcessPool, RuntimeError):  # no pool: draw here from now on
+                self.executor = None
+            else:
+                self._pending[token] = (what, fut)
+                self._calls[token] = (make, args, kwargs)
+                return token
+        self._pending[f"\x00done-{number}\x00"] = (what, None)
         try:
-            return make(*args, **kwargs)
+            return F.draw_numbered(number, make, args, kwargs)
         except _FIGURE_ERRORS as exc:
             self.problems.append(f"figure “{what}” could not be drawn: "
                                  f"{type(exc).__name__}: {exc}")
             return None
+
+    def resolve(self, texts: list[str]) -> list[str]:
+        """``texts`` with every placeholder replaced by its SVG (or a visible note)."""
+        svgs = {}
+        for token, (what, fut) in self._pending.items():
+            if fut is None:
+                continue
+            try:
+                try:
+                    svgs[token] = fut.result()
+                except BrokenProcessPool:  # a worker died (memory): draw it here instead
+                    make, args, kwargs = self._calls[token]
+                    svgs[token] = F.draw_numbered(int(token.strip("\x00").split("-")[1]),
+                                                  make, args, kwargs)
+            except _FIGURE_ERRORS as exc:
+                self.problems.append(f"figure “{what}” could not be drawn: "
+                                     f"{type(exc).__name__}: {exc}")
+                svgs[token] = _note(f"(figure “{what}” could not be drawn)")
+        out = []
+        for t in texts:
+            for token, svg in svgs.items():
+                if token in t:
+                    t = t.replace(token, svg)
+            out.append(t)
+        return out
 
 
 def _stage_status(results: Mapping, inputs: ReportInputs, stage: str) -> str | None:
@@ -885,7 +932,8 @@ _CSP = ("default-src 'none'; img-src data:; style-src 'unsafe-inline'; font-src 
         "script-src 'none'; connect-src 'none'; base-uri 'none'; form-action 'none'")
 
 
-def render_report(results: Mapping[str, Any], inputs: ReportInputs | None = None) -> str:
+def render_report(results: Mapping[str, Any], inputs: ReportInputs | None = None, *,
+                  executor=None) -> str:
     """The whole lab report as one self-contained HTML page.
 
     Parameters
@@ -896,6 +944,8 @@ def render_report(results: Mapping[str, Any], inputs: ReportInputs | None = None
         ``warnings``).
     inputs : ReportInputs, optional
         Arrays and tables for the figures; any missing part drops its section with a note.
+    executor : concurrent.futures.Executor, optional
+        Draw the figures there (a process pool: :func:`figure_pool`); default: in turn.
 
     Returns
     -------
@@ -909,7 +959,7 @@ def render_report(results: Mapping[str, Any], inputs: ReportInputs | None = None
     True
     """
     inputs = inputs or ReportInputs()
-    page = _Page()
+    page = _Page(executor)
     sections = [_session(results, inputs),
                 _response(page, results, inputs),
                 _mapping(page, results, inputs),
@@ -920,6 +970,7 @@ def render_report(results: Mapping[str, Any], inputs: ReportInputs | None = None
     if pts:
         sections.append(pts)
     sections.append(_tables(results, inputs))
+    sections = page.resolve(sections)
     warnings = report_warnings(results, inputs) + page.problems
     rs = results.get("session") or {}
     si = inputs.session or SessionInfo()
@@ -944,6 +995,26 @@ def render_report(results: Mapping[str, Any], inputs: ReportInputs | None = None
             "<meta name=\"viewport\" content=\"width=device-width, initial-scale=1\">"
             f"<title>{_e(title)} — lens report</title><style>{_CSS}</style></head>"
             f"<body>{body}</body></html>\n")
+
+
+def figure_pool(workers: int | None = None):
+    """A process pool for :func:`render_report`'s figures, or None on one core.
+
+    Workers are forked (not spawned: a spawned worker re-imports the caller's main
+    script, which breaks a script that calls :func:`measure.run` without a
+    ``__main__`` guard). The pipeline forks them before its stages' thread pools run.
+    """
+    import concurrent.futures
+    import multiprocessing
+    import os
+
+    n = workers or min(2, os.cpu_count() or 1)
+    if n < 2:
+        return None
+    if "fork" not in multiprocessing.get_all_start_methods():
+        return None
+    ctx = multiprocessing.get_context("fork")
+    return concurrent.futures.ProcessPoolExecutor(max_workers=n, mp_context=ctx)
 
 
 def _own_version() -> str:

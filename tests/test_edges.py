@@ -234,3 +234,18 @@ def test_one_side_of_the_tape_only(frames):
     assert np.abs(err).max() <= MAX_TOL_PX
     assert np.all(es.xy_px()[:, 0] > cam.centre_x_px - 20)
     assert es.n >= int((tr.x_px > cam.centre_x_px - 10).sum()) - MISSED_MAX
+
+
+def test_row_fraction_knob(frames):
+    """Fewer rows across the tape: the same edges, a little noisier; nonsense is refused."""
+    name = next(iter(CASES))
+    lens, camera, scene = CASES[name]
+    pl, g = frames[name]
+    full = find_edges(pl, g)
+    thin = find_edges(pl, g, row_fraction=0.3)
+    err, *_ = edge_errors(thin, lens, camera, scene)
+    assert float(np.sqrt(np.mean(err ** 2))) <= 2 * RMS_TOL_PX[name]
+    assert abs(thin.n - full.n) <= 2
+    assert np.median(thin.sigma_px) > np.median(full.sigma_px)  # fewer pixels per edge
+    with pytest.raises(ValueError, match="row_fraction"):
+        find_edges(pl, g, row_fraction=1.5)

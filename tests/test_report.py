@@ -250,3 +250,48 @@ def test_inputs_from_run_never_raises_on_odd_stage_results():
     text = " ".join(inputs.warnings)
     assert "session details left out" in text and "response figure left out" in text
     R.render_report({}, inputs)  # still renders
+
+
+# --------------------------------------------------------------------------- figures in a pool
+def _without_ids(page: str) -> str:
+    return re.sub(r"f\d+-", "f-", page)
+
+
+def test_figures_drawn_in_a_process_pool_give_the_same_page(example, page):
+    pool = R.figure_pool(2)
+    if pool is None:
+        pytest.skip("one core or no fork: the figures are drawn in turn")
+    results, inputs = example
+    with pool:
+        pooled = R.render_report(results, inputs, executor=pool)
+    assert pooled.count("<figure") == 9 and "\x00" not in pooled
+    assert _without_ids(pooled) == _without_ids(page)
+    ids = Counter(re.findall(r'\bid="([^"]+)"', pooled))
+    assert not [k for k, v in ids.items() if v > 1]
+
+
+def test_a_figure_failing_in_the_pool_becomes_a_warning():
+    pool = R.figure_pool(2)
+    if pool is None:
+        pytest.skip("one core or no fork: the figures are drawn in turn")
+    bad = pd.DataFrame({"theta_deg": [1.0, 2.0]})
+    base = {"schema": "measure.results/1", "session": {"lens": "L", "f_number": 4.0},
+            "mapping": {"focal_length_mm": {"value": 8.0, "ci68": [8, 8], "ci95": [8, 8]},
+                        "alpha": {"value": 0.4, "ci68": [0.4, 0.4], "ci95": [0.4, 0.4]}}}
+    with pool:
+        page = R.render_report(base, R.ReportInputs(
+            mapping=R.MappingInputs(edges=bad, pixel_pitch_mm=0.01)), executor=pool)
+    assert "figure “r(θ)” could not be drawn: KeyError" in page
+    assert "\x00" not in page
+
+
+def test_a_broken_pool_falls_back_to_drawing_here(example):
+    from concurrent.futures.process import BrokenProcessPool
+
+    class Broken:
+        def submit(self, *a, **k):
+            raise BrokenProcessPool("gone")
+
+    results, inputs = example
+    page = R.render_report(results, inputs, executor=Broken())
+    assert page.count("<figure") == 9 and "could not be drawn" not in page

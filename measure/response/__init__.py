@@ -227,6 +227,8 @@ class ResponseCurve:
         e = self.exposure[channel]
         z = np.asarray(codes)
         n = e.size
+        if z.dtype in (np.uint8, np.uint16) and np.iinfo(z.dtype).max < n:
+            return e.astype(np.float32)[z]  # every code is in the table: one gather
         if np.issubdtype(z.dtype, np.integer):
             out = np.full(z.shape, np.nan, dtype=np.float32)
             ok = (z >= 0) & (z < n)
