@@ -65,7 +65,8 @@ class Point:
 
 
 #: How close the default must come to the slowest (most thorough) setting of a sweep.
-TOLERANCE = {"alpha_abs": 1e-4, "f_rel_pct": 0.01, "illum_max_pp": 0.05}
+TOLERANCE = {"alpha_abs": 1e-4, "f_rel_pct": 0.01, "illum_max_pp": 0.05,
+             "alpha_ci95_mc": 0.05, "illum_ci95_pp": 0.05}
 
 
 def _render(folder: Path, args, seed: int | None = None) -> Path:
@@ -95,6 +96,26 @@ def _errors(results: dict, truth: dict) -> dict:
         errs = [abs(e["value"] - ti[a]) * 100 for a, e in il["relative"].items()
                 if e is not None and ti.get(a) is not None]
         out["illum_max_pp"] = max(errs) if errs else math.nan
+        hw = [50 * (e["ci95"][1] - e["ci95"][0]) for e in il["relative"].values()
+              if e is not None]
+        out["illum_ci95_pp"] = sum(hw) / len(hw) if hw else math.nan
+    if m:
+        lo, hi = m["alpha"]["ci95"]
+        out["alpha_ci95_width"] = hi - lo
+    return out
+
+
+def _interval_mc_error(per_setting: list[list[dict]]) -> list[float]:
+    """Per setting: mean over sessions of |w / w_ref − 1|, w the α 95 % interval's width and
+    w_ref that of the last (longest) setting in the same session: how far the interval a
+    shorter chain reports is from the converged one (Monte Carlo error of the interval)."""
+    ref = per_setting[-1]
+    out = []
+    for errs in per_setting:
+        d = [abs(e["alpha_ci95_width"] / r["alpha_ci95_width"] - 1.0)
+             for e, r in zip(errs, ref, strict=True)
+             if e.get("alpha_ci95_width") and r.get("alpha_ci95_width")]
+        out.append(sum(d) / len(d) if d else math.nan)
     return out
 
 
@@ -110,13 +131,17 @@ def _decode_floor(session) -> float:
     return time.perf_counter() - t0
 
 
-def _peak_rss_mb(session_dir: Path, out: Path) -> float:
+def _peak_rss_mb(session_dir: Path, out: Path) -> tuple[float, float]:
+    """Peak resident memory of a cold run in a fresh process, and of its largest figure
+    worker (forked: the pages it shares with the parent are counted in both), MB."""
     code = ("import resource, sys, measure.pipeline as p;"
             f"p.run({str(session_dir)!r}, out={str(out)!r}, use_cache=False);"
-            "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)")
+            "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,"
+            " resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                           check=True)
-    return int(proc.stdout.strip().splitlines()[-1]) / 1024.0
+    main, child = proc.stdout.strip().splitlines()[-1].split()
+    return int(main) / 1024.0, int(child) / 1024.0
 
 
 def _subset_session(src: Path, dst: Path, keep_illumination: list[int]) -> Path:
@@ -155,9 +180,12 @@ SWEEPS = {
         ("row_fraction=0.3", {"edges": {"row_fraction": 0.3}}, False),
         ("row_fraction=0.5", {"edges": {"row_fraction": 0.5}}, False),
         ("row_fraction=0.8 (default)", {}, True)]),
-    "posterior length": ("mapping", "alpha_abs", [
-        ("n_steps=80", {"fit": {"n_steps": 80}}, False),
-        ("n_steps=160 (default)", {}, True),
+    # a longer chain buys a better-known interval, not a better point: judged on the
+    # interval's Monte Carlo error against the longest chain (the point error is printed too)
+    "posterior length": ("mapping", "alpha_ci95_mc", [
+        ("n_steps=40", {"fit": {"n_steps": 40}}, False),
+        ("n_steps=80 (default)", {}, True),
+        ("n_steps=160", {"fit": {"n_steps": 160}}, False),
         ("n_steps=400", {"fit": {"n_steps": 400}}, False),
         ("n_steps=1000", {"fit": {"n_steps": 1000}}, False)]),
     "illumination binning": ("illumination", "illum_max_pp", [
@@ -208,7 +236,7 @@ def run_from_args(args) -> int:
         t0 = time.perf_counter()
         one = pipeline.run(changed, out=work / "cold", use_cache=True)
         t_one = time.perf_counter() - t0
-        rss = _peak_rss_mb(sdir, work / "rss")
+        rss, rss_child = _peak_rss_mb(sdir, work / "rss")
         err = _errors(cold.results, truth)
         print("\n== decode floor and cache")
         print(f"  decode floor           {floor:8.2f} s  ({n_images} images)")
@@ -219,17 +247,20 @@ def run_from_args(args) -> int:
               f"  ({', '.join(f'{k}: {v}' for k, v in warm.stages.items())})")
         print(f"  one image changed      {t_one:8.2f} s  = {100 * t_one / t_cold:.1f} % of cold"
               f"  ({', '.join(f'{k}: {v}' for k, v in one.stages.items())})")
-        print(f"  peak memory (cold run) {rss:8.0f} MB")
+        print(f"  peak memory (cold run) {rss:8.0f} MB  (largest figure worker "
+              f"{rss_child:.0f} MB, mostly pages shared with the run)")
         print("  default errors: " + ", ".join(f"{k} {v:.4g}" for k, v in err.items()))
         summary = {"decode_floor_s": floor, "cold_s": t_cold, "warm_s": t_warm,
-                   "one_changed_s": t_one, "peak_rss_mb": rss, "errors": err,
+                   "one_changed_s": t_one, "peak_rss_mb": rss,
+                   "peak_rss_figure_worker_mb": rss_child, "errors": err,
                    "stages_cold": cold.timings_s, "n_images": n_images, "sweeps": {}}
 
         if not args.no_sweeps:
             fams = dict(SWEEPS)
             n_ill = len(session.illumination)
             pan_sets = sorted({max(3, n_ill // 4), max(3, n_ill // 2), n_ill})
-            fams["number of pans"] = ("illumination", "illum_max_pp", [
+            # more pans buy precision: judged on the 95 % half-width (point error printed)
+            fams["number of pans"] = ("illumination", "illum_ci95_pp", [
                 (f"pans={k}" + (" (default)" if k == n_ill else ""), {"pans": k}, k == n_ill)
                 for k in pan_sets])
             sessions = [(sdir, truth)]
@@ -240,7 +271,7 @@ def run_from_args(args) -> int:
                 print(f"rendered {d} in {time.perf_counter() - t0:.1f} s")
             print(f"\nsweeps on {len(sessions)} session(s): errors averaged, times median")
             for fam, (stage, key, settings) in fams.items():
-                pts = []
+                pts, per_setting = [], []
                 for label, opts0, is_def in settings:
                     times, errs = [], []
                     for si, (sd, tr) in enumerate(sessions):
@@ -263,12 +294,19 @@ def run_from_args(args) -> int:
                             for k in keys}
                     times.sort()
                     pts.append(Point(fam, label, is_def, times[len(times) // 2], mean))
+                    per_setting.append(errs)
+                if key == "alpha_ci95_mc":
+                    for p, v in zip(pts, _interval_mc_error(per_setting), strict=True):
+                        p.error["alpha_ci95_mc"] = v
                 front = _pareto(pts, key)
                 print(f"\n== {fam} (time of the {stage} stage against {key})")
                 for i, p in enumerate(pts):
                     mark = "*" if i in front else " "
+                    other = "alpha_abs" if stage == "mapping" else "illum_max_pp"
+                    extra = (f"   ({other} {p.error.get(other, math.nan):.4g})"
+                             if other != key else "")
                     print(f"  {mark} {p.setting:<28} {p.time_s:7.2f} s   {key} "
-                          f"{p.error.get(key, math.nan):.4g}")
+                          f"{p.error.get(key, math.nan):.4g}{extra}")
                 on = any(pts[i].is_default for i in front)
                 slow = max(pts, key=lambda q: q.time_s)
                 dflt = next(q for q in pts if q.is_default)

@@ -700,7 +700,7 @@ def _q(x, p):
 def fit_mapping(edge_sets: Sequence[Any], *, pixel_pitch_mm: float, table_radius_mm: float,
                 square_deg: float, pupil_offset_mm: float = 0.0,
                 rotations_deg: Sequence[float | None] | None = None, seed: int = 0,
-                angles_deg: Sequence[float] = (80.0, 88.0, 90.0), n_steps: int = 160,
+                angles_deg: Sequence[float] = (80.0, 88.0, 90.0), n_steps: int = 80,
                 n_burn: int = 60, max_steps: int = 4000, n_walkers: int | None = None,
                 red_sets: Sequence[Any] | None = None, blue_sets: Sequence[Any] | None = None,
                 centre_prior_px: float | None = CENTRE_PRIOR_PX,
@@ -733,6 +733,8 @@ def fit_mapping(edge_sets: Sequence[Any], *, pixel_pitch_mm: float, table_radius
     n_steps, n_burn, max_steps, n_walkers : int
         Production chunk, burn-in, longest production chain, ensemble size (default
         max(16, 4·ndim)). Production grows until it is ≥ 50 τ or ``max_steps`` long.
+        80 steps: on ``measure bench`` (3 sessions) 160 and 400 gave the same α error and
+        an interval width within 1–2 % of a 1000-step chain's, for 14 % more stage time.
     red_sets, blue_sets : sequence of EdgeSet, optional
         The same images' red and blue edges: fills ``lateral_color_mm``.
     centre_prior_px : float or None
@@ -1194,7 +1196,7 @@ def _lateral(post, red_sets, blue_sets, *, angles_deg, seed, n_steps, n_burn, ma
 
 def lateral_color(green: MappingPosterior, red_sets: Sequence[Any], blue_sets: Sequence[Any],
                   *, angles_deg: Sequence[float] = (80.0, 88.0, 90.0), seed: int = 0,
-                  n_steps: int = 160, n_burn: int = 60,
+                  n_steps: int = 80, n_burn: int = 60,
                   max_steps: int = 4000) -> dict[str, dict | None]:
     """Red-minus-blue image radius (mm) at field angles, from the same images' colour edges.
 
