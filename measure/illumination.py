@@ -308,6 +308,7 @@ def _stop_margin_px(prof_sum: np.ndarray, prof_n: np.ndarray, *, dark_fraction: 
         return r_dark, fallback
     k = float(math.sqrt(2) * erfcinv(2 * tol))
     _stop_margin_px.last_sigma_px = sig
+    _stop_margin_px.last_edge_px = re
     return r_dark, max(r_dark - (re - k * sig), 0.0)
 
 
@@ -358,8 +359,10 @@ def _collect(planes, rotations_rad, camera, *, bin_px: float, band_rad: float,
         prof_sum += np.bincount(rb[g], weights=z["v"][g] / im.level, minlength=prof_n_bins)
         prof_n += np.bincount(rb[g], minlength=prof_n_bins)
     _stop_margin_px.last_sigma_px = None
+    _stop_margin_px.last_edge_px = None
     r_dark, edge_px = _stop_margin_px(prof_sum, prof_n, dark_fraction=dark_fraction)
     edge_sigma = _stop_margin_px.last_sigma_px
+    stop_half_px = _stop_margin_px.last_edge_px
     if margin_px is None:
         margin_px = 0.0 if edge_px is None else edge_px + EXTRA_MARGIN_PX
 
@@ -402,7 +405,9 @@ def _collect(planes, rotations_rad, camera, *, bin_px: float, band_rad: float,
                        left=cat[4].astype(bool), image=cat[5].astype(np.int64),
                        cluster=cluster, n_blocks=np.array(n_rows), weight=cat[7])
     return samples, {"stop_radius_px": r_dark, "stop_edge_px": edge_px,
-                     "edge_sigma_px": edge_sigma,
+                     "edge_sigma_px": edge_sigma, "stop_half_radius_px": stop_half_px,
+                     "stop_half_deg": (math.degrees(float(camera_theta(camera, stop_half_px)))
+                                       if stop_half_px is not None else None),
                      "margin_px": float(margin_px), "zone_radius_px": r_z}
 
 
@@ -911,7 +916,8 @@ def fit_illumination(planes: Sequence, rotations_rad: Sequence[float], camera, *
     # The reach is measured along the horizon, as the paper's one-dimensional reading
     # across the centre (and the tape) is: where the frame cuts the circle at the sides,
     # the corners see farther, but those angles are not "reached" by the picture's
-    # horizontal diameter and are reported as null (never an extrapolation either way).
+    # horizontal diameter and are reported as null (no continuation toward the corners;
+    # only up to a field stop that ends both halves of the horizon, below).
     near_h = np.abs(s.elev) <= math.radians(HORIZON_BAND_DEG)
     reach_h = _reach(s.theta[near_h], 3) if near_h.sum() >= 3 else 0.0
     reach = min(_reach(s.theta, min_samples_at_reach), reach_h)
@@ -973,15 +979,31 @@ def fit_illumination(planes: Sequence, rotations_rad: Sequence[float], camera, *
         grid_deg = np.r_[grid_deg, reach_deg]
     grid = np.radians(grid_deg)
     ang_in = [a for a in ang if a <= reach_deg + 1e-9]
+    # angles past the reach but inside the field stop: the last pixels before the stop are
+    # left out only because its blurred edge darkens them (the margin, ~5 px), not because
+    # the lens sends no light there; F is continued from the reach, linear in log F, and
+    # the neglected curvature is added to the interval (see _extrapolated)
+    stop_deg = edge.get("stop_half_deg")
+    ang_ex = [a for a in ang if a > reach_deg + 1e-9 and stop_deg is not None
+              and a <= stop_deg + STOP_TOLERANCE_DEG
+              and a - math.degrees(min(reach_side)) <= MAX_EXTRAPOLATION_DEG]
     th_all = np.r_[grid, np.radians(ang_in)]
     M = design.f_matrix(th_all)
+    if ang_ex:
+        M_ex, curv = _extrapolated(design, fit.beta, reach, np.radians(ang_ex))
+        from scipy import sparse
+
+        M = sparse.vstack([M, M_ex]).tocsr()
     f_hat = M @ fit.beta
     wall_cell = math.radians(wall_cell_deg)
     sd = np.sqrt(_robust_variance(fit, s_fit, M, wall_cell_rad=wall_cell))
     # the image is blurred (PSF ≈ the field stop's measured edge σ): where F bends
     # sharply the blurred falloff differs from F by σ²/2·∇²F; that is added to the σ
     blur_px = edge["edge_sigma_px"] or 0.0
-    sd = np.hypot(sd, _blur_bias(design, fit.beta, th_all, camera, blur_px))
+    th_bias = np.r_[th_all, np.full(len(ang_ex), reach)]
+    sd = np.hypot(sd, _blur_bias(design, fit.beta, th_bias, camera, blur_px))
+    if ang_ex:
+        sd[th_all.size:] = np.hypot(sd[th_all.size:], curv)
     F_hat = np.exp(f_hat)
     ci68 = np.exp(f_hat[:, None] + np.outer(sd, [-1.0, 1.0]))
     ci95 = np.exp(f_hat[:, None] + np.outer(sd, [-_Z95, _Z95]))
@@ -989,6 +1011,15 @@ def fit_illumination(planes: Sequence, rotations_rad: Sequence[float], camera, *
     at_angles: dict[str, Any] = {f"{a:g}": None for a in ang}
     for k, a in enumerate(ang_in):
         at_angles[f"{a:g}"] = _estimate(F_hat[ng + k], ci68[ng + k], ci95[ng + k])
+    n_in = ng + len(ang_in)
+    for k, a in enumerate(ang_ex):
+        at_angles[f"{a:g}"] = _estimate(F_hat[n_in + k], ci68[n_in + k], ci95[n_in + k])
+    if ang_ex:
+        notes.append(f"relative illumination at {', '.join(f'{a:g}°' for a in ang_ex)} "
+                     f"continued {max(ang_ex) - reach_deg:.2f}° past the measured reach "
+                     f"({reach_deg:.2f}°) to the field stop's edge ({stop_deg:.2f}°): the "
+                     "stop's blurred edge hides the last pixels; the curvature neglected is "
+                     "in the interval")
 
     # left and right halves, each its own falloff (shared wall and gains)
     lr_diff: dict[str, Any] = {f"{a:g}": None for a in ang}
@@ -1038,6 +1069,7 @@ def fit_illumination(planes: Sequence, rotations_rad: Sequence[float], camera, *
     if not corrected:
         method = "uncorrected (wall assumed uniform): " + method
     block = {"relative": at_angles, "reach_deg": round(reach_deg, 4),
+             "extrapolated_deg": [float(a) for a in ang_ex],
              "curve": "illumination.csv", "left_right_difference": lr_diff,
              "gains": [None if not np.isfinite(g) else float(g) for g in gains],
              "method": method, "corrected": corrected}
@@ -1058,6 +1090,34 @@ def fit_illumination(planes: Sequence, rotations_rad: Sequence[float], camera, *
 
 
 # --------------------------------------------------------------------------- helpers
+
+#: The field stop's half-intensity angle may be this far below an angle that is still
+#: continued to (the stop's position is known to a fraction of a pixel).
+STOP_TOLERANCE_DEG = 0.1
+#: At most this far past the measured reach of either half of the horizon (the stop margin
+#: is ~5 px: 1–2° on the paper's lenses at 1000–2000 px; a half that the frame cuts ends
+#: farther from the stop, and nothing is continued there).
+MAX_EXTRAPOLATION_DEG = 2.0
+
+
+def _extrapolated(design: _Design, beta: np.ndarray, reach: float, theta: np.ndarray):
+    """Rows giving f(θ) ≈ f(reach) + f′(reach)·(θ − reach), and the neglected curvature.
+
+    Returns a sparse (m, n_params) matrix (linear in β, so the sandwich covariance gives
+    its σ) and |½·f″(reach)·(θ − reach)²| per angle (log units), added to the σ.
+    """
+    h = math.radians(0.25)
+    m0 = design.f_matrix(np.array([reach]))
+    m1 = design.f_matrix(np.array([reach - h]))
+    m2 = design.f_matrix(np.array([reach - 2 * h]))
+    slope = (m0 - m1) / h
+    d = np.asarray(theta, dtype=np.float64) - reach
+    from scipy import sparse
+
+    rows = sparse.vstack([m0 + slope * float(di) for di in d]).tocsr()
+    f2 = float(((m0 - 2 * m1 + m2) @ beta)[0]) / h ** 2
+    curv = np.abs(0.5 * f2 * d ** 2)
+    return rows, curv
 
 
 def _estimate(value, ci68, ci95) -> dict:

@@ -42,10 +42,15 @@ import numpy as np
 
 from measure.errors import ImageError
 
-__all__ = ["CHANNELS", "RAW_EXTENSIONS", "Image", "Plane", "check_same_size", "read_exif",
-           "read_image"]
+__all__ = ["CHANNELS", "PLANE_CHANNELS", "RAW_EXTENSIONS", "Image", "Plane", "check_same_size",
+           "read_exif", "read_image"]
 
 CHANNELS = ("red", "green", "blue")
+#: What :func:`read_image` can also give: ``green_full``, the green plane at every sensor
+#: site (raw: the two green sites of each block where they are, the other two sites the
+#: mean of their four green neighbours; other formats: the green plane itself). For
+#: frames too small for the 2×2 green plane to resolve the checker tape.
+PLANE_CHANNELS = (*CHANNELS, "green_full")
 
 #: File name endings read through LibRaw (lower case, without the dot).
 RAW_EXTENSIONS = frozenset({
@@ -382,9 +387,9 @@ def _check_channels(channels: Sequence[str], label: str) -> tuple[str, ...]:
     if isinstance(channels, str):
         channels = (channels,)
     out = tuple(dict.fromkeys(channels))
-    bad = [c for c in out if c not in CHANNELS]
+    bad = [c for c in out if c not in PLANE_CHANNELS]
     if bad or not out:
-        raise ImageError(f"{label}: channels must be some of {', '.join(CHANNELS)} "
+        raise ImageError(f"{label}: channels must be some of {', '.join(PLANE_CHANNELS)} "
                          f"(got {list(channels)!r})")
     return out
 
@@ -581,7 +586,9 @@ def _decode_raw(data: bytes, label: str, wanted: tuple[str, ...]) -> dict[str, A
         planes: dict[str, Plane] = {}
         for ch in wanted:
             letter = ch[0].upper()
-            if letter == "G":
+            if ch == "green_full":
+                planes[ch] = _green_full(visible[:2 * hb, :2 * wb], sites["G"], black, white)
+            elif letter == "G":
                 (r1, c1, i1), (r2, c2, i2) = sites["G"]
                 a1 = visible[r1:2 * hb:2, c1:2 * wb:2]
                 a2 = visible[r2:2 * hb:2, c2:2 * wb:2]
@@ -617,6 +624,36 @@ def _decode_raw(data: bytes, label: str, wanted: tuple[str, ...]) -> dict[str, A
             "cfa_pattern": letters, "notes": notes, "_exif": exif,
             "metadata": {"white_level_per_channel": tuple(float(w) for w in white),
                          "white_level_libraw": white_nominal, "color_desc": desc}}
+
+
+def _green_full(visible: np.ndarray, green_sites, black, white) -> Plane:
+    """Green at every site of a Bayer mosaic (bilinear at the red and blue sites).
+
+    In a Bayer layout the four orthogonal neighbours of a red or blue site are green, so
+    its green is their mean; a site is invalid where a green site it uses is saturated.
+    Borders reflect (the mirrored neighbour of a border site is green too).
+    """
+    (r1, c1, i1), (r2, c2, i2) = green_sites
+    h, w = visible.shape
+    gmask = np.zeros((h, w), dtype=bool)
+    gmask[r1::2, c1::2] = True
+    gmask[r2::2, c2::2] = True
+    lin = np.zeros((h, w), dtype=np.float32)
+    sat = np.zeros((h, w), dtype=np.float32)
+    for r, c, i in ((r1, c1, i1), (r2, c2, i2)):
+        codes = visible[r::2, c::2]
+        lin[r::2, c::2] = (codes.astype(np.float32) - np.float32(black[i])) * np.float32(
+            1.0 / (white[i] - black[i]))
+        sat[r::2, c::2] = codes >= white[i]
+
+    def neighbour_sum(a):
+        p = np.pad(a, 1, mode="reflect")
+        return p[:-2, 1:-1] + p[2:, 1:-1] + p[1:-1, :-2] + p[1:-1, 2:]
+
+    full = np.where(gmask, lin, np.float32(0.25) * neighbour_sum(lin)).astype(np.float32)
+    bad = np.where(gmask, sat, neighbour_sum(sat)) > 0
+    return Plane(_readonly(full), _readonly(~bad) if bad.any() else None,
+                 x0_px=0.0, y0_px=0.0, step_px=1.0)
 
 
 def _raw_metadata(raw) -> dict[str, Any]:
@@ -739,7 +776,8 @@ def _integer_planes(arr: np.ndarray, gray: bool, wanted: tuple[str, ...], *,
     if gray:
         plane = Plane(_readonly(np.ascontiguousarray(arr)), None)
         return dict.fromkeys(wanted, plane)
-    order = {"red": 2, "green": 1, "blue": 0} if bgr else {"red": 0, "green": 1, "blue": 2}
+    order = ({"red": 2, "green": 1, "blue": 0} if bgr else {"red": 0, "green": 1, "blue": 2})
+    order["green_full"] = order["green"]  # already at every pixel
     return {ch: Plane(_readonly(np.ascontiguousarray(arr[..., order[ch]])), None)
             for ch in wanted}
 

@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from measure import __version__
-from measure.errors import ImageError, MeasureError, StageError
+from measure.errors import ImageError, MeasureError, StageError, TapeNotFound
 from measure.results import (
     SCHEMA,
     atomic_write_bytes,
@@ -363,6 +363,9 @@ def _camera_entries(cameras, shots) -> list[dict]:
             for m, sh in zip(cameras, shots, strict=False)]
 
 
+MIN_TAPE_HALFHEIGHT = 3.0  # plane pixels across half the tape, at least, for the edge fits
+
+
 def _fit_tape(ctx, session, curve) -> MappingOutcome:
     from measure import edges as edg
     from measure import fit, geometry
@@ -370,17 +373,38 @@ def _fit_tape(ctx, session, curve) -> MappingOutcome:
     channels = ("green", "red", "blue")
     imgs = ctx.images.load(session.mapping, channels, label="mapping")
     eopts = ctx.options["knobs"].get("edges", {})
-    geos = []
-    for im in imgs:
+    geos, greens, full_notes = [], [], []
+    for k, im in enumerate(imgs):
         green = _linear_plane(im, "green", curve, per_second=False)
-        geos.append(geometry.find_geometry(green, width_px=im.width_px,
-                                           height_px=im.height_px, image=im.file))
+        geo = failure = None
+        try:
+            geo = geometry.find_geometry(green, width_px=im.width_px, height_px=im.height_px,
+                                         image=im.file)
+        except TapeNotFound as exc:
+            failure = exc
+        thin = geo is not None and geo.tape_halfheight_px < MIN_TAPE_HALFHEIGHT * green.step_px
+        if green.step_px > 1 and (failure is not None or thin):
+            # a small raw frame: the 2×2 green plane has too few rows across the tape; the
+            # green at every site (interpolated at the red and blue sites) has twice as many
+            full = ctx.images.load([session.mapping[k]], ("green_full",), label="mapping")[0]
+            green = _linear_plane(full, "green_full", curve, per_second=False)
+            geo = geometry.find_geometry(green, width_px=im.width_px, height_px=im.height_px,
+                                         image=im.file)
+            full_notes.append(f"{im.file}: the tape is "
+                              f"{2 * geo.tape_halfheight_px:.1f} px high, too few rows of "
+                              "2×2 green blocks; edges measured on the green of every site "
+                              "(the red and blue sites' green interpolated)")
+        elif failure is not None:
+            raise failure
+        geos.append(geo)
+        greens.append(green)
 
     def edges_of(job):
         j, ch = job
         im = imgs[j]
         try:
-            plane = _linear_plane(im, ch, curve, per_second=False)
+            plane = (greens[j] if ch == "green"
+                     else _linear_plane(im, ch, curve, per_second=False))
             return edg.find_edges(plane, geos[j], image=im.file, channel=ch, **eopts)
         except MeasureError:
             if ch == "green":
@@ -418,6 +442,7 @@ def _fit_tape(ctx, session, curve) -> MappingOutcome:
                 imgs_block[j]["centre_source"] = "image circle"
         block["images"] = imgs_block
     block.setdefault("cameras", _camera_entries(cameras, session.mapping))
+    notes = full_notes + notes
     if notes:
         block["notes"] = list(block.get("notes", [])) + notes
     return MappingOutcome(block=block, cameras=tuple(cameras), posterior=post)

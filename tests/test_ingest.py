@@ -522,3 +522,36 @@ def test_rendered_session_loads_and_ingests(synth_sessions, capture):
         g = im.planes["green"]
         assert g.step_px == (2.0 if capture == "dng" else 1.0)
     assert {p: sha(p) for p in folder.rglob("*") if p.is_file()} == before
+
+
+@pytest.mark.parametrize("cfa", ["RGGB", "GRBG"])
+def test_green_full_of_a_raw_frame(tmp_path, cfa):
+    """Every site's green: the green sites exact, the others their 4 neighbours' mean."""
+    from measure import synth
+    from measure.ingest import read_image
+
+    mosaic = np.random.default_rng(0).integers(1000, 3000, size=(64, 96)).astype(np.uint16)
+    g = np.array([[cfa[2 * (r % 2) + (c % 2)] == "G" for c in range(96)] for r in range(64)])
+    sat_c = 4 if g[3, 4] else 5
+    mosaic[3, sat_c] = 4095  # one saturated green site
+    p = tmp_path / f"f-{cfa}.dng"
+    synth.write_dng(p, mosaic, black_level=64, white_level=4095, exposure_s=0.01,
+                    f_number=5.6, cfa=cfa)
+    im = read_image(p, channels=("green", "green_full"))
+    half, full = im.planes["green"], im.planes["green_full"]
+    assert full.data.shape == (64, 96) and full.step_px == 1.0 and half.step_px == 2.0
+    lin = (mosaic.astype(np.float64) - 64) / (4095 - 64)
+    assert np.allclose(full.data[g], lin[g], atol=1e-6)
+    r, c = 6, 7 if not g[6, 7] else 8   # an interior red or blue site
+    assert not g[r, c]
+    want = (lin[r - 1, c] + lin[r + 1, c] + lin[r, c - 1] + lin[r, c + 1]) / 4
+    assert full.data[r, c] == pytest.approx(want, abs=1e-6)
+    # the 2×2 green plane is the mean of each block's two green sites
+    (r1, c1), (r2, c2) = [(a, b) for a in range(2) for b in range(2) if g[a, b]]
+    blocks = 0.5 * (full.data[r1::2, c1::2] + full.data[r2::2, c2::2])
+    ok = half.valid_mask()
+    np.testing.assert_allclose(blocks[ok], half.data[ok], atol=1e-6)
+    # the saturated site and the sites that interpolate from it are invalid
+    vf = full.valid_mask()
+    assert not vf[3, sat_c] and not vf[2, sat_c] and not vf[3, sat_c + 1]
+    assert vf.sum() == vf.size - 5  # the site and its four neighbours

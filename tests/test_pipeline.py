@@ -128,6 +128,25 @@ def test_mapping_only_session_skips_with_reasons(tmp_path):
     assert "illumination" not in res.results
 
 
+def test_small_raw_frame_maps_on_the_green_of_every_site(tmp_path):
+    """At 1000 px the tape is ~4 px high: 2 rows of 2×2 green blocks were too few (it failed
+    with TapeNotFound); the full-resolution green measures it."""
+    import json as _json
+
+    root = tmp_path / "small-raw"
+    make_session(root, lens=Lens(), scene=Scene(), bracket=False, mapping_pans_deg=(0.0,),
+                 camera=Camera(capture="dng", width_px=1000, height_px=656,
+                               pixel_pitch_mm=0.0236, supersample=3),
+                 illumination_pans_deg=(), seed=2)
+    res = pipeline.run(root, out=tmp_path / "out")
+    assert res.exit_code == 0, res.error_line
+    m = res.results["mapping"]
+    truth = _json.loads((root / "truth.json").read_text())["mapping"]
+    assert abs(m["alpha"]["value"] - truth["alpha"]) < 0.002
+    assert abs(m["focal_length_mm"]["value"] / truth["focal_length_mm"] - 1) < 0.001
+    assert any("green of every site" in n for n in m.get("notes", []))
+
+
 def test_illumination_without_geometry_fails_with_one_line(tmp_path):
     root = tmp_path / "wall-only"
     make_session(root, lens=Lens(), camera=Camera(capture="dng", **SMALL), scene=Scene(),

@@ -46,6 +46,11 @@ FAST = [
     # f-theta (α = 0): the edges cannot place the centre along the tape (it trades with the
     # pattern phase); the illumination's field angles take the image circle's centre
     sweep.Case("fast-ftheta-illumination", alpha=0.0, stop_deg=95.0, **SMALL),
+    # a 180° lens: the stop's blurred edge hides the last ~5 px before 90°, RI90 must still
+    # be published (continued to the stop) and within the tolerance
+    sweep.Case("fast-stop90", stop_deg=90.0, **SMALL),
+    # raw at the sample sessions' 1000 px: the 2×2 green plane has ~2 rows per half-tape
+    sweep.Case("fast-dng-1000", capture="dng", illum_pans=()),
 ]
 
 
