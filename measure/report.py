@@ -1049,8 +1049,10 @@ def thumbnail(plane, *, max_width: int = 640, caption: str = "",
     h, w = data.shape[:2]
     k = max(1, int(np.ceil(w / max_width)))
     hh, ww = (h // k) * k, (w // k) * k
-    blocks = data[:hh, :ww].astype(np.float64).reshape(hh // k, k, ww // k, k)
-    small = blocks.mean(axis=(1, 3)).astype(data.dtype if data.dtype.kind == "f" else np.float64)
+    from skimage.measure import block_reduce
+
+    small = block_reduce(data[:hh, :ww].astype(np.float64), (k, k), np.mean).astype(
+        data.dtype if data.dtype.kind == "f" else np.float64)
     if data.dtype.kind != "f":
         small = small.round()
     step = float(plane.step_px)
