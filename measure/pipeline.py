@@ -658,15 +658,23 @@ class _Context:
             return
         from measure.report import figure_pool
 
-        n = int(os.environ.get("MEASURE_FIGURE_WORKERS", "0") or 0) or None
+        try:
+            n = int(os.environ.get("MEASURE_FIGURE_WORKERS", "0") or 0) or None
+        except ValueError:
+            n = None
         pool = figure_pool(n) if n != 1 else None
         if pool is None:
             self.figure_pool = False
             return
         from measure import figures
 
-        for _ in range(pool._max_workers):
-            pool.submit(figures.ready)  # starts the workers; they import matplotlib now
+        try:
+            for _ in range(pool._max_workers):
+                pool.submit(figures.ready)  # starts the workers; they import matplotlib now
+        except (RuntimeError, AssertionError, OSError):  # cannot fork here: draw in turn
+            pool.shutdown(wait=False, cancel_futures=True)
+            self.figure_pool = False
+            return
         self.figure_pool = pool
 
 

@@ -334,7 +334,8 @@ class _Page:
             token = f"\x00figure-{number}\x00"
             try:
                 fut = self.executor.submit(F.draw_numbered, number, make, args, kwargs)
-            except (BrokenProcessPool, RuntimeError):  # no pool: draw here from now on
+            except (BrokenProcessPool, RuntimeError, AssertionError, OSError):
+                # no pool (broken, shut down, or this process may not fork): draw here
                 self.executor = None
             else:
                 self._pending[token] = (what, fut)
@@ -1009,8 +1010,8 @@ def figure_pool(workers: int | None = None):
     import os
 
     n = workers or min(2, os.cpu_count() or 1)
-    if n < 2:
-        return None
+    if n < 2 or multiprocessing.current_process().daemon:
+        return None  # (a daemonic process, e.g. a multiprocessing.Pool worker, may not fork)
     if "fork" not in multiprocessing.get_all_start_methods():
         return None
     ctx = multiprocessing.get_context("fork")

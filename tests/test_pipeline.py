@@ -172,3 +172,20 @@ def test_cli_bad_manifest_is_one_line_exit_2(tmp_path):
 def test_output_inside_session_is_refused(session_dir):
     with pytest.raises(MeasureError, match="must not be inside the session"):
         pipeline.run(session_dir, out=session_dir / "out")
+
+
+def _run_in_daemon(args):
+    session_dir, out = args
+    res = pipeline.run(session_dir, out=out, use_cache=False)
+    return res.exit_code, res.stages.get("report")
+
+
+def test_run_inside_a_daemonic_pool_worker_draws_figures_in_turn(session_dir, tmp_path):
+    """A multiprocessing.Pool worker may not fork: the report is drawn in the process."""
+    import multiprocessing
+
+    ctx = multiprocessing.get_context("fork")
+    with ctx.Pool(1) as pool:
+        code, report = pool.apply(_run_in_daemon, ((session_dir, tmp_path / "out"),))
+    assert code == 0 and report == "ran"
+    assert (tmp_path / "out" / "report.html").read_text().count("<figure") >= 5
