@@ -657,6 +657,16 @@ def _sample(problem: _Problem, x0, cov0, *, seed: int, n_walkers: int | None,
     return flat, tau, total, converged, acc
 
 
+#: Type-B standard uncertainties of a mapping measured on pictures: (relative in f, in α).
+#: The rms errors of the pipeline on the rendered sessions of benchmarks/sweep_sessions.py
+#: (43 cases, lenses α −0.3…0.7, stops 90–110°, JPEG/TIFF/DNG/film scan, rolls, offsets,
+#: cuts): f 0.0049 %, α 2.3e-4 (α ≈ 0 excluded, where α is known to ±0.003 anyway), where
+#: the posterior alone covered the truth in 95 % intervals for 82 % (f) and 84 % (α) of
+#: them; edge positions on real pixels carry PSF-, JPEG- and footprint-dependent biases of
+#: a few thousandths of a pixel that the per-edge noise does not describe.
+IMAGE_SYSTEMATIC = (4.9e-5, 2.3e-4)
+
+
 # ----------------------------------------------------------------------------- public API
 def _validate(pixel_pitch_mm, table_radius_mm, square_deg, pupil_offset_mm, rotations, n):
     if not (np.isfinite(pixel_pitch_mm) and pixel_pitch_mm > 0):
@@ -706,7 +716,8 @@ def fit_mapping(edge_sets: Sequence[Any], *, pixel_pitch_mm: float, table_radius
                 centre_prior_px: float | None = CENTRE_PRIOR_PX,
                 field_reach_deg: float | None = None,
                 picture_extent_px: Sequence[tuple[float, float] | None] | None = None,
-                require_converged: bool = False) -> MappingPosterior:
+                require_converged: bool = False,
+                systematic: tuple[float, float] = (0.0, 0.0)) -> MappingPosterior:
     """The posterior of (f, α) from the checker-tape edges of one or more images.
 
     Parameters
@@ -751,6 +762,11 @@ def fit_mapping(edge_sets: Sequence[Any], *, pixel_pitch_mm: float, table_radius
         reach is the largest field angle of these ends under the fitted model (the
         picture's own reach, not that of the last edge found) unless ``field_reach_deg``
         is given too.
+    systematic : (float, float)
+        Type-B standard uncertainties (relative in f, absolute in α) convolved into the
+        posterior draws: what the edges of real pictures carry beyond their noise (see
+        :data:`IMAGE_SYSTEMATIC`). The pipeline passes that; edge lists drawn from the model
+        itself have none (the default).
     require_converged : bool
         Raise :class:`NotConverged` instead of returning ``converged=False``.
 
@@ -927,6 +943,11 @@ def fit_mapping(edge_sets: Sequence[Any], *, pixel_pitch_mm: float, table_radius
     rng = np.random.default_rng(seed + 1)
     f_px_s, sc_s = problem.draw_linear(flat, rng)
     alpha_s = flat[:, 0]
+    u_f, u_a = (float(x) for x in systematic)
+    if u_f > 0 or u_a > 0:  # the Type-B terms, independent of the noise (docs/method.md)
+        srng = np.random.default_rng(seed + 7)
+        f_px_s = f_px_s * (1.0 + u_f * srng.standard_normal(f_px_s.size))
+        alpha_s = alpha_s + u_a * srng.standard_normal(alpha_s.size)
     lam_s = np.exp(flat[:, -1])
     f_mm_s = f_px_s * pixel_pitch_mm
     names = ["f_mm", "alpha", "noise_scale", *names_phase] + [f"s_c_px[{j}]" for j in range(n_img)]

@@ -820,7 +820,8 @@ def fit_illumination(planes: Sequence, rotations_rad: Sequence[float], camera, *
                      smooth_falloff: float = 1.0, smooth_wall: float = 1.0,
                      tile_px: float = 96.0, min_samples_at_reach: int = 20,
                      max_model_sd: float = 0.01, grid_step_deg: float = 0.5,
-                     wall_cell_deg: float = 24.0, fit_halves: bool = True) -> IlluminationProfile:
+                     wall_cell_deg: float = 24.0, fit_halves: bool = True,
+                     systematic: float = 0.0) -> IlluminationProfile:
     """Relative illumination F(θ) of the lens from gray-wall images at several pans.
 
     Parameters
@@ -871,6 +872,10 @@ def fit_illumination(planes: Sequence, rotations_rad: Sequence[float], camera, *
         Step of the output grid (degrees).
     fit_halves : bool
         Also fit the left and right halves each with its own falloff.
+    systematic : float
+        A Type-B standard uncertainty of the relative illumination (absolute: 0.001 = 0.1
+        percentage point) added to every interval; the pipeline passes
+        :data:`NONRAW_SYSTEMATIC` where the pictures needed the camera response.
 
     Returns
     -------
@@ -1004,6 +1009,8 @@ def fit_illumination(planes: Sequence, rotations_rad: Sequence[float], camera, *
     sd = np.hypot(sd, _blur_bias(design, fit.beta, th_bias, camera, blur_px))
     if ang_ex:
         sd[th_all.size:] = np.hypot(sd[th_all.size:], curv)
+    if systematic > 0:  # Type B, absolute in F: in log F it is u / F
+        sd = np.hypot(sd, systematic * np.exp(-f_hat))
     F_hat = np.exp(f_hat)
     ci68 = np.exp(f_hat[:, None] + np.outer(sd, [-1.0, 1.0]))
     ci95 = np.exp(f_hat[:, None] + np.outer(sd, [-_Z95, _Z95]))
@@ -1090,6 +1097,13 @@ def fit_illumination(planes: Sequence, rotations_rad: Sequence[float], camera, *
 
 
 # --------------------------------------------------------------------------- helpers
+
+#: Type-B standard uncertainty of F on pictures linearised by a recovered camera response
+#: (JPEG, TIFF, film scans): the rms error of the pipeline's RI on such rendered sessions of
+#: benchmarks/sweep_sessions.py, 0.12 percentage points (raw sessions: 0.015, none added),
+#: where the intervals alone covered the truth in 85 % of 95 % intervals. The response's
+#: error between the codes of the rim and of the centre is not in the wall fit's noise.
+NONRAW_SYSTEMATIC = 0.0012
 
 #: The field stop's half-intensity angle may be this far below an angle that is still
 #: continued to (the stop's position is known to a fraction of a pixel).

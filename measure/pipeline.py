@@ -427,7 +427,7 @@ def _fit_tape(ctx, session, curve) -> MappingOutcome:
         angles_deg=tuple(a for a in p.report_angles_deg if a <= p.compression_angle_deg),
         red_sets=sets["red"] if all(sets["red"]) else None,
         blue_sets=sets["blue"] if all(sets["blue"]) else None, picture_extent_px=extents,
-        **ctx.options["knobs"].get("fit", {}))
+        **{"systematic": fit.IMAGE_SYSTEMATIC, **ctx.options["knobs"].get("fit", {})})
     block = dict(post.block)
     cameras, notes = _centres_for_other_stages(post, geos)
     if notes and isinstance(block.get("images"), list):
@@ -626,7 +626,9 @@ def _illumination_stage(ctx) -> tuple[str, Any]:
         prof = ill.fit_illumination(
             planes, [math.radians(sh.rotation_deg) for sh in s.illumination], cam,
             angles_deg=tuple(s.protocol.report_angles_deg), allow_uncorrected=opts[0],
-            seed=opts[1], **ctx.options["knobs"].get("illumination", {}))
+            seed=opts[1], **{"systematic": 0.0 if all(im.linear for im in imgs)
+                             else ill.NONRAW_SYSTEMATIC,
+                             **ctx.options["knobs"].get("illumination", {})})
         ctx.cache.store("illumination", key, prof)
     return ("cached" if hit else "ran"), prof
 

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from measure.errors import ManifestError, MeasureError, NotConverged, StageError
+from measure.fit import IMAGE_SYSTEMATIC as FIT_IMAGE_SYSTEMATIC
 from measure.fit import (
     MappingPosterior,
     SyntheticEdgeSet,
@@ -422,3 +423,18 @@ def test_end_to_end_rendered():
     assert cx == pytest.approx(model.centre_x_px, abs=0.3)
     lc = b["lateral_color_mm"]["80"]
     assert lc is not None and lc["value"] > 0
+
+
+def test_type_b_terms_widen_the_intervals_not_the_values(one_image):
+    """The pictures' systematic terms are convolved into the draws: wider, same centre."""
+    _alpha, sets, post = one_image
+    wide = fit_mapping(sets, **GEOM, seed=1, systematic=(2e-4, 1e-3))
+    b0, b1 = post.block, wide.block
+    for key, u in (("focal_length_mm", 2e-4 * F_MM), ("alpha", 1e-3)):
+        w0 = b0[key]["ci95"][1] - b0[key]["ci95"][0]
+        w1 = b1[key]["ci95"][1] - b1[key]["ci95"][0]
+        assert w1 > w0
+        # the widths add in quadrature: (w1/2/1.96)² ≈ (w0/2/1.96)² + u²
+        assert (w1 / 3.92) ** 2 == pytest.approx((w0 / 3.92) ** 2 + u ** 2, rel=0.15)
+        assert b1[key]["value"] == pytest.approx(b0[key]["value"], abs=0.2 * u)
+    assert FIT_IMAGE_SYSTEMATIC[0] > 0 and FIT_IMAGE_SYSTEMATIC[1] > 0

@@ -355,3 +355,15 @@ def test_synth_session_raw_green_plane():
             assert abs(e["value"] - F) * 100 <= ERR_PP
             n += 1
     assert n >= 2
+
+
+def test_type_b_term_adds_in_quadrature(session):
+    """``systematic`` (absolute in F) widens every interval, the values stay."""
+    cam, _size, planes, _gains, prof = session
+    wide = fit_illumination(planes, np.radians(PANS), cam, systematic=0.002)
+    for a in ("80", "88"):
+        e0, e1 = prof.at_angles[a], wide.at_angles[a]
+        assert e1["value"] == pytest.approx(e0["value"], abs=1e-9)
+        w0 = (e0["ci95"][1] - e0["ci95"][0]) / 3.92
+        w1 = (e1["ci95"][1] - e1["ci95"][0]) / 3.92
+        assert w1 ** 2 == pytest.approx(w0 ** 2 + 0.002 ** 2, rel=0.1)
