@@ -19,6 +19,7 @@ the machine may be shared).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -296,8 +297,8 @@ def run_from_args(args) -> int:
                     pts.append(Point(fam, label, is_def, times[len(times) // 2], mean))
                     per_setting.append(errs)
                 if key == "alpha_ci95_mc":
-                    for p, v in zip(pts, _interval_mc_error(per_setting), strict=True):
-                        p.error["alpha_ci95_mc"] = v
+                    pts = [dataclasses.replace(p, error={**p.error, "alpha_ci95_mc": v})
+                           for p, v in zip(pts, _interval_mc_error(per_setting), strict=True)]
                 front = _pareto(pts, key)
                 print(f"\n== {fam} (time of the {stage} stage against {key})")
                 for i, p in enumerate(pts):

@@ -277,26 +277,13 @@ def read_image(path: str | Path, *, name: str | None = None,
                 exif[key] = libraw[key]
     notes = list(fields.pop("notes"))
     exif_exposure = exif.get("exposure_s")
-    if exposure_s is not None:
-        used, source = exposure_s, "manifest"
-        if exif_exposure is not None and abs(exif_exposure / exposure_s - 1) \
-                > EXPOSURE_DISAGREEMENT:
-            notes.append(f"{label}: manifest exposure_s {exposure_s:.6g} s used; EXIF says "
-                         f"{exif_exposure:.6g} s ({100 * (exif_exposure / exposure_s - 1):+.1f} %)")
-    elif exif_exposure is not None:
-        used, source = exif_exposure, "exif"
-    else:
-        used, source = None, "none"
-    exif_f = exif.get("f_number")
-    if f_number is not None:
-        used_f, f_source = f_number, "manifest"
-        if exif_f is not None and abs(exif_f / f_number - 1) > EXPOSURE_DISAGREEMENT:
-            notes.append(f"{label}: manifest f_number {f_number:g} used; EXIF says "
-                         f"f/{exif_f:g}")
-    elif exif_f is not None:
-        used_f, f_source = exif_f, "exif"
-    else:
-        used_f, f_source = None, "none"
+    used, source = _manifest_or_exif(
+        exposure_s, exif_exposure, notes,
+        lambda m, e: f"{label}: manifest exposure_s {m:.6g} s used; EXIF says {e:.6g} s "
+                     f"({100 * (e / m - 1):+.1f} %)")
+    used_f, f_source = _manifest_or_exif(
+        f_number, exif.get("f_number"), notes,
+        lambda m, e: f"{label}: manifest f_number {m:g} used; EXIF says f/{e:g}")
     orientation = exif.get("orientation")
     if orientation not in (None, 1):
         notes.append(f"{label}: EXIF orientation {orientation} ignored; geometry is in the "
@@ -305,7 +292,7 @@ def read_image(path: str | Path, *, name: str | None = None,
                  exposure_s=used, exposure_source=source, f_number=used_f,
                  notes=tuple(notes), camera_model=exif.get("camera_model"),
                  exif_exposure_s=exif_exposure, f_number_source=f_source,
-                 exif_f_number=exif_f, **fields)
+                 exif_f_number=exif.get("f_number"), **fields)
 
 
 def read_exif(path: str | Path) -> dict[str, Any]:
@@ -372,6 +359,18 @@ class _Sha256Thread(threading.Thread):
     def result(self) -> str:
         self.join()
         return self._digest
+
+
+def _manifest_or_exif(manifest, exif_value, notes: list, disagreement) -> tuple:
+    """(value, source): the manifest's value wins over EXIF; a disagreement beyond
+    EXPOSURE_DISAGREEMENT is noted with ``disagreement(manifest, exif)``."""
+    if manifest is not None:
+        if exif_value is not None and abs(exif_value / manifest - 1) > EXPOSURE_DISAGREEMENT:
+            notes.append(disagreement(manifest, exif_value))
+        return manifest, "manifest"
+    if exif_value is not None:
+        return exif_value, "exif"
+    return None, "none"
 
 
 def _positive_or_none(value, key: str, label: str) -> float | None:

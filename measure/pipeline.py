@@ -180,7 +180,7 @@ class ImageStore:
     def load(self, shots: Sequence, channels: tuple[str, ...], *, label: str) -> list:
         from measure import ingest
 
-        todo = [s for s in shots if (s.path, channels) not in self._decoded]
+        todo = [s for s in shots if self._held(s.path, channels) is None]
 
         def one(s):
             return ingest.read_image(s.path, name=s.file, channels=channels,
@@ -199,7 +199,16 @@ class ImageStore:
                         bar.update(1)
             if bar is not None:
                 bar.close()
-        return [self._decoded[(s.path, channels)] for s in shots]
+        return [self._held(s.path, channels) for s in shots]
+
+    def _held(self, path: Path, channels: tuple[str, ...]):
+        """The image decoded with at least these planes, or None (never decoded twice for a
+        subset: the report's thumbnail takes the mapping stage's decode)."""
+        want = set(channels)
+        for (p, chs), img in self._decoded.items():
+            if p == path and want <= set(chs):
+                return img
+        return None
 
     def _check_size(self, img) -> None:
         size = (img.width_px, img.height_px)
@@ -371,10 +380,12 @@ def _fit_tape(ctx, session, curve) -> MappingOutcome:
     from measure import fit, geometry
 
     channels = ("green", "red", "blue")
-    imgs = ctx.images.load(session.mapping, channels, label="mapping")
+    # raw: the green of every site too, from the same decode (used on small frames below)
+    extra = ("green_full",) if any(is_raw(sh.path) for sh in session.mapping) else ()
+    imgs = ctx.images.load(session.mapping, channels + extra, label="mapping")
     eopts = ctx.options["knobs"].get("edges", {})
     geos, greens, full_notes = [], [], []
-    for k, im in enumerate(imgs):
+    for im in imgs:
         green = _linear_plane(im, "green", curve, per_second=False)
         geo = failure = None
         try:
@@ -383,11 +394,10 @@ def _fit_tape(ctx, session, curve) -> MappingOutcome:
         except TapeNotFound as exc:
             failure = exc
         thin = geo is not None and geo.tape_halfheight_px < MIN_TAPE_HALFHEIGHT * green.step_px
-        if green.step_px > 1 and (failure is not None or thin):
+        if green.step_px > 1 and "green_full" in im.planes and (failure is not None or thin):
             # a small raw frame: the 2×2 green plane has too few rows across the tape; the
             # green at every site (interpolated at the red and blue sites) has twice as many
-            full = ctx.images.load([session.mapping[k]], ("green_full",), label="mapping")[0]
-            green = _linear_plane(full, "green_full", curve, per_second=False)
+            green = _linear_plane(im, "green_full", curve, per_second=False)
             geo = geometry.find_geometry(green, width_px=im.width_px, height_px=im.height_px,
                                          image=im.file)
             full_notes.append(f"{im.file}: the tape is "
@@ -415,8 +425,8 @@ def _fit_tape(ctx, session, curve) -> MappingOutcome:
     # and ndimage work in them runs without the GIL)
     jobs = [(j, ch) for ch in channels for j in range(len(imgs))]
     with ThreadPoolExecutor(max_workers=min(2, os.cpu_count() or 1)) as pool:
-        found = list(pool.map(edges_of, jobs))
-    sets = {ch: [found[jobs.index((j, ch))] for j in range(len(imgs))] for ch in channels}
+        found = dict(zip(jobs, pool.map(edges_of, jobs), strict=True))
+    sets = {ch: [found[j, ch] for j in range(len(imgs))] for ch in channels}
     extents = [picture_extent(geo, es) for geo, es in zip(geos, sets["green"], strict=True)]
     p = session.protocol
     post = fit.fit_mapping(

@@ -324,12 +324,14 @@ class _Page:
     def __init__(self, executor=None):
         self.problems: list[str] = []
         self.executor = executor
-        self._pending: dict[str, tuple[str, Any]] = {}
-        self._calls: dict[str, tuple[Any, tuple, dict]] = {}
+        self._count = 0  # figures so far: each one's number tags its SVG ids
+        # placeholder → (what, future, the call to repeat here if the pool breaks)
+        self._pending: dict[str, tuple[str, Any, tuple]] = {}
 
     def fig(self, what: str, make, *args, **kwargs) -> str | None:
         """Draw one figure; a failure becomes a visible note instead of a lost report."""
-        number = len(self._pending) + 1
+        self._count += 1
+        number = self._count
         if self.executor is not None:
             token = f"\x00figure-{number}\x00"
             try:
@@ -338,10 +340,8 @@ class _Page:
                 # no pool (broken, shut down, or this process may not fork): draw here
                 self.executor = None
             else:
-                self._pending[token] = (what, fut)
-                self._calls[token] = (make, args, kwargs)
+                self._pending[token] = (what, fut, (number, make, args, kwargs))
                 return token
-        self._pending[f"\x00done-{number}\x00"] = (what, None)
         try:
             return F.draw_numbered(number, make, args, kwargs)
         except _FIGURE_ERRORS as exc:
@@ -352,16 +352,12 @@ class _Page:
     def resolve(self, texts: list[str]) -> list[str]:
         """``texts`` with every placeholder replaced by its SVG (or a visible note)."""
         svgs = {}
-        for token, (what, fut) in self._pending.items():
-            if fut is None:
-                continue
+        for token, (what, fut, call) in self._pending.items():
             try:
                 try:
                     svgs[token] = fut.result()
                 except BrokenProcessPool:  # a worker died (memory): draw it here instead
-                    make, args, kwargs = self._calls[token]
-                    svgs[token] = F.draw_numbered(int(token.strip("\x00").split("-")[1]),
-                                                  make, args, kwargs)
+                    svgs[token] = F.draw_numbered(*call)
             except _FIGURE_ERRORS as exc:
                 self.problems.append(f"figure “{what}” could not be drawn: "
                                      f"{type(exc).__name__}: {exc}")
