@@ -1075,7 +1075,12 @@ def fit_illumination(planes: Sequence, rotations_rad: Sequence[float], camera, *
               f"{tile_px:g} px image tiles and {wall_cell_deg:g} deg wall patches")
     if not corrected:
         method = "uncorrected (wall assumed uniform): " + method
-    block = {"relative": at_angles, "reach_deg": round(reach_deg, 4),
+    # CONTRACT: relative is null where the measured field does not reach; with angles
+    # continued to the stop, the field is measured to the stop's edge (its half-intensity
+    # radius is measured), so reach_deg says that and fit_reach_deg where the fit's data end
+    field_deg = max(reach_deg, stop_deg, max(ang_ex)) if ang_ex else reach_deg
+    block = {"relative": at_angles, "reach_deg": round(field_deg, 4),
+             "fit_reach_deg": round(reach_deg, 4),
              "extrapolated_deg": [float(a) for a in ang_ex],
              "curve": "illumination.csv", "left_right_difference": lr_diff,
              "gains": [None if not np.isfinite(g) else float(g) for g in gains],
