@@ -6,16 +6,21 @@ exposed (codes 10–90 %) in both. We measure the median log-ratio error of each
 
 Measured (benchmarks/bench_response.py prints them with OpenCV's beside):
 - canon-5d2-exif (3 frames, 1/8, 1, 8 s): worst pair well under 1 % — asserted < 2 %.
-- memorial (16 PNG frames, a black pedestal at code ~18, the shortest frames nearly black)
-  and canon-s3-exif (4 frames 6–10× apart, 15 s with the camera's own long-exposure
-  processing): worst pair above 2 % for every method tried, OpenCV's included — marked
-  xfail with the reason, so a fix shows up as XPASS.
+- memorial (16 PNG frames, a black pedestal at code ~21, the four shortest nearly black):
+  3.4 % (OpenCV's 5.6 %). It was 9 % until those four frames were timed against their
+  neighbours: the shutter runs 6, 10, 11 and 17 % short at 1/128 … 1/1024 s, and left on
+  the nominal series those frames alone made the worst pairs. The rest is spread over
+  pairs timed by the joint fit (±2–3.4 %), at or above the check's own floor (below).
+  Asserted < 4 % and better than OpenCV; the 2 % target stays xfail.
+- canon-s3-exif (4 frames 6–10× apart, 15 s with the camera's own long-exposure
+  processing): worst pair 16 % for us, 40 % for OpenCV — xfail with the reason, so a fix
+  shows up as XPASS.
 
 The check has a floor of its own: with the exact curve and times of a synthetic bracket it
 reports up to 2–3 % (the pixels are chosen by the very codes whose noise it measures). The
 variant that chooses them by a third frame (``selection="independent"``) reports ≤ 0.3 %
 on the same 16-bit frames; on canon-s3 ours is 0.8 % there (OpenCV's 19 %), on Memorial
-11.8 % (OpenCV's 5.1 %: the 1/1024 s frame, which our fit leaves out as 99 % black).
+4.4 % (OpenCV's 5.1 %).
 """
 
 from __future__ import annotations
@@ -76,11 +81,29 @@ def test_canon_5d2_self_consistent(real_dir):
     assert len(curve.exposures_refined_s) == 3
 
 
-@pytest.mark.xfail(reason="measured worst pair ~8 % (the near-black 1/1024 s frame) and "
-                          "3-4 % elsewhere: target < 2 % not met yet", strict=False)
+@pytest.mark.xfail(reason="measured worst pair 3.4 % (1/16 s against 1/8 s; OpenCV's 5.6 %): "
+                          "target < 2 % not met yet", strict=False)
 def test_memorial_self_consistent(real_dir):
     worst, _ = _worst(real_dir, "memorial")
     assert worst < TARGET, worst
+
+
+def test_memorial_short_frames_timed_and_better_than_opencv(real_dir):
+    """The four near-black frames are timed against their neighbours (the shutter runs
+    fast there), and the worst pair is under 4 % and below OpenCV's on the same frames."""
+    worst, curve = _worst(real_dir, "memorial")
+    timed = [n for n in curve.notes if n.startswith("timed against a neighbour")]
+    assert timed and all(f in timed[0] for f in ("memorial0073", "memorial0076"))
+    t = np.asarray(curve.exposures_refined_s) / np.asarray(curve.exposures_nominal_s)
+    assert np.all(t[-4:] < 0.97)  # 1/128 … 1/1024 s run short (measured 6–20 %)
+    frames, times, _ = _load(real_dir, "memorial")
+    imgs = [np.dstack([f] * 3) for f in frames["green"]]
+    lut = cv2.createCalibrateDebevec().process(imgs, np.asarray(times, np.float32))[:, 0, 1]
+    pc = pair_consistency(frames["green"], times,
+                          lambda z: np.interp(z, np.arange(256), lut.astype(np.float64)),
+                          bits=8)
+    worst_cv = max(abs(e) for *_, e, _ in pc)
+    assert worst < 0.04 and worst < worst_cv, (worst, worst_cv)
 
 
 @pytest.mark.xfail(reason="measured worst pair ~16 % (1/4 s / 2.5 s; OpenCV 40 %): target "

@@ -121,11 +121,14 @@ def test_flicker_is_refined_not_snapped():
     assert any("refined" in n for n in c.notes)
     # the effective times (flicker included) are recovered, up to the gauge (an affine map
     # of ln t fixed on the standard series)
-    # frames seen almost only at toe codes (here the two darkest) are not refined but kept
-    # on the series, noted: their free times would carry the toe's bias (several %)
-    untimed = [n for n in c.notes if n.startswith("too few mid-range codes")]
+    # frames seen almost only at toe codes (here the two darkest) are not free in the joint
+    # fit (their free times would carry the toe's bias, several %): each is timed against
+    # its neighbour instead, or, with too few pixels for that, kept on the series, noted
+    by_nb = [n for n in c.notes if n.startswith("timed against a neighbour")]
+    untimed = [n for n in c.notes if n.startswith("too few usable pixels to time")]
     kept = [i for i in range(8) if untimed and f"frame {i}" in untimed[0]]
-    assert len(kept) <= 2
+    neighboured = [i for i in range(8) if by_nb and f"frame {i} " in by_nb[0]]
+    assert len(kept) + len(neighboured) <= 2
     assert_allclose(np.asarray(c.exposures_refined_s)[kept],
                     np.asarray(c.exposures_standard_s)[kept], rtol=1e-9)
     timed = [i for i in range(8) if i not in kept]
@@ -135,6 +138,26 @@ def test_flicker_is_refined_not_snapped():
     coef, *_ = np.linalg.lstsq(A, lt, rcond=None)
     assert coef[1] == pytest.approx(1.0, abs=0.02)
     assert np.max(np.abs(lt - A @ coef)) < FREE_TIME_ATOL
+    assert neighboured  # the darkest frames are timed, not left on the series
+
+
+def test_fast_shutter_timed_against_neighbours():
+    # a focal-plane shutter running fast at its fastest speeds (1/64 … 1/250 s: 5, 9, 14 %
+    # short), frames seen at toe codes only: the joint fit cannot time them, the neighbour
+    # comparison does, and the curve stays accurate
+    nominal = tuple(2.0 ** -k for k in range(1, 9))
+    true = tuple(t * f for t, f in zip(nominal, (1, 1, 1, 1, 1, 0.95, 0.91, 0.86), strict=False))
+    br = make_bracket(shape=(400, 600), bits=16, seed=3, speeds_true_s=true,
+                      speeds_nominal_s=nominal, jpeg_quality=None, channels=("green",))
+    c = solve_response(br.frames, nominal, bits=16)
+    assert any(n.startswith("timed against a neighbour") for n in c.notes)
+    ratio = np.asarray(c.exposures_refined_s) / np.asarray(br.exposures_effective_s)
+    assert_allclose(ratio / ratio[0], 1.0, atol=0.03)
+    truth = br.true_exposure(c.codes)
+    rms, _ = linearization_error(c.exposure["green"], truth, c.codes, bits=16)
+    assert rms < 0.005
+    # left on the nominal series instead, the three frames' times are 5–14 % off
+    assert np.max(np.abs(np.asarray(nominal) / np.asarray(br.exposures_effective_s) - 1)) > 0.1
 
 
 def test_monotonic_and_masked(curve8, curve16):

@@ -39,16 +39,25 @@ better (half the rms and more than 0.5 % rms). The chosen hypothesis fixes γ an
   would put it into the curve; a rounded dial speed (1/15 → 1/16 s, 6.7 %) is caught by
   the pattern test above;
 - a frame seen almost only at toe or shoulder codes (fewer than 5 % of the sampled pixels
-  within the middle 60 % of the usable codes) is not refined but kept on the series,
-  noted: its noisy codes regress toward where the frame's exposures are dense, and its
-  free time carries that bias (measured: 4–7 % on the darkest frame of a 2000×1312
-  ``make_bracket``);
+  within the middle 60 % of the usable codes) is not free in the joint fit: its noisy
+  codes regress toward where the frame's exposures are dense, and a free time carries
+  that bias (measured: 4–7 % on the darkest frame of a 2000×1312 ``make_bracket``). It
+  is timed afterwards against its timed neighbour, the curve fixed, on pixels chosen
+  without selecting on either frame's noise (``_time_from_neighbour``); so is a frame
+  with too few usable pixels to enter the fit (the short frames of a scene lit through
+  small windows: Memorial Church). Too few pixels even for that: kept on the series;
 - a frame beyond half a stop: ResponseError (out of order or mislabelled);
-- a frame beyond ``plausible_deviation`` (10 %): the times stay on the series, noted;
-- otherwise the data's times are kept (lamp flicker), noted, and the curve refitted.
+- a frame beyond ``plausible_deviation`` (a third of a stop, 26 %): the times stay on the
+  series, noted;
+- otherwise the data's times are kept (lamp flicker, a shutter running fast at its
+  fastest speeds), noted, and the curve refitted.
 
-Nominal, standard and refined times are all reported. The gauge is a least-squares fit over
-the frames, so with flicker the refined times inherit its projection on ln t: with ±3 %
+Nominal, standard and refined times are all reported. The gauge (γ and the offset) is fitted
+to the largest group of frames that agree with one affine map of the series to 1 %
+(``_gauge_fit``), so a few frames' real deviations (the fastest speeds of a focal-plane
+shutter) stay theirs instead of tilting γ; with deviations spread over all frames
+(flicker) no such group holds half of them and every frame is used, so the refined
+times inherit the deviations' projection on ln t: with ±3 %
 flicker on 8 frames, γ is uncertain by ~0.3 % (the times by up to ~1–2 % at the bracket's
 ends, the curve by ~0.3–0.7 % rms over 8-bit codes); no bracket can tell that apart.
 
@@ -86,6 +95,7 @@ from measure.response._common import MethodFit, Samples
 __all__ = [
     "DEFAULT_METHOD",
     "METHODS",
+    "PLAUSIBLE_DEVIATION",
     "LinearityCheck",
     "ResidualProfile",
     "ResponseCurve",
@@ -111,6 +121,13 @@ _MIN_USABLE_FRACTION = 0.01  # a frame with fewer usable pixels (1 %) is not use
 _HALF_STOP = 0.5 * math.log(2.0)
 _QUIET_MARGIN = 0.2     # a frame's time is refined from codes 20 … 80 % of the usable range,
 _QUIET_FRACTION = 0.05  # and only if 5 % of the sampled pixels are seen there in the frame
+#: A measured time further than this (relative) from the series is not believed: a third of
+#: a stop, what mechanical shutters at their fastest speeds are seen to run off (the
+#: Memorial Church bracket: 1/128 … 1/1024 s measured 6 … 20 % short, a smooth trend with
+#: speed); beyond half a stop a frame is called mislabelled.
+PLAUSIBLE_DEVIATION = 2.0 ** (1.0 / 3.0) - 1.0
+_NEIGHBOUR_MARGIN = 0.15  # frames the joint fit cannot time: measured on codes 15 … 85 %
+_NEIGHBOUR_MAX_PIXELS = 200_000  # … on at most this many pixels usable in both frames
 
 
 def validate_method(method: str) -> Callable[..., MethodFit]:
@@ -463,6 +480,222 @@ def _stratify(key: np.ndarray, eligible: np.ndarray, n_fit: int, rng) -> np.ndar
     return idx[chosen]
 
 
+def _time_from_neighbour(z_j: np.ndarray, z_k: np.ndarray, lt_k: float, lt_guess: float,
+                         g_lut: np.ndarray, var_lut: np.ndarray, lo: int, hi: int, *,
+                         margin: float = _NEIGHBOUR_MARGIN, min_pixels: int = 100
+                         ) -> tuple[float, int] | None:
+    """ln t of frame j measured against a timed neighbour k, the curve fixed.
+
+    For the frames the joint fit cannot time (seen at toe codes only, or with too few
+    usable pixels to enter the fit at all: the short frames of a scene lit through small
+    bright windows). Each pixel usable in both gives two estimates of its radiance,
+    a = g(Z_j) − ln t_j and b = g(Z_k) − ln t_k; ln t_j is moved until the (robust,
+    weighted) mean of a − b is zero. Which pixels take part matters: chosen by either
+    frame's codes, the choice selects on the noise it then measures (measured on the
+    renderer's 2000×1312 brackets: about 1 % per stop, piling up frame after frame). They
+    are chosen instead by the inverse-variance mean of a and b, which for Gaussian noise is
+    independent of a − b, and it must put frame j at least ``margin`` (15 %) of the usable
+    code range inside either end: nearer the toe the 8-bit estimate drifts by ~0.8 % per
+    stop even with the exact curve (10 % margin); at 15 % it is within 0.3 % per stop on
+    16-bit codes and 0.7 % on 8-bit ones. The choice uses the guess ``lt_guess`` of ln t_j,
+    then the estimate.
+
+    Parameters
+    ----------
+    z_j, z_k : ndarray of int
+        Codes of frame j and of its neighbour k (same pixels).
+    lt_k, lt_guess : float
+        ln t of k (timed) and a first guess of ln t_j, ln s.
+    g_lut, var_lut : ndarray
+        ln exposure per code (the fitted curve) and its noise variance per code (from the
+        fit's residuals); finite on lo … hi.
+    lo, hi : int
+        Usable codes.
+
+    Returns
+    -------
+    (ln t_j, pixels used), or None with fewer than ``min_pixels`` pixels.
+    """
+    span = hi - lo
+    e_lo = g_lut[math.ceil(lo + margin * span)]
+    e_hi = g_lut[math.floor(hi - margin * span)]
+    zk = np.asarray(z_k).ravel()
+    zj = np.asarray(z_j).ravel()
+    # k's codes that can put j near the window (a stop of slack each side for the noise
+    # and the guess): a look-up per code, so the full frames are touched once
+    near = np.zeros(g_lut.size, dtype=bool)
+    e_k = g_lut[lo:hi + 1] - lt_k + lt_guess
+    near[lo:hi + 1] = (e_k >= e_lo - math.log(2.0)) & (e_k <= e_hi + math.log(2.0))
+    both = np.flatnonzero(near[zk] & (zj >= lo) & (zj <= hi))
+    if both.size > _NEIGHBOUR_MAX_PIXELS:  # plenty: an even subsample (time, not accuracy)
+        both = both[:: math.ceil(both.size / _NEIGHBOUR_MAX_PIXELS)]
+    zk, zj = zk[both].astype(np.int64), zj[both].astype(np.int64)
+    gj, gk = g_lut[zj], g_lut[zk] - lt_k
+    wj, wk = 1.0 / var_lut[zj], 1.0 / var_lut[zk]
+    lt = lt_guess
+    n = 0
+    for _ in range(3):
+        m = (wj * (gj - lt) + wk * gk) / (wj + wk) + lt  # ln exposure in frame j
+        want = (m >= e_lo) & (m <= e_hi)
+        n = int(want.sum())
+        if n < min_pixels:
+            return None
+        lt = _robust_mean(gj[want] - gk[want], 1.0 / (1.0 / wj[want] + 1.0 / wk[want]))
+    return lt, n
+
+
+def _robust_mean(d: np.ndarray, w: np.ndarray) -> float:
+    """Weighted mean of ``d`` with points beyond 4 robust sigmas of the median cut.
+
+    Not the median: on 8-bit codes the differences take few distinct values near the toe,
+    and a median sticks to one of them; a mean of many pixels does not.
+    """
+    med = float(np.median(d))
+    mad = 1.4826 * float(np.median(np.abs(d - med)))
+    keep = np.abs(d - med) <= 4.0 * max(mad, 1e-9)
+    return float(np.sum(w[keep] * d[keep]) / np.sum(w[keep]))
+
+
+def _noise_lut(fit, lo: int, hi: int, zmax: int) -> np.ndarray:
+    """Variance of g(Z) per code, from the fit's residuals (binned, floored, interpolated)."""
+    z = np.asarray(fit.obs_codes, dtype=np.float64)
+    r2 = np.asarray(fit.obs_residual, dtype=np.float64) ** 2
+    nb = min(32, hi - lo + 1)
+    edges = np.linspace(lo, hi + 1, nb + 1)
+    bi = np.clip(np.searchsorted(edges, z, side="right") - 1, 0, nb - 1)
+    cnt = np.bincount(bi, minlength=nb)
+    var = np.bincount(bi, weights=r2, minlength=nb) / np.maximum(cnt, 1)
+    ok = cnt >= 20
+    out = np.full(zmax + 1, np.nan)
+    if not ok.any():
+        out[lo:hi + 1] = 1.0
+        return out
+    centres = 0.5 * (edges[:-1] + edges[1:])
+    v = np.interp(np.arange(lo, hi + 1), centres[ok], var[ok])
+    out[lo:hi + 1] = np.maximum(v, 1e-3 * np.median(var[ok]) + 1e-12)
+    return out
+
+
+def _time_the_rest(rest, timed, lt, hyp, planes_sorted, fit, lo, hi, zmax, names, series,
+                   notes, snap_tolerance, plausible) -> tuple[np.ndarray, np.ndarray]:
+    """Times of the frames outside the joint fit's timed set, each against its neighbour.
+
+    Frames are taken outward from the timed block (the shortest below it from the longest
+    down, the longest above it from the shortest up), each against the adjacent frame on the
+    block's side, which is timed by then; where a frame cannot be measured (too few pixels
+    usable in both) it and the frames beyond it stay on the series. A measured time more
+    than ``plausible`` off the series is not believed (the joint fit's bound, a third of a
+    stop: a mislabelled frame, or data too thin): kept on the series, noted. The estimate
+    is a direct comparison of hundreds to thousands of pixels chosen without selecting on
+    the frame's noise; focal-plane shutters at their fastest speeds do run fast by a
+    fifth of a stop (the Memorial Church bracket's 1/128 … 1/1024 s frames: 6 … 20 %
+    short, a smooth trend with speed). Every time more
+    than 10 % off is named in a note. A time within ``snap_tolerance`` of the series is put
+    on it, as the joint fit's are (this estimate's own bias, measured on the renderer's
+    brackets: up to 0.8 % per stop on 8-bit codes, 0.3 % on 16-bit). Returns the new log
+    times and which frames changed.
+    """
+    lt = lt.copy()
+    changed = np.zeros(lt.size, dtype=bool)
+    codes = np.arange(zmax + 1, dtype=np.float64)
+    g_lut = np.full(zmax + 1, np.nan)
+    g_lut[lo:hi + 1] = fit.g(codes[lo:hi + 1])
+    var_lut = _noise_lut(fit, lo, hi, zmax)
+    t_lo, t_hi = int(np.min(timed)), int(np.max(timed))
+    have = set(int(j) for j in timed)
+    below = sorted((j for j in rest if j < t_lo), reverse=True)
+    above = sorted(j for j in rest if j > t_hi)
+    inside = [j for j in rest if t_lo < j < t_hi]
+    measured, kept, snapped = [], [], []
+    for side, step in ((below, +1), (above, -1), (inside, +1)):
+        blocked = False
+        for j in side:
+            k = j + step if (j + step) in have else j - step
+            res = None
+            if not blocked and k in have:
+                res = _time_from_neighbour(planes_sorted[j], planes_sorted[k], lt[k],
+                                           lt[k] + hyp[j] - hyp[k], g_lut, var_lut, lo, hi)
+            if res is None:
+                blocked = side is not inside
+                kept.append(names[j])
+                continue
+            lt_j, n = res
+            if abs(math.expm1(lt_j - hyp[j])) > plausible:
+                notes.append(f"{names[j]}: measured against {names[k]} it is "
+                             f"{100 * math.expm1(lt_j - hyp[j]):+.1f} % off the {series} "
+                             f"series, more than {100 * plausible:.0f} % (mislabelled?); kept "
+                             "on the series")
+                blocked = side is not inside
+                continue
+            have.add(j)
+            if abs(lt_j - hyp[j]) <= snap_tolerance:
+                snapped.append(names[j])
+                continue
+            lt[j] = lt_j
+            changed[j] = True
+            measured.append(f"{names[j]} {100 * math.expm1(lt_j - hyp[j]):+.1f} % "
+                            f"({n} px against {names[k]})")
+    if measured:
+        notes.append("timed against a neighbour frame (too few mid-range codes for the "
+                     "joint fit): " + "; ".join(measured))
+    if snapped:
+        notes.append("timed against a neighbour frame and within "
+                     f"{100 * snap_tolerance:.1f} % of the {series} series, so put on it: "
+                     + ", ".join(snapped))
+    far = [names[j] for j in np.flatnonzero(changed) if abs(lt[j] - hyp[j]) > 0.1]
+    if far:
+        notes.append("more than 10 % off the " + series + " series (a shutter running fast "
+                     "or slow at these speeds): " + ", ".join(far))
+    if kept:
+        notes.append("too few usable pixels to time " + ", ".join(kept)
+                     + f"; kept on the {series} series")
+    return lt, changed
+
+
+def _gauge_fit(h: np.ndarray, x: np.ndarray, wf: np.ndarray, delta: float = 0.01
+               ) -> np.ndarray:
+    """Affine map x ≈ a + γ·h of the free log times onto a hypothesis, set by consensus.
+
+    Least squares over all frames would spread a few frames' real deviations over γ: a
+    focal-plane shutter that runs progressively fast at its fastest speeds (5, 9, 14 %
+    short at the three fastest, the rest exact) tilted γ by 1.8 % on the renderer's
+    brackets, and with it the whole curve (2 % rms). The map is instead fitted (least
+    squares, frames weighed by ``wf``) to the largest group of frames that agree with one
+    affine map to within ``delta`` (1 % in ln t, a few times the free times' own scatter),
+    found by trying the line through every pair of frames; the frames outside it keep
+    their deviation. Every frame is used instead when no such group holds half of the
+    frames and at least three, or when a frame outside it lies within 3·delta of its map
+    (no clear gap: deviations spread over all frames, as with lamp flicker, where a group
+    found by chance would set γ worse than all frames do; measured on the renderer's
+    flickering brackets: 0.5 % per stop).
+    """
+    n = h.size
+    A = np.c_[np.ones_like(h), h]
+
+    def lsq(m):
+        sw = wf[m]
+        return np.linalg.lstsq(A[m] * sw[:, None], x[m] * sw, rcond=None)[0]
+
+    best, best_score = None, -1.0
+    for i, j in itertools.combinations(range(n), 2):
+        if abs(h[j] - h[i]) < 1e-6:
+            continue
+        g = (x[j] - x[i]) / (h[j] - h[i])
+        inl = np.abs(x - (x[i] + g * (h - h[i]))) <= delta
+        score = float(np.sum(wf[inl] ** 2)) + inl.sum()  # count first, weight breaks ties
+        if inl.sum() >= 3 and score > best_score:
+            best, best_score = inl, score
+    if best is None or best.sum() < max(3, math.ceil(n / 2)):
+        return lsq(np.ones(n, dtype=bool))
+    cf = lsq(best)
+    r = np.abs(x - A @ cf)
+    inl = r <= delta
+    if inl.sum() < best.sum() or np.any((r > delta) & (r < 3.0 * delta)):
+        # no clear gap between the group and the rest: deviations spread over the frames
+        return lsq(np.ones(n, dtype=bool))
+    return lsq(inl)
+
+
 def _fmt_s(t: float) -> str:
     return f"1/{1 / t:.4g} s" if t < 1 else f"{t:.4g} s"
 
@@ -474,7 +707,7 @@ def solve_response(frames: dict, exposures_s: Sequence[float], *, bits: int,
                    method: str = DEFAULT_METHOD, names: Sequence[str] | None = None,
                    channels: Sequence[str] | None = None, n_pixels: int | None = None,
                    seed: int = 0, snap_tolerance: float = 0.01,
-                   plausible_deviation: float = 0.10, time_margin: float = 0.0
+                   plausible_deviation: float = PLAUSIBLE_DEVIATION, time_margin: float = 0.0
                    ) -> ResponseCurve:
     """Recover the camera response from a bracket.
 
@@ -503,7 +736,8 @@ def solve_response(frames: dict, exposures_s: Sequence[float], *, bits: int,
         1 %: flicker of a few % is measured, not snapped away).
     plausible_deviation : float
         Refined times further than this from the series (but within half a stop, beyond
-        which the frame is called mislabelled) are not believed: the series is kept, noted.
+        which the frame is called mislabelled) are not believed: the series is kept, noted
+        (default :data:`PLAUSIBLE_DEVIATION`, a third of a stop).
     time_margin : float
         The exposure times are estimated on codes inside this fraction of the usable range
         from either end (the curve itself is fitted on the whole range).
@@ -691,9 +925,9 @@ def solve_response(frames: dict, exposures_s: Sequence[float], *, bits: int,
         # frames weigh by their usable pixels: the gauge rests on the well-exposed ones
         wf = np.sqrt(valid.mean(axis=0)[uj_t])
         for nm, h in (("standard", lt_std[uj_t]), ("nominal", lt_nom[uj_t])):
-            Amat = np.c_[np.ones_like(h), h]
-            cf, *_ = np.linalg.lstsq(Amat * wf[:, None], x * wf, rcond=None)
-            rms[nm] = float(np.sqrt(np.sum(wf ** 2 * (x - Amat @ cf) ** 2) / np.sum(wf ** 2)))
+            cf = _gauge_fit(h, x, wf)
+            res_h = x - (cf[0] + cf[1] * h)
+            rms[nm] = float(np.sqrt(np.sum(wf ** 2 * res_h ** 2) / np.sum(wf ** 2)))
             coef[nm] = cf
         if not std_is_nom and rms["nominal"] < 0.5 * rms["standard"] and rms["standard"] > 0.005:
             series = "nominal"
@@ -718,11 +952,8 @@ def solve_response(frames: dict, exposures_s: Sequence[float], *, bits: int,
     lt_final = (lt_fit - a) / gamma
     hyp = lt_nom if series == "nominal" else lt_std
     lt_final[~used] = hyp[~used]
-    untimed = np.setdiff1d(uj, uj_t)
-    if free.any() and untimed.size:
-        lt_final[untimed] = hyp[untimed]
-        notes.append("too few mid-range codes to refine the time of "
-                     + ", ".join(n_sorted[j] for j in untimed) + f"; kept on the {series} series")
+    timing = bool(free.any())
+    lt_final[np.setdiff1d(np.arange(P), uj_t)] = hyp[np.setdiff1d(np.arange(P), uj_t)]
     dev = lt_final - hyp
     for j in uj_t:
         if abs(dev[j]) > _HALF_STOP:
@@ -752,6 +983,17 @@ def solve_response(frames: dict, exposures_s: Sequence[float], *, bits: int,
                          f"off the {series} series (flicker or a non-standard shutter)")
             fit_ref = fit_fn(s_ref, lt_final.copy(), np.zeros(P, dtype=bool))
             a, gamma = 0.0, 1.0
+
+    # ---- frames the joint fit could not time: measured against a timed neighbour
+    if timing and uj_t.size:
+        rest = [j for j in range(P) if j not in set(uj_t.tolist())]
+        if rest:
+            lt_final, changed = _time_the_rest(
+                rest, uj_t, lt_final, hyp, [planes[ref][i] for i in order], fit_ref,
+                s_ref.lo_code, s_ref.hi_code, zmax, n_sorted, series, notes, snap_tolerance,
+                plausible_deviation)
+            if changed[used].any():
+                fit_ref = fit_fn(s_ref, lt_final.copy(), np.zeros(P, dtype=bool))
 
     def curve_of(fitres, lo_c, hi_c, shift, scale):
         codes_all = np.arange(zmax + 1, dtype=np.float64)
