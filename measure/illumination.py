@@ -680,7 +680,8 @@ def _irls(s: _Samples, design: _Design, *, lam_f: float, lam_w: float, n_iter: i
     scale = init_scale
     cauchy_from = 1 if init_weights is None else 0
     for it in range(n_iter + 1):
-        Aw = sparse.csr_array((A.data * np.repeat(w, width), A.indices, A.indptr),
+        wide = A.data.reshape(A.shape[0], width)   # rows: scaled by broadcasting
+        Aw = sparse.csr_array(((wide * w[:, None]).ravel(), A.indices, A.indptr),
                               shape=A.shape)
         H = (At @ Aw) + P * scale ** 2
         lu = _factor(H)
@@ -706,7 +707,8 @@ def _scores(fit: _Fit, cluster: np.ndarray):
     wr = fit.weights * fit.resid
     A = fit.A
     width = A.indptr[1] - A.indptr[0]
-    Awr = sparse.csr_array((A.data * np.repeat(wr, width), A.indices, A.indptr),
+    wide = A.data.reshape(A.shape[0], width)
+    Awr = sparse.csr_array(((wide * wr[:, None]).ravel(), A.indices, A.indptr),
                            shape=A.shape)
     C = sparse.csr_array((np.ones_like(wr), (cluster, np.arange(wr.size))),
                          shape=(n_c, wr.size))

@@ -657,6 +657,19 @@ class _Context:
     response_key: str = ""
     mapping: MappingOutcome | None = None
     figure_pool: Any = None
+    figure_memo: dict | None = None
+
+    def prefetch_figures(self, results: dict) -> None:
+        """Submit the response and mapping figures to the pool now (see
+        :func:`measure.report.prefetch_figures`): they are drawn while the illumination
+        stage keeps this process busy, and the report takes the ones it still needs."""
+        if not self.figure_pool:
+            return
+        from measure import report
+
+        inputs = report.inputs_from_run(session=self.session, response=self.response,
+                                        mapping=self.mapping, images=self.images)
+        self.figure_memo = report.prefetch_figures(results, inputs, self.figure_pool)
 
     def warm_figures(self) -> None:
         """Start the report's figure workers now, in the background (idempotent).
@@ -795,6 +808,8 @@ def run(session, out=None, *, use_cache: bool = True, quiet: bool = True,
         ctx.mapping = outcome
         if outcome is not None:
             results["mapping"] = outcome.block
+            if status == "ran":
+                ctx.prefetch_figures(results)
         return outcome
     attempt("mapping", mapping)
 
@@ -898,7 +913,8 @@ def _render_report(ctx, results, prof, stages, notes) -> str:
 
     return report.render_report(results, report.inputs_from_run(
         session=ctx.session, response=ctx.response, mapping=ctx.mapping, illumination=prof,
-        images=ctx.images, notes=notes), executor=ctx.figure_pool or None)
+        images=ctx.images, notes=notes), executor=ctx.figure_pool or None,
+        memo=ctx.figure_memo)
 
 
 # --------------------------------------------------------------------------- summary

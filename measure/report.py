@@ -12,8 +12,10 @@ section, and the page says why (the stage's status from ``results["stages"]``).
 from __future__ import annotations
 
 import datetime as _dt
+import hashlib
 import html
 import math
+import pickle
 import re
 from collections.abc import Mapping, Sequence
 from concurrent.futures.process import BrokenProcessPool
@@ -321,9 +323,11 @@ class _Page:
     as many cores as the pool has.
     """
 
-    def __init__(self, executor=None):
+    def __init__(self, executor=None, memo: dict | None = None):
         self.problems: list[str] = []
         self.executor = executor
+        self.memo = memo  # figures submitted ahead (prefetch_figures), by what they draw
+        self._used: set = set()
         self._count = 0  # figures so far: each one's number tags its SVG ids
         # placeholder → (what, future, the call to repeat here if the pool breaks)
         self._pending: dict[str, tuple[str, Any, tuple]] = {}
@@ -334,12 +338,21 @@ class _Page:
         number = self._count
         if self.executor is not None:
             token = f"\x00figure-{number}\x00"
+            key = _call_key(number, make, args, kwargs) if self.memo is not None else None
+            fut = self.memo.get(key) if key is not None else None
+            if fut is not None:
+                self._used.add(key)
+                self._pending[token] = (what, fut, (number, make, args, kwargs))
+                return token
             try:
                 fut = self.executor.submit(F.draw_numbered, number, make, args, kwargs)
             except (BrokenProcessPool, RuntimeError, AssertionError, OSError):
                 # no pool (broken, shut down, or this process may not fork): draw here
                 self.executor = None
             else:
+                if key is not None:
+                    self.memo[key] = fut
+                    self._used.add(key)
                 self._pending[token] = (what, fut, (number, make, args, kwargs))
                 return token
         try:
@@ -351,6 +364,9 @@ class _Page:
 
     def resolve(self, texts: list[str]) -> list[str]:
         """``texts`` with every placeholder replaced by its SVG (or a visible note)."""
+        for key, fut in (self.memo or {}).items():
+            if key not in self._used:
+                fut.cancel()  # drawn ahead for inputs that changed since: not waited for
         svgs = {}
         for token, (what, fut, call) in self._pending.items():
             try:
@@ -369,6 +385,36 @@ class _Page:
                     t = t.replace(token, svg)
             out.append(t)
         return out
+
+
+def _call_key(number: int, make, args, kwargs) -> tuple | None:
+    """What a figure call draws: its number, function and a digest of its arguments."""
+    try:
+        blob = pickle.dumps((args, kwargs), protocol=pickle.HIGHEST_PROTOCOL)
+    except (pickle.PicklingError, TypeError, AttributeError):
+        return None
+    return (number, getattr(make, "__module__", ""), getattr(make, "__qualname__", repr(make)),
+            hashlib.blake2b(blob, digest_size=16).hexdigest())
+
+
+def prefetch_figures(results: Mapping[str, Any], inputs: ReportInputs, executor) -> dict:
+    """Submit the response, mapping and lateral-colour figures now; returns the memo.
+
+    The pipeline calls this as soon as the mapping is known, so those figures are drawn in
+    the pool while the illumination stage runs (its fit keeps one core busy for seconds).
+    :func:`render_report` given the memo takes each figure whose number, function and
+    arguments are unchanged from it, and cancels the rest: a figure is never reused for
+    different inputs. Any error here only means the figures are drawn later, as usual.
+    """
+    if executor is None:
+        return {}
+    page = _Page(executor, memo={})
+    for section in (_response, _mapping, _lateral):
+        try:
+            section(page, results, inputs)
+        except Exception:  # a section that cannot be drawn yet is drawn by the report
+            break
+    return page.memo
 
 
 def _stage_status(results: Mapping, inputs: ReportInputs, stage: str) -> str | None:
@@ -930,7 +976,7 @@ _CSP = ("default-src 'none'; img-src data:; style-src 'unsafe-inline'; font-src 
 
 
 def render_report(results: Mapping[str, Any], inputs: ReportInputs | None = None, *,
-                  executor=None) -> str:
+                  executor=None, memo: dict | None = None) -> str:
     """The whole lab report as one self-contained HTML page.
 
     Parameters
@@ -943,6 +989,8 @@ def render_report(results: Mapping[str, Any], inputs: ReportInputs | None = None
         Arrays and tables for the figures; any missing part drops its section with a note.
     executor : concurrent.futures.Executor, optional
         Draw the figures there (a process pool: :func:`figure_pool`); default: in turn.
+    memo : dict, optional
+        Figures already submitted by :func:`prefetch_figures` (with the same executor).
 
     Returns
     -------
@@ -956,7 +1004,7 @@ def render_report(results: Mapping[str, Any], inputs: ReportInputs | None = None
     True
     """
     inputs = inputs or ReportInputs()
-    page = _Page(executor)
+    page = _Page(executor, memo if executor is not None else None)
     sections = [_session(results, inputs),
                 _response(page, results, inputs),
                 _mapping(page, results, inputs),

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import re
 from collections import Counter
 from types import SimpleNamespace
@@ -268,6 +269,28 @@ def test_figures_drawn_in_a_process_pool_give_the_same_page(example, page):
     assert _without_ids(pooled) == _without_ids(page)
     ids = Counter(re.findall(r'\bid="([^"]+)"', pooled))
     assert not [k for k, v in ids.items() if v > 1]
+
+
+def test_prefetched_figures_are_reused_only_for_the_same_inputs(example, page):
+    pool = R.figure_pool(2)
+    if pool is None:
+        pytest.skip("one core or no fork: the figures are drawn in turn")
+    results, inputs = example
+    with pool:
+        memo = R.prefetch_figures(results, inputs, pool)
+        ahead = dict(memo)
+        assert len(ahead) >= 5  # the response and mapping figures (and lateral colour)
+        pooled = R.render_report(results, inputs, executor=pool, memo=memo)
+        # every figure drawn ahead was taken, none drawn twice
+        assert all(memo[k] is f for k, f in ahead.items()) and len(memo) == 9
+        # changed mapping inputs: the figures drawn ahead for the old ones are not used
+        other = dataclasses.replace(inputs, mapping=dataclasses.replace(
+            inputs.mapping, edges=inputs.mapping.edges.iloc[::2].reset_index(drop=True)))
+        memo2 = R.prefetch_figures(results, inputs, pool)
+        changed = R.render_report(results, other, executor=pool, memo=memo2)
+        fresh = R.render_report(results, other, executor=pool)
+    assert _without_ids(pooled) == _without_ids(page)
+    assert _without_ids(changed) == _without_ids(fresh) != _without_ids(page)
 
 
 def test_a_figure_failing_in_the_pool_becomes_a_warning():
