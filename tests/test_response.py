@@ -141,23 +141,26 @@ def test_flicker_is_refined_not_snapped():
     assert neighboured  # the darkest frames are timed, not left on the series
 
 
-def test_fast_shutter_timed_against_neighbours():
-    # a focal-plane shutter running fast at its fastest speeds (1/64 … 1/250 s: 5, 9, 14 %
-    # short), frames seen at toe codes only: the joint fit cannot time them, the neighbour
-    # comparison does, and the curve stays accurate
+def test_fast_shortest_frame_timed_against_its_neighbour():
+    # the shortest frame (toe codes only, so not timed by the joint fit) 12 % short: its
+    # neighbour comparison finds it, the curve is as good as with the times known
     nominal = tuple(2.0 ** -k for k in range(1, 9))
-    true = tuple(t * f for t, f in zip(nominal, (1, 1, 1, 1, 1, 0.95, 0.91, 0.86), strict=False))
-    br = make_bracket(shape=(400, 600), bits=16, seed=3, speeds_true_s=true,
+    true = (*nominal[:-1], 0.88 * nominal[-1])
+    br = make_bracket(shape=(400, 600), bits=16, seed=4, speeds_true_s=true,
                       speeds_nominal_s=nominal, jpeg_quality=None, channels=("green",))
     c = solve_response(br.frames, nominal, bits=16)
-    assert any(n.startswith("timed against a neighbour") for n in c.notes)
+    timed = [n for n in c.notes if n.startswith("timed against a neighbour")]
+    assert timed and "frame 7 " in timed[0]
     ratio = np.asarray(c.exposures_refined_s) / np.asarray(br.exposures_effective_s)
-    assert_allclose(ratio / ratio[0], 1.0, atol=0.03)
-    truth = br.true_exposure(c.codes)
-    rms, _ = linearization_error(c.exposure["green"], truth, c.codes, bits=16)
-    assert rms < 0.005
-    # left on the nominal series instead, the three frames' times are 5–14 % off
-    assert np.max(np.abs(np.asarray(nominal) / np.asarray(br.exposures_effective_s) - 1)) > 0.1
+    assert abs(ratio[-1] / ratio[-2] - 1) < 0.03  # −12 % found to within 3 %
+    rms, _ = linearization_error(c.exposure["green"], br.true_exposure(c.codes), c.codes,
+                                 bits=16)
+    assert rms < 0.005  # measured 0.36 %
+    # every time left on the series instead (plausible_deviation=0): the curve is further off
+    kept = solve_response(br.frames, nominal, bits=16, plausible_deviation=0.0)
+    rms_kept, _ = linearization_error(kept.exposure["green"], br.true_exposure(kept.codes),
+                                      kept.codes, bits=16)
+    assert rms_kept > 1.5 * rms
 
 
 def test_monotonic_and_masked(curve8, curve16):

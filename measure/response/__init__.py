@@ -52,14 +52,17 @@ better (half the rms and more than 0.5 % rms). The chosen hypothesis fixes γ an
 - otherwise the data's times are kept (lamp flicker, a shutter running fast at its
   fastest speeds), noted, and the curve refitted.
 
-Nominal, standard and refined times are all reported. The gauge (γ and the offset) is fitted
-to the largest group of frames that agree with one affine map of the series to 1 %
-(``_gauge_fit``), so a few frames' real deviations (the fastest speeds of a focal-plane
-shutter) stay theirs instead of tilting γ; with deviations spread over all frames
-(flicker) no such group holds half of them and every frame is used, so the refined
-times inherit the deviations' projection on ln t: with ±3 %
-flicker on 8 frames, γ is uncertain by ~0.3 % (the times by up to ~1–2 % at the bracket's
-ends, the curve by ~0.3–0.7 % rms over 8-bit codes); no bracket can tell that apart.
+Nominal, standard and refined times are all reported. The gauge is a least-squares fit over
+the frames the joint fit times, so with flicker the refined times inherit its projection
+on ln t: with ±3 % flicker on 8 frames, γ is uncertain by ~0.3 % (the times by up to
+~1–2 % at the bracket's ends, the curve by ~0.3–0.7 % rms over 8-bit codes); no bracket
+can tell that apart. Nor can it tell a shutter whose speeds run progressively fast over
+the frames the joint fit times from a different γ (the exponential ambiguity): 5, 9 and
+14 % short at the three fastest of 8 frames tilts γ by 1.8 %. Fitting the gauge to the
+largest group of frames agreeing with the series was tried and dropped: under lamp
+flicker it found chance groups and tilted γ by 1.5 % (a rendered session's illumination
+then 0.3 points off); only frames outside the joint fit (timed by their neighbours,
+below) keep a deviation of their own without moving γ.
 
 Why this and not the nominal times as a prior: the span of the nominal series
 is itself wrong (1/2 … 1/250 s is 125×, the shutter gives 128×), and γ is set by the span:
@@ -652,50 +655,6 @@ def _time_the_rest(rest, timed, lt, hyp, planes_sorted, fit, lo, hi, zmax, names
     return lt, changed
 
 
-def _gauge_fit(h: np.ndarray, x: np.ndarray, wf: np.ndarray, delta: float = 0.01
-               ) -> np.ndarray:
-    """Affine map x ≈ a + γ·h of the free log times onto a hypothesis, set by consensus.
-
-    Least squares over all frames would spread a few frames' real deviations over γ: a
-    focal-plane shutter that runs progressively fast at its fastest speeds (5, 9, 14 %
-    short at the three fastest, the rest exact) tilted γ by 1.8 % on the renderer's
-    brackets, and with it the whole curve (2 % rms). The map is instead fitted (least
-    squares, frames weighed by ``wf``) to the largest group of frames that agree with one
-    affine map to within ``delta`` (1 % in ln t, a few times the free times' own scatter),
-    found by trying the line through every pair of frames; the frames outside it keep
-    their deviation. Every frame is used instead when no such group holds half of the
-    frames and at least three, or when a frame outside it lies within 3·delta of its map
-    (no clear gap: deviations spread over all frames, as with lamp flicker, where a group
-    found by chance would set γ worse than all frames do; measured on the renderer's
-    flickering brackets: 0.5 % per stop).
-    """
-    n = h.size
-    A = np.c_[np.ones_like(h), h]
-
-    def lsq(m):
-        sw = wf[m]
-        return np.linalg.lstsq(A[m] * sw[:, None], x[m] * sw, rcond=None)[0]
-
-    best, best_score = None, -1.0
-    for i, j in itertools.combinations(range(n), 2):
-        if abs(h[j] - h[i]) < 1e-6:
-            continue
-        g = (x[j] - x[i]) / (h[j] - h[i])
-        inl = np.abs(x - (x[i] + g * (h - h[i]))) <= delta
-        score = float(np.sum(wf[inl] ** 2)) + inl.sum()  # count first, weight breaks ties
-        if inl.sum() >= 3 and score > best_score:
-            best, best_score = inl, score
-    if best is None or best.sum() < max(3, math.ceil(n / 2)):
-        return lsq(np.ones(n, dtype=bool))
-    cf = lsq(best)
-    r = np.abs(x - A @ cf)
-    inl = r <= delta
-    if inl.sum() < best.sum() or np.any((r > delta) & (r < 3.0 * delta)):
-        # no clear gap between the group and the rest: deviations spread over the frames
-        return lsq(np.ones(n, dtype=bool))
-    return lsq(inl)
-
-
 def _fmt_s(t: float) -> str:
     return f"1/{1 / t:.4g} s" if t < 1 else f"{t:.4g} s"
 
@@ -925,9 +884,9 @@ def solve_response(frames: dict, exposures_s: Sequence[float], *, bits: int,
         # frames weigh by their usable pixels: the gauge rests on the well-exposed ones
         wf = np.sqrt(valid.mean(axis=0)[uj_t])
         for nm, h in (("standard", lt_std[uj_t]), ("nominal", lt_nom[uj_t])):
-            cf = _gauge_fit(h, x, wf)
-            res_h = x - (cf[0] + cf[1] * h)
-            rms[nm] = float(np.sqrt(np.sum(wf ** 2 * res_h ** 2) / np.sum(wf ** 2)))
+            Amat = np.c_[np.ones_like(h), h]
+            cf, *_ = np.linalg.lstsq(Amat * wf[:, None], x * wf, rcond=None)
+            rms[nm] = float(np.sqrt(np.sum(wf ** 2 * (x - Amat @ cf) ** 2) / np.sum(wf ** 2)))
             coef[nm] = cf
         if not std_is_nom and rms["nominal"] < 0.5 * rms["standard"] and rms["standard"] > 0.005:
             series = "nominal"
