@@ -11,7 +11,9 @@ Prints, side by side, on the same synthetic brackets (8 frames, 2000×1312, nomi
 and, on the real brackets of ../shared/real/brackets (no truth known), the self-consistency:
 linearised, frames i and i+1 must differ by their exposure ratio on pixels well exposed
 (codes 10–90 %) in both; the worst pair's median log-ratio error, ours (refined times) and
-OpenCV's (the times it was given). The check's own floor is printed too: the same check with
+OpenCV's (the times it was given), on the frames registered as the solve registers them
+(``align_frames``: the camera may move between exposures; OpenCV gets the same
+frames). The check's own floor is printed too: the same check with
 the exact curve and times on the synthetic brackets (it is not zero: choosing pixels by the
 codes compared selects on their noise), and the variant that chooses them by a third frame.
 
@@ -36,7 +38,7 @@ import cv2
 import numpy as np
 
 from measure.errors import ResponseError
-from measure.response import METHODS, pair_consistency, solve_response
+from measure.response import METHODS, align_frames, pair_consistency, solve_response
 from measure.response.synthetic import linearization_error, make_bracket
 
 REAL = Path(os.environ.get("MEASURE_SHARED_REAL",
@@ -154,10 +156,18 @@ def real():
     print("   indep: chosen by a third frame (not biased by the noise it measures; see above)")
     print(f"{'bracket':<16} {'method':<16} {'pair %':>7} {'used %':>7} {'indep %':>8} "
           f"{'wall s':>7}  per pair % (pair selection)")
-    for name, frames, times, names, imgs in load_real():
+    for name, frames0, times, names, _ in load_real():
+        # the check compares pixels across frames: on the frames as the solve registers
+        # them (the camera may have moved; OpenCV is given the same registered frames)
+        frames, shifts, _ = align_frames(frames0, times, bits=8, names=names)
+        if np.any(shifts):
+            print(f"{name:<16} frames registered: shifts (dx, dy) px "
+                  + " ".join(f"({x:+d},{y:+d})" for x, y in shifts.tolist()))
+        imgs = [np.dstack([b, g, r]) for b, g, r in
+                zip(frames["blue"], frames["green"], frames["red"], strict=True)]
         for m in METHODS:
             try:
-                curve, wall, _ = _timed(lambda m=m, f=frames, t=times, n=names:
+                curve, wall, _ = _timed(lambda m=m, f=frames0, t=times, n=names:
                                         solve_response(f, t, bits=8, method=m, names=n))
             except ResponseError as exc:
                 print(f"{name:<16} {m:<16} failed: {exc}")

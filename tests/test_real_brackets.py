@@ -13,14 +13,17 @@ Measured (benchmarks/bench_response.py prints them with OpenCV's beside):
   pairs timed by the joint fit (±2–3.4 %), at or above the check's own floor (below).
   Asserted < 4 % and better than OpenCV; the 2 % target stays xfail.
 - canon-s3-exif (4 frames 6–10× apart, 15 s with the camera's own long-exposure
-  processing): worst pair 16 % for us, 40 % for OpenCV — xfail with the reason, so a fix
-  shows up as XPASS.
+  processing): the camera moved between exposures (1, 9 and 2 px); registered
+  (``align_frames``), the worst pair is 9.4 % (16 % unregistered; OpenCV's 27 % on the
+  same registered frames, 40 % unregistered) — xfail with the reason, so a fix shows up
+  as XPASS.
 
 The check has a floor of its own: with the exact curve and times of a synthetic bracket it
 reports up to 2–3 % (the pixels are chosen by the very codes whose noise it measures). The
 variant that chooses them by a third frame (``selection="independent"``) reports ≤ 0.3 %
-on the same 16-bit frames; on canon-s3 ours is 0.8 % there (OpenCV's 19 %), on Memorial
-4.4 % (OpenCV's 5.1 %).
+on the same 16-bit frames; on canon-s3 ours is 0.8 % there on the frames as given and
+2.8 % registered (OpenCV's 19 % and 11 %; one pair only is measurable that way), on
+Memorial 4.4 % (OpenCV's 5.1 %).
 """
 
 from __future__ import annotations
@@ -33,7 +36,7 @@ import cv2
 import numpy as np
 import pytest
 
-from measure.response import pair_consistency, solve_response
+from measure.response import align_frames, pair_consistency, solve_response
 
 pytestmark = pytest.mark.real
 
@@ -70,6 +73,9 @@ def _worst(real_dir, name):
     lo, hi = curve.valid_range["green"]
     e = curve.exposure["green"][lo:hi + 1]
     assert np.all(np.diff(e) >= 0)
+    # the check compares pixels across frames: on the frames as the solve registered them
+    frames, shifts, _ = align_frames(frames, times, bits=8, names=names)
+    assert shifts.tolist() == [list(s) for s in curve.frame_shifts_px]
     pc = pair_consistency(frames["green"], curve.exposures_refined_s, curve.linearize, bits=8)
     assert pc, "no pair of frames has pixels well exposed in both"
     return max(abs(err) for *_, err, _ in pc), curve
@@ -106,12 +112,31 @@ def test_memorial_short_frames_timed_and_better_than_opencv(real_dir):
     assert worst < 0.04 and worst < worst_cv, (worst, worst_cv)
 
 
-@pytest.mark.xfail(reason="measured worst pair ~16 % (1/4 s / 2.5 s; OpenCV 40 %): target "
-                          "< 2 % not met",
-                   strict=False)
+@pytest.mark.xfail(reason="measured worst pair 9.4 % (2.5 s / 15 s; OpenCV's 27 % on the same "
+                          "registered frames): target < 2 % not met", strict=False)
 def test_canon_s3_self_consistent(real_dir):
     worst, _ = _worst(real_dir, "canon-s3-exif")
     assert worst < TARGET, worst
+
+
+def test_canon_s3_camera_moved_and_is_registered(real_dir):
+    """The camera moved between canon-s3's exposures (by 1, 9 and 2 px); registered, the
+    worst pair drops (measured 16 % → 9.4 %) and stays below OpenCV's on the same frames."""
+    worst, curve = _worst(real_dir, "canon-s3-exif")
+    sh = np.asarray(curve.frame_shifts_px)
+    assert np.abs(sh).max() >= 8 and any("moved between exposures" in n for n in curve.notes)
+    frames, times, names = _load(real_dir, "canon-s3-exif")
+    still = solve_response(frames, times, bits=8, names=names, align=False)
+    pc = pair_consistency(frames["green"], still.exposures_refined_s, still.linearize, bits=8)
+    worst_still = max(abs(e) for *_, e, _ in pc)
+    reg, _, _ = align_frames(frames, times, bits=8, names=names)
+    imgs = [np.dstack([g] * 3) for g in reg["green"]]
+    lut = cv2.createCalibrateDebevec().process(imgs, np.asarray(times, np.float32))[:, 0, 1]
+    pc = pair_consistency(reg["green"], times,
+                          lambda z: np.interp(z, np.arange(256), lut.astype(np.float64)),
+                          bits=8)
+    worst_cv = max(abs(e) for *_, e, _ in pc)
+    assert worst < 0.75 * worst_still and worst < worst_cv, (worst, worst_still, worst_cv)
 
 
 def test_real_brackets_parse(real_dir):

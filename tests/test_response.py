@@ -472,3 +472,44 @@ def test_rendered_bracket_times_and_curve(rendered_bracket):
     lr = np.log(e / np.asarray(resp["relative_exposure"])[sel])
     rel = np.exp(lr - lr.mean()) - 1
     assert np.sqrt(np.mean(rel ** 2)) <= RENDER_RMS_8BIT
+
+
+# --------------------------------------------------------------------------- registration
+
+def test_frames_of_a_still_camera_are_not_moved(curve8, curve16):
+    for c in (curve8, curve16):
+        assert all(s == (0, 0) for s in c.frame_shifts_px)
+        assert not any("moved between exposures" in n for n in c.notes)
+        assert "frame_shifts_px" not in c.to_block()
+
+
+def test_a_camera_that_moved_is_registered():
+    # one bracket rendered larger, each frame cut at its own offset: the camera crept by
+    # up to 9 px over the exposures
+    br = make_bracket(shape=(420, 620), bits=8, seed=2, jpeg_quality=None,
+                      channels=("green", "red"), detail=0.5)
+    offs = [(0, 0), (1, 0), (3, 1), (4, 2), (6, 2), (7, 3), (9, 3), (9, 4)]
+    H, W = 400, 600
+
+    def cut(fr, o):
+        return np.ascontiguousarray(fr[10 + o[1]:10 + o[1] + H, 5 + o[0]:5 + o[0] + W])
+
+    moved = {c: [cut(f, o) for f, o in zip(br.frames[c], offs, strict=True)] for c in br.frames}
+    still = {c: [cut(f, (0, 0)) for f in br.frames[c]] for c in br.frames}
+    c = solve_response(moved, br.exposures_nominal_s, bits=8)
+    ref = solve_response(still, br.exposures_nominal_s, bits=8)
+    order = np.argsort(br.exposures_nominal_s)
+    got = np.asarray(c.frame_shifts_px) - np.asarray(c.frame_shifts_px)[order[0]]
+    # frame j cut at offset o_j shows at pixel x − o_j what the first frame shows at x
+    want = -(np.asarray(offs) - np.asarray(offs)[order[0]])
+    assert_allclose(got, want, atol=0)
+    assert any("moved between exposures" in n for n in c.notes)
+    assert c.to_block()["frame_shifts_px"] == [list(s) for s in c.frame_shifts_px]
+    truth = br.true_exposure(c.codes)
+    rms, _ = linearization_error(c.exposure["green"], truth, c.codes, bits=8)
+    rms_ref, _ = linearization_error(ref.exposure["green"], truth, ref.codes, bits=8)
+    assert rms < max(1.5 * rms_ref, 0.006), (rms, rms_ref)
+    # not registered, the same frames give a worse curve
+    bad = solve_response(moved, br.exposures_nominal_s, bits=8, align=False)
+    rms_bad, _ = linearization_error(bad.exposure["green"], truth, bad.codes, bits=8)
+    assert rms_bad > rms

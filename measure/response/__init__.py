@@ -5,6 +5,8 @@ relative linear exposure that gives each pixel code, from frames of one scene ta
 several shutter times. The published method that fits the curve is picked from
 :data:`METHODS`; everything around it is shared:
 
+- **registration**: frames the camera moved between (by a whole pixel or more) are
+  aligned and cropped to their common window first (:mod:`measure.response.align`);
 - **masks**: black and saturated codes (code 0, the top code, and any pile-up at the ends
   of the histogram) are never used; pixels next to a saturated one are dropped (JPEG ringing);
   pixels that do not respond to the exposure (the black surround of a fisheye's image
@@ -94,6 +96,7 @@ import numpy as np
 from measure.errors import ResponseError
 from measure.response import debevec1997, robertson2003
 from measure.response._common import MethodFit, Samples
+from measure.response.align import align_frames
 
 __all__ = [
     "DEFAULT_METHOD",
@@ -102,6 +105,7 @@ __all__ = [
     "LinearityCheck",
     "ResidualProfile",
     "ResponseCurve",
+    "align_frames",
     "check_linearity",
     "pair_consistency",
     "read_response_csv",
@@ -205,6 +209,9 @@ class ResponseCurve:
         Channel → residual profile.
     names : tuple[str, ...]
         Frame names (files), order given.
+    frame_shifts_px : tuple[tuple[int, int], ...]
+        Per frame (order given): its whole-pixel (dx, dy) against the shortest exposure,
+        found by registration (all 0 when the camera did not move).
     """
 
     method: str
@@ -221,6 +228,7 @@ class ResponseCurve:
     frames_used: tuple = ()
     residuals: dict = field(default_factory=dict)
     names: tuple = ()
+    frame_shifts_px: tuple = ()
 
     @property
     def channels(self) -> tuple[str, ...]:
@@ -272,6 +280,8 @@ class ResponseCurve:
                  "series": self.series,
                  "valid_range": {c: [int(a), int(b)] for c, (a, b) in self.valid_range.items()},
                  "notes": list(self.notes)}
+        if any(x or y for x, y in self.frame_shifts_px):
+            block["frame_shifts_px"] = [[int(x), int(y)] for x, y in self.frame_shifts_px]
         if math.isfinite(self.residual_rms):
             block["residual_rms"] = float(self.residual_rms)
         return block
@@ -666,8 +676,8 @@ def solve_response(frames: dict, exposures_s: Sequence[float], *, bits: int,
                    method: str = DEFAULT_METHOD, names: Sequence[str] | None = None,
                    channels: Sequence[str] | None = None, n_pixels: int | None = None,
                    seed: int = 0, snap_tolerance: float = 0.01,
-                   plausible_deviation: float = PLAUSIBLE_DEVIATION, time_margin: float = 0.0
-                   ) -> ResponseCurve:
+                   plausible_deviation: float = PLAUSIBLE_DEVIATION, time_margin: float = 0.0,
+                   align: bool = True) -> ResponseCurve:
     """Recover the camera response from a bracket.
 
     Parameters
@@ -700,6 +710,10 @@ def solve_response(frames: dict, exposures_s: Sequence[float], *, bits: int,
     time_margin : float
         The exposure times are estimated on codes inside this fraction of the usable range
         from either end (the curve itself is fitted on the whole range).
+    align : bool
+        Register the frames to whole pixels first when the camera moved between them
+        (:func:`measure.response.align.align_frames`); the shifts are in
+        ``frame_shifts_px``.
 
     Returns
     -------
@@ -713,13 +727,17 @@ def solve_response(frames: dict, exposures_s: Sequence[float], *, bits: int,
     """
     fit_fn = validate_method(method)
     planes, chans, t_nom, names, zmax = _check_inputs(frames, exposures_s, bits, names)
+    shifts = np.zeros((t_nom.size, 2), dtype=np.int64)
+    align_notes: list[str] = []
+    if align:
+        planes, shifts, align_notes = align_frames(planes, t_nom, bits=bits, names=names)
     if channels is not None:
         missing = [c for c in channels if c not in planes]
         if missing:
             raise ResponseError(f"bracket: no {missing[0]} channel (given: {', '.join(chans)})")
         chans = [c for c in chans if c in channels]
     P = t_nom.size
-    notes: list[str] = []
+    notes: list[str] = list(align_notes)
     if t_nom.max() / t_nom.min() < 1.05:
         raise ResponseError(f"bracket: all {P} frames are at one exposure "
                             f"({_fmt_s(float(t_nom[0]))}); a response needs different times")
@@ -1006,7 +1024,8 @@ def solve_response(frames: dict, exposures_s: Sequence[float], *, bits: int,
                          residual_rms=resid_rms, notes=tuple(notes),
                          exposures_standard_s=tuple(float(x) for x in std_given),
                          series=series, frames_used=tuple(bool(u) for u in used_given),
-                         residuals=residuals, names=tuple(names))
+                         residuals=residuals, names=tuple(names),
+                         frame_shifts_px=tuple((int(x), int(y)) for x, y in shifts))
 
 
 # --------------------------------------------------------------------------- raw linearity

@@ -119,8 +119,10 @@ class SyntheticBracket:
                                                          self.frames["red"], strict=True)]
 
 
-def _scene(rng: np.random.Generator, shape: tuple[int, int], stops: float) -> np.ndarray:
-    """Smooth random log2 radiance field spanning about ``stops`` stops, shape (H, W)."""
+def _scene(rng: np.random.Generator, shape: tuple[int, int], stops: float,
+           detail: float = 0.0) -> np.ndarray:
+    """Smooth random log2 radiance field spanning about ``stops`` stops, shape (H, W),
+    plus ``detail`` stops rms of fine texture (a few px across) when asked."""
     import cv2
 
     h, w = shape
@@ -130,6 +132,9 @@ def _scene(rng: np.random.Generator, shape: tuple[int, int], stops: float) -> np
     field_ += 0.25 * cv2.resize(fine, (w, h), interpolation=cv2.INTER_CUBIC)
     field_ -= field_.min()
     field_ *= stops / max(field_.max(), 1e-9)
+    if detail > 0:
+        tex = cv2.GaussianBlur(rng.standard_normal((h, w)), (0, 0), 2.0)
+        field_ += detail * tex / max(float(tex.std()), 1e-12)
     return field_
 
 
@@ -138,7 +143,8 @@ def make_bracket(*, shape: tuple[int, int] = (600, 900), bits: int = 8, seed: in
                  speeds_nominal_s=NOMINAL_SPEEDS_S, stops: float = 9.0,
                  full_well_e: float = 20000.0, read_noise_e: float = 4.0,
                  jpeg_quality: int | None = 95, flicker: float = 0.0,
-                 channels: tuple[str, ...] = ("green", "red", "blue")) -> SyntheticBracket:
+                 channels: tuple[str, ...] = ("green", "red", "blue"),
+                 detail: float = 0.0) -> SyntheticBracket:
     """Render a bracket of a smooth random scene through a known response.
 
     Parameters
@@ -163,6 +169,8 @@ def make_bracket(*, shape: tuple[int, int] = (600, 900), bits: int = 8, seed: in
         Relative rms of a random per-frame exposure error (lamp flicker).
     channels : tuple of str
         Channels to render; red and blue get other gains than green.
+    detail : float
+        Fine scene texture, stops rms (0: the smooth scene only; the default).
 
     Returns
     -------
@@ -174,7 +182,7 @@ def make_bracket(*, shape: tuple[int, int] = (600, 900), bits: int = 8, seed: in
     resp = response or ("srgb" if bits == 8 else "scurve")
     f = _RESPONSES[resp]
     zmax = 2 ** bits - 1
-    log2_l = _scene(rng, shape, stops)
+    log2_l = _scene(rng, shape, stops, detail)
     base = 2.0 ** (log2_l - stops + 1.5)  # brightest point ~ 2.8 at t = 1 s
     gains = {"green": 1.0, "red": 0.7, "blue": 0.55}
     k = np.exp(flicker * rng.standard_normal(len(speeds_true_s)))

@@ -1,0 +1,218 @@
+"""Registration of a bracket's frames: the camera may move between exposures.
+
+A response fit compares each pixel across the frames, so it assumes they see the same
+scene point. A real bracket need not: ``../shared/real/brackets/canon-s3-exif`` moves by
+1.3, 7.4 and 2.0 px between consecutive frames (tripod creep, a long exposure's mirror
+or shutter shake), and there every pixel next to an edge compares two different scene
+points. Left in, that gave a worst pair log-ratio error of 17 %; aligned, 5.8 %.
+
+Method: phase correlation (``cv2.phaseCorrelate``) between consecutive frames sorted by
+time, on an exposure-independent picture of the scene: the high-pass of ln(code) (black
+and saturated areas are flat there, so each frame shows the part of the scene it exposes),
+at a quarter of the resolution (~5 ms a frame of 2000×1312), and, where a frame moved,
+again at full resolution for the shift itself. A shift is believed only when it
+raises the two pictures' normalised correlation (see :func:`frame_shifts`). The shifts
+are chained and rounded to whole pixels, and every frame is cropped to the common window,
+so the codes stay the camera's own (an interpolated code is not the code of the
+interpolated radiance). A pair whose correlation peak is too weak to trust (flat or
+nearly black frames) is taken as unshifted, and said so.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+_SCALE = 2          # motion is looked for at half the resolution …
+_HP_SIGMA_PX = 8.0   # high-pass scale, frame px
+_WINDOW = (4096, 4096)  # the central part correlated, px at that scale (rows, columns)
+_MIN_RESPONSE = 0.1  # weaker correlation peaks are not trusted
+_MIN_GAIN = 0.03     # … nor shifts that do not raise the frames' correlation by this much
+_MIN_SHIFT_PX = 1     # frames are cropped only when some frame is off by a whole pixel
+
+
+def _texture(plane: np.ndarray, zmax: int, scale: int) -> np.ndarray:
+    """Exposure-independent high-pass picture of the frame, at 1/scale resolution."""
+    import cv2
+
+    H, W = plane.shape
+    h2, w2 = max(H // scale, 1), max(W // scale, 1)
+    z = np.asarray(plane)
+    if z.dtype not in (np.uint8, np.uint16):
+        z = z.astype(np.float32)
+    if scale > 1:
+        z = cv2.resize(z, (w2, h2), interpolation=cv2.INTER_AREA)
+    z = z.astype(np.float32)
+    # black and saturated areas are flat, so they carry no high-pass; masking them instead
+    # put the mask's own edges into the picture (measured: shifts 3× too large at 1/4)
+    lz = cv2.log(z * (1.0 / max(zmax, 1)) + 1.0 / 256.0)
+    hp = lz - cv2.GaussianBlur(lz, (0, 0), _HP_SIGMA_PX / scale)
+    # the central part, at most _WINDOW px at this scale, of a size of small prime factors
+    # (where phase correlation is fastest)
+    h2c, w2c = min(h2, _WINDOW[0]), min(w2, _WINDOW[1])
+    hh = next((h for h in range(h2c, max(h2c - 64, 0), -1)
+               if cv2.getOptimalDFTSize(h) == h), h2c)
+    ww = next((w for w in range(w2c, max(w2c - 64, 0), -1)
+               if cv2.getOptimalDFTSize(w) == w), w2c)
+    y0, x0 = (h2 - hh) // 2, (w2 - ww) // 2
+    return np.ascontiguousarray(hp[y0:y0 + hh, x0:x0 + ww])
+
+
+def _shift(a: np.ndarray, b: np.ndarray, win) -> tuple[float, float, float] | None:
+    """(dx, dy, response) of b against a when the symmetric correlation test passes."""
+    import cv2
+
+    m = max(4, min(a.shape) // 8)  # the largest shift believed: 1/8 of the frame
+    (dx, dy), resp = cv2.phaseCorrelate(a, b, win)
+    if not (math.isfinite(dx) and math.isfinite(dy)) or max(abs(dx), abs(dy)) >= m:
+        return None
+    if resp >= _MIN_RESPONSE and _ncc(a, b, dx, dy, m) >= _ncc(a, b, -dx, -dy, m) + _MIN_GAIN:
+        return dx, dy, resp
+    return None
+
+
+def _ncc(a: np.ndarray, b: np.ndarray, dx: float, dy: float, m: int) -> float:
+    """Normalised correlation of a(u) with b(u + d) (b resampled), m px inside the edges."""
+    import cv2
+
+    H, W = a.shape
+    if dx or dy:
+        shift = np.float32([[1, 0, dx], [0, 1, dy]])
+        b = cv2.warpAffine(b, shift, (W, H), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
+    A = a[m:H - m, m:W - m]
+    B = b[m:H - m, m:W - m]
+    den = math.sqrt(float(np.sum(A * A)) * float(np.sum(B * B)))
+    return float(np.sum(A * B)) / den if den > 0 else 0.0
+
+
+def frame_shifts(planes: Sequence[np.ndarray], order: Sequence[int], zmax: int
+                 ) -> tuple[np.ndarray, list[int]]:
+    """Position of every frame's content relative to the first in ``order``, px.
+
+    A pair's shift d is believed only when its phase-correlation peak is clear and the
+    frames correlate better moved by d than by −d (by ``_MIN_GAIN``; the same resampling
+    either way, so its smoothing favours neither): a real shift correlates far worse at
+    −d, a peak of the noise (phase correlation alone reported up to 13 px on the
+    renderer's brackets, which do not move) about as well.
+
+    Parameters
+    ----------
+    planes : sequence of ndarray, shape (H, W)
+        One channel's codes, in the order given.
+    order : sequence of int
+        The frames sorted by exposure time (consecutive frames are compared).
+    zmax : int
+        Largest code.
+
+    Returns
+    -------
+    positions : ndarray, shape (P, 2)
+        (dx, dy) per frame (order given): frame j's pixel (x + dx, y + dy) shows what the
+        first frame's pixel (x, y) shows.
+    weak : list of int
+        Frames (order given) whose shift from the previous one could not be measured
+        (taken as 0).
+    """
+    import cv2
+
+    P = len(planes)
+    pos = np.zeros((P, 2))
+    weak: list[int] = []
+    tex = [_texture(planes[i], zmax, _SCALE) for i in order]
+    if min(tex[0].shape) < 32:
+        return pos, weak
+    win = cv2.createHanningWindow(tex[0].shape[::-1], cv2.CV_32F)
+    fine: dict[int, np.ndarray] = {}
+    win_f = None
+    acc = np.zeros(2)
+    for k in range(1, P):
+        a, b = tex[k - 1], tex[k]
+        if not (np.any(a) and np.any(b)):
+            weak.append(int(order[k]))
+            pos[order[k]] = acc
+            continue
+        coarse = _shift(a, b, win)
+        if coarse is not None and _SCALE * math.hypot(coarse[0], coarse[1]) >= 0.75:
+            # moved: measured again at full resolution (the coarse subpixel estimate is
+            # biased by the blur of the reduction: 3.0 px there for 1.1 px here)
+            for kk in (k - 1, k):
+                if kk not in fine:
+                    fine[kk] = _texture(planes[order[kk]], zmax, 1)
+            if win_f is None:
+                win_f = cv2.createHanningWindow(fine[k].shape[::-1], cv2.CV_32F)
+            full = _shift(fine[k - 1], fine[k], win_f)
+            if full is not None:
+                acc = acc + np.array(full[:2])
+        pos[order[k]] = acc
+    return pos, weak
+
+
+def align_frames(frames: dict, exposures_s: Sequence[float], *, bits: int,
+                 names: Sequence[str] | None = None, reference: str | None = None
+                 ) -> tuple[dict, np.ndarray, list[str]]:
+    """Frames registered to whole pixels and cropped to their common window.
+
+    Parameters
+    ----------
+    frames : dict[str, list of ndarray]
+        Channel → P code planes (H, W), order given.
+    exposures_s : sequence of float
+        Shutter times (for the order in which frames are compared).
+    bits : int
+        Code depth.
+    names : sequence of str, optional
+        Frame names for the notes.
+    reference : str, optional
+        Channel the shifts are measured on (default: green, else the first).
+
+    Returns
+    -------
+    frames : dict
+        The same channels, each frame cropped (unchanged when no frame moved by a pixel).
+    shifts_px : ndarray of int, shape (P, 2)
+        Whole-pixel (dx, dy) of each frame (order given) against the shortest exposure.
+    notes : list of str
+        What was done or could not be measured.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> rng = np.random.default_rng(0)
+    >>> base = (rng.random((300, 400)) * 200 + 20).astype(np.uint8)
+    >>> moved = np.roll(base, (2, 5), axis=(0, 1))
+    >>> fr, sh, notes = align_frames({"green": [base, moved]}, [0.5, 1.0], bits=8)
+    >>> sh.tolist(), fr["green"][0].shape
+    ([[0, 0], [5, 2]], (298, 395))
+    """
+    chans = list(frames)
+    ref = reference or ("green" if "green" in frames else chans[0])
+    planes = list(frames[ref])
+    P = len(planes)
+    names = list(names) if names is not None else [f"frame {i}" for i in range(P)]
+    order = np.argsort(np.asarray(exposures_s, dtype=np.float64), kind="stable")
+    pos, weak = frame_shifts(planes, order, 2 ** bits - 1)
+    shifts = np.rint(pos).astype(np.int64)
+    notes = []
+    if weak:
+        notes.append("frame registration: the shift of " + ", ".join(names[j] for j in weak)
+                     + " from the frame before it could not be measured (too little "
+                     "texture usable in both); taken as 0")
+    if np.max(np.abs(shifts)) < _MIN_SHIFT_PX:
+        return frames, np.zeros_like(shifts), notes
+    H, W = planes[0].shape
+    x0, y0 = max(0, -int(shifts[:, 0].min())), max(0, -int(shifts[:, 1].min()))
+    x1, y1 = W - max(0, int(shifts[:, 0].max())), H - max(0, int(shifts[:, 1].max()))
+    if x1 - x0 < W // 2 or y1 - y0 < H // 2:
+        notes.append(f"frame registration: the frames moved by up to "
+                     f"{int(np.max(np.abs(shifts)))} px, more than half the frame; not "
+                     "aligned (a different scene?)")
+        return frames, np.zeros_like(shifts), notes
+    out = {c: [np.ascontiguousarray(fr[y0 + dy:y1 + dy, x0 + dx:x1 + dx])
+               for fr, (dx, dy) in zip(frames[c], shifts, strict=True)] for c in chans}
+    worst = int(np.argmax(np.abs(shifts).max(axis=1)))
+    notes.append(f"frames moved between exposures (camera not still): up to "
+                 f"{int(np.abs(shifts[worst]).max())} px ({names[worst]}); registered to whole "
+                 f"pixels and cropped to the common {x1 - x0}×{y1 - y0} px")
+    return out, shifts, notes
