@@ -2,20 +2,21 @@
 
 A response fit compares each pixel across the frames, so it assumes they see the same
 scene point. A real bracket need not: ``../shared/real/brackets/canon-s3-exif`` moves by
-1.3, 7.4 and 2.0 px between consecutive frames (tripod creep, a long exposure's mirror
-or shutter shake), and there every pixel next to an edge compares two different scene
-points. Left in, that gave a worst pair log-ratio error of 17 %; aligned, 5.8 %.
+1, 9 and 2 px between consecutive frames (tripod creep, a long exposure's shake), and
+there every pixel next to an edge compares two different scene points. Left in, that gave
+a worst pair log-ratio error of 16 %; registered, 9.4 %.
 
-Method: phase correlation (``cv2.phaseCorrelate``) between consecutive frames sorted by
-time, on an exposure-independent picture of the scene: the high-pass of ln(code) (black
-and saturated areas are flat there, so each frame shows the part of the scene it exposes),
-at a quarter of the resolution (~5 ms a frame of 2000×1312), and, where a frame moved,
-again at full resolution for the shift itself. A shift is believed only when it
-raises the two pictures' normalised correlation (see :func:`frame_shifts`). The shifts
-are chained and rounded to whole pixels, and every frame is cropped to the common window,
-so the codes stay the camera's own (an interpolated code is not the code of the
-interpolated radiance). A pair whose correlation peak is too weak to trust (flat or
-nearly black frames) is taken as unshifted, and said so.
+Method: phase correlation (``cv2.phaseCorrelate``) between frames sorted by time, on an
+exposure-independent picture of the scene: the high-pass of ln(code) (black and saturated
+areas are flat there, so each frame shows the part of the scene it exposes). First a quick
+look at a quarter of the resolution, at consecutive frames and at frames two apart (a
+still camera stops there: ~70 ms for 8 frames of 2000×1312); when something moved, the
+chain of consecutive shifts at half the resolution, each moved pair measured again at
+full resolution. A shift d is believed only when the frames correlate better moved by d
+than by −d (see :func:`frame_shifts`). The shifts are chained and rounded to whole pixels,
+and every frame is cropped to the common window, so the codes stay the camera's own (an
+interpolated code is not the code of the interpolated radiance). A pair that cannot be
+compared (a frame with no usable texture) is taken as unshifted, and said so.
 """
 
 from __future__ import annotations
@@ -25,7 +26,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-_SCALE = 2          # motion is looked for at half the resolution …
+_QUICK_SCALE = 4    # motion is looked for at a quarter of the resolution, …
+_SCALE = 2          # … measured at half the resolution …
 _HP_SIGMA_PX = 8.0   # high-pass scale, frame px
 _WINDOW = (4096, 4096)  # the central part correlated, px at that scale (rows, columns)
 _MIN_RESPONSE = 0.1  # weaker correlation peaks are not trusted
@@ -87,6 +89,26 @@ def _ncc(a: np.ndarray, b: np.ndarray, dx: float, dy: float, m: int) -> float:
     return float(np.sum(A * B)) / den if den > 0 else 0.0
 
 
+def _moved(planes: Sequence[np.ndarray], order: Sequence[int], zmax: int) -> bool:
+    """A quick look at a quarter of the resolution: did any frame move by a pixel or more
+    against the next or the next but one (so that a creep of a pixel a frame shows too)?"""
+    import cv2
+
+    tex = [_texture(planes[i], zmax, _QUICK_SCALE) for i in order]
+    if min(tex[0].shape) < 32:
+        return False
+    win = cv2.createHanningWindow(tex[0].shape[::-1], cv2.CV_32F)
+    for gap in (1, 2):
+        for k in range(gap, len(tex)):
+            a, b = tex[k - gap], tex[k]
+            if not (np.any(a) and np.any(b)):
+                continue
+            d = _shift(a, b, win)
+            if d is not None and _QUICK_SCALE * math.hypot(d[0], d[1]) >= 0.75:
+                return True
+    return False
+
+
 def frame_shifts(planes: Sequence[np.ndarray], order: Sequence[int], zmax: int
                  ) -> tuple[np.ndarray, list[int]]:
     """Position of every frame's content relative to the first in ``order``, px.
@@ -120,6 +142,8 @@ def frame_shifts(planes: Sequence[np.ndarray], order: Sequence[int], zmax: int
     P = len(planes)
     pos = np.zeros((P, 2))
     weak: list[int] = []
+    if not _moved(planes, order, zmax):
+        return pos, weak
     tex = [_texture(planes[i], zmax, _SCALE) for i in order]
     if min(tex[0].shape) < 32:
         return pos, weak
