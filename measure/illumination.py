@@ -662,11 +662,16 @@ def _factor(H):
 
 
 def _irls(s: _Samples, design: _Design, *, lam_f: float, lam_w: float, n_iter: int = 3,
-          init_weights: np.ndarray | None = None, init_scale: float = 0.01) -> _Fit:
+          init_weights: np.ndarray | None = None, init_scale: float = 0.01,
+          tol_f: float = 1e-4) -> _Fit:
     """Robust (Huber, then Cauchy) iteratively reweighted penalised least squares.
 
     Sparse throughout (SuperLU), so no multithreaded BLAS call is made: on a shared
-    machine those can be a hundred times slower than one thread.
+    machine those can be a hundred times slower than one thread. Stops early once a
+    Cauchy-weighted solve moves the falloff coefficients (log F) by less than ``tol_f``
+    from the solve before (1e-4: 0.01 % of F, far below the RI intervals); measured on
+    the 28-image bench session the solves move them by 1.9e-4, 3.7e-5, 8e-6, so the
+    second Cauchy-weighted solve is saved (a normal matrix and its factorisation, ~0.3 s).
     """
     from scipy import sparse
 
@@ -679,15 +684,20 @@ def _irls(s: _Samples, design: _Design, *, lam_f: float, lam_w: float, n_iter: i
     w = w0.copy() if init_weights is None else init_weights.copy()
     scale = init_scale
     cauchy_from = 1 if init_weights is None else 0
+    beta = None
     for it in range(n_iter + 1):
         wide = A.data.reshape(A.shape[0], width)   # rows: scaled by broadcasting
         Aw = sparse.csr_array(((wide * w[:, None]).ravel(), A.indices, A.indptr),
                               shape=A.shape)
         H = (At @ Aw) + P * scale ** 2
         lu = _factor(H)
+        beta_prev = beta
         beta = lu.solve(np.asarray(At @ (w * y)))
         r = y - A @ beta
         if it == n_iter:
+            break
+        if (beta_prev is not None and it > cauchy_from
+                and np.max(np.abs(beta[:design.n_f] - beta_prev[:design.n_f])) < tol_f):
             break
         rs = r * np.sqrt(w0)                   # standardised to a full block
         scale = max(_MAD_TO_SIGMA * float(np.median(np.abs(rs - np.median(rs)))), 1e-6)
@@ -1038,7 +1048,9 @@ def fit_illumination(planes: Sequence, rotations_rad: Sequence[float], camera, *
     if fit_halves and n_left >= 100 and n_right >= 100:
         d_lr = _make_design(s_fit, reach_rad=reach, n_sides=2, knot_f_rad=knot_f,
                             knot_w_rad=knot_w, n_images=used.size, has_wall=corrected, **kf)
-        fit_lr = _irls(s_fit, d_lr, lam_f=smooth_falloff, lam_w=smooth_wall, n_iter=1,
+        # the weights of the symmetric fit, not reweighted: reweighting moved the halves'
+        # falloff by 7e-5 in log F on the bench session, under _irls's tolerance
+        fit_lr = _irls(s_fit, d_lr, lam_f=smooth_falloff, lam_w=smooth_wall, n_iter=0,
                        init_weights=fit.weights, init_scale=fit.scale)
         for side, arr in ((0, left), (1, right)):
             ok = grid <= reach_side[side] + 1e-12
