@@ -323,10 +323,11 @@ class _Page:
     as many cores as the pool has.
     """
 
-    def __init__(self, executor=None, memo: dict | None = None):
+    def __init__(self, executor=None, memo: dict | None = None, *, ahead: bool = False):
         self.problems: list[str] = []
         self.executor = executor
         self.memo = memo  # figures submitted ahead (prefetch_figures), by what they draw
+        self.ahead = ahead  # only submitting ahead: never draw here
         self._used: set = set()
         self._count = 0  # figures so far: each one's number tags its SVG ids
         # placeholder → (what, future, the call to repeat here if the pool breaks)
@@ -355,6 +356,8 @@ class _Page:
                     self._used.add(key)
                 self._pending[token] = (what, fut, (number, make, args, kwargs))
                 return token
+        if self.ahead:
+            return None  # no pool: the report draws it later, as usual
         try:
             return F.draw_numbered(number, make, args, kwargs)
         except _FIGURE_ERRORS as exc:
@@ -408,7 +411,7 @@ def prefetch_figures(results: Mapping[str, Any], inputs: ReportInputs, executor)
     """
     if executor is None:
         return {}
-    page = _Page(executor, memo={})
+    page = _Page(executor, memo={}, ahead=True)
     for section in (_response, _mapping, _lateral):
         try:
             section(page, results, inputs)

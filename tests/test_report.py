@@ -318,3 +318,18 @@ def test_a_broken_pool_falls_back_to_drawing_here(example):
     results, inputs = example
     page = R.render_report(results, inputs, executor=Broken())
     assert page.count("<figure") == 9 and "could not be drawn" not in page
+
+
+def test_prefetch_without_a_working_pool_draws_nothing(example, monkeypatch):
+    from concurrent.futures.process import BrokenProcessPool
+
+    class Broken:
+        def submit(self, *a, **k):
+            raise BrokenProcessPool("gone")
+
+    drawn = []
+    monkeypatch.setattr(R.F, "draw_numbered", lambda *a, **k: drawn.append(a) or "<svg/>")
+    results, inputs = example
+    memo = R.prefetch_figures(results, inputs, Broken())
+    assert memo == {} and drawn == []  # (the exception handler would hide a raise)
+    assert R.prefetch_figures(results, inputs, None) == {}
