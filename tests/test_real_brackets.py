@@ -101,7 +101,7 @@ def test_memorial_short_frames_timed_and_better_than_opencv(real_dir):
     timed = [n for n in curve.notes if n.startswith("timed against a neighbour")]
     assert timed and all(f in timed[0] for f in ("memorial0073", "memorial0076"))
     t = np.asarray(curve.exposures_refined_s) / np.asarray(curve.exposures_nominal_s)
-    assert np.all(t[-4:] < 0.97)  # 1/128 … 1/1024 s run short (measured 6–20 %)
+    assert np.all(t[-4:] < 0.97)  # 1/128 … 1/1024 s run short (measured 6–17 %)
     frames, times, _ = _load(real_dir, "memorial")
     imgs = [np.dstack([f] * 3) for f in frames["green"]]
     lut = cv2.createCalibrateDebevec().process(imgs, np.asarray(times, np.float32))[:, 0, 1]

@@ -130,7 +130,7 @@ _QUIET_MARGIN = 0.2     # a frame's time is refined from codes 20 … 80 % of th
 _QUIET_FRACTION = 0.05  # and only if 5 % of the sampled pixels are seen there in the frame
 #: A measured time further than this (relative) from the series is not believed: a third of
 #: a stop, what mechanical shutters at their fastest speeds are seen to run off (the
-#: Memorial Church bracket: 1/128 … 1/1024 s measured 6 … 20 % short, a smooth trend with
+#: Memorial Church bracket: 1/128 … 1/1024 s measured 6 … 17 % short, a smooth trend with
 #: speed); beyond half a stop a frame is called mislabelled.
 PLAUSIBLE_DEVIATION = 2.0 ** (1.0 / 3.0) - 1.0
 _NEIGHBOUR_MARGIN = 0.15  # frames the joint fit cannot time: measured on codes 15 … 85 %
@@ -600,13 +600,12 @@ def _time_the_rest(rest, timed, lt, hyp, planes_sorted, fit, lo, hi, zmax, names
     than ``plausible`` off the series is not believed (the joint fit's bound, a third of a
     stop: a mislabelled frame, or data too thin): kept on the series, noted. The estimate
     is a direct comparison of hundreds to thousands of pixels chosen without selecting on
-    the frame's noise; focal-plane shutters at their fastest speeds do run fast by a
-    fifth of a stop (the Memorial Church bracket's 1/128 … 1/1024 s frames: 6 … 20 %
-    short, a smooth trend with speed). Every time more
-    than 10 % off is named in a note. A time within ``snap_tolerance`` of the series is put
-    on it, as the joint fit's are (this estimate's own bias, measured on the renderer's
-    brackets: up to 0.8 % per stop on 8-bit codes, 0.3 % on 16-bit). Returns the new log
-    times and which frames changed.
+    the frame's noise; focal-plane shutters at their fastest speeds do run fast by up to
+    a quarter of a stop (the Memorial Church bracket's 1/128 … 1/1024 s frames: 6 … 17 %
+    short, a smooth trend with speed). Every time more than 10 % off is named in a note.
+    A time within ``snap_tolerance`` of the series is put on it, as the joint fit's are
+    (this estimate's own bias, measured on the renderer's brackets: up to 0.8 % per stop
+    on 8-bit codes, 0.3 % on 16-bit). Returns the new log times and which frames changed.
     """
     lt = lt.copy()
     changed = np.zeros(lt.size, dtype=bool)
