@@ -81,6 +81,16 @@ def _worst(real_dir, name):
     return max(abs(err) for *_, err, _ in pc), curve
 
 
+def _opencv_worst(green, times) -> float:
+    """Worst pair of cv2.createCalibrateDebevec's curve on the same green frames."""
+    imgs = [np.dstack([g] * 3) for g in green]
+    lut = cv2.createCalibrateDebevec().process(imgs, np.asarray(times, np.float32))[:, 0, 1]
+    pc = pair_consistency(green, times,
+                          lambda z: np.interp(z, np.arange(256), lut.astype(np.float64)),
+                          bits=8)
+    return max(abs(e) for *_, e, _ in pc)
+
+
 def test_canon_5d2_self_consistent(real_dir):
     worst, curve = _worst(real_dir, "canon-5d2-exif")
     assert worst < TARGET, worst
@@ -103,12 +113,7 @@ def test_memorial_short_frames_timed_and_better_than_opencv(real_dir):
     t = np.asarray(curve.exposures_refined_s) / np.asarray(curve.exposures_nominal_s)
     assert np.all(t[-4:] < 0.97)  # 1/128 … 1/1024 s run short (measured 6–17 %)
     frames, times, _ = _load(real_dir, "memorial")
-    imgs = [np.dstack([f] * 3) for f in frames["green"]]
-    lut = cv2.createCalibrateDebevec().process(imgs, np.asarray(times, np.float32))[:, 0, 1]
-    pc = pair_consistency(frames["green"], times,
-                          lambda z: np.interp(z, np.arange(256), lut.astype(np.float64)),
-                          bits=8)
-    worst_cv = max(abs(e) for *_, e, _ in pc)
+    worst_cv = _opencv_worst(frames["green"], times)
     assert worst < 0.04 and worst < worst_cv, (worst, worst_cv)
 
 
@@ -130,12 +135,7 @@ def test_canon_s3_camera_moved_and_is_registered(real_dir):
     pc = pair_consistency(frames["green"], still.exposures_refined_s, still.linearize, bits=8)
     worst_still = max(abs(e) for *_, e, _ in pc)
     reg, _, _ = align_frames(frames, times, bits=8, names=names)
-    imgs = [np.dstack([g] * 3) for g in reg["green"]]
-    lut = cv2.createCalibrateDebevec().process(imgs, np.asarray(times, np.float32))[:, 0, 1]
-    pc = pair_consistency(reg["green"], times,
-                          lambda z: np.interp(z, np.arange(256), lut.astype(np.float64)),
-                          bits=8)
-    worst_cv = max(abs(e) for *_, e, _ in pc)
+    worst_cv = _opencv_worst(reg["green"], times)
     assert worst < 0.75 * worst_still and worst < worst_cv, (worst, worst_still, worst_cv)
 
 

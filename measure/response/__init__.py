@@ -927,9 +927,9 @@ def solve_response(frames: dict, exposures_s: Sequence[float], *, bits: int,
                      "ratios cannot be refined from the data; taken as given")
     lt_final = (lt_fit - a) / gamma
     hyp = lt_nom if series == "nominal" else lt_std
-    lt_final[~used] = hyp[~used]
     timing = bool(free.any())
-    lt_final[np.setdiff1d(np.arange(P), uj_t)] = hyp[np.setdiff1d(np.arange(P), uj_t)]
+    rest = np.setdiff1d(np.arange(P), uj_t)  # frames the joint fit did not time (unused too)
+    lt_final[rest] = hyp[rest]
     dev = lt_final - hyp
     for j in uj_t:
         if abs(dev[j]) > _HALF_STOP:
@@ -961,15 +961,13 @@ def solve_response(frames: dict, exposures_s: Sequence[float], *, bits: int,
             a, gamma = 0.0, 1.0
 
     # ---- frames the joint fit could not time: measured against a timed neighbour
-    if timing and uj_t.size:
-        rest = [j for j in range(P) if j not in set(uj_t.tolist())]
-        if rest:
-            lt_final, changed = _time_the_rest(
-                rest, uj_t, lt_final, hyp, [planes[ref][i] for i in order], fit_ref,
-                s_ref.lo_code, s_ref.hi_code, zmax, n_sorted, series, notes, snap_tolerance,
-                plausible_deviation)
-            if changed[used].any():
-                fit_ref = fit_fn(s_ref, lt_final.copy(), np.zeros(P, dtype=bool))
+    if timing and uj_t.size and rest.size:
+        lt_final, changed = _time_the_rest(
+            rest.tolist(), uj_t, lt_final, hyp, [planes[ref][i] for i in order], fit_ref,
+            s_ref.lo_code, s_ref.hi_code, zmax, n_sorted, series, notes, snap_tolerance,
+            plausible_deviation)
+        if changed[used].any():
+            fit_ref = fit_fn(s_ref, lt_final.copy(), np.zeros(P, dtype=bool))
 
     def curve_of(fitres, lo_c, hi_c, shift, scale):
         codes_all = np.arange(zmax + 1, dtype=np.float64)

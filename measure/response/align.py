@@ -29,7 +29,6 @@ import numpy as np
 _QUICK_SCALE = 4    # motion is looked for at a quarter of the resolution, …
 _SCALE = 2          # … measured at half the resolution …
 _HP_SIGMA_PX = 8.0   # high-pass scale, frame px
-_WINDOW = (4096, 4096)  # the central part correlated, px at that scale (rows, columns)
 _MIN_RESPONSE = 0.1  # weaker correlation peaks are not trusted
 _MIN_GAIN = 0.03     # … nor shifts that do not raise the frames' correlation by this much
 _MIN_SHIFT_PX = 1     # frames are cropped only when some frame is off by a whole pixel
@@ -51,19 +50,15 @@ def _texture(plane: np.ndarray, zmax: int, scale: int) -> np.ndarray:
     # put the mask's own edges into the picture (measured: shifts 3× too large at 1/4)
     lz = cv2.log(z * (1.0 / max(zmax, 1)) + 1.0 / 256.0)
     hp = lz - cv2.GaussianBlur(lz, (0, 0), _HP_SIGMA_PX / scale)
-    # the central part, at most _WINDOW px at this scale, of a size of small prime factors
-    # (where phase correlation is fastest)
-    h2c, w2c = min(h2, _WINDOW[0]), min(w2, _WINDOW[1])
-    hh = next((h for h in range(h2c, max(h2c - 64, 0), -1)
-               if cv2.getOptimalDFTSize(h) == h), h2c)
-    ww = next((w for w in range(w2c, max(w2c - 64, 0), -1)
-               if cv2.getOptimalDFTSize(w) == w), w2c)
+    # the central part of a size of small prime factors (where phase correlation is fastest)
+    hh = next((h for h in range(h2, max(h2 - 64, 0), -1) if cv2.getOptimalDFTSize(h) == h), h2)
+    ww = next((w for w in range(w2, max(w2 - 64, 0), -1) if cv2.getOptimalDFTSize(w) == w), w2)
     y0, x0 = (h2 - hh) // 2, (w2 - ww) // 2
     return np.ascontiguousarray(hp[y0:y0 + hh, x0:x0 + ww])
 
 
-def _shift(a: np.ndarray, b: np.ndarray, win) -> tuple[float, float, float] | None:
-    """(dx, dy, response) of b against a when the symmetric correlation test passes."""
+def _shift(a: np.ndarray, b: np.ndarray, win) -> tuple[float, float] | None:
+    """(dx, dy) of b against a when the symmetric correlation test passes."""
     import cv2
 
     m = max(4, min(a.shape) // 8)  # the largest shift believed: 1/8 of the frame
@@ -71,7 +66,7 @@ def _shift(a: np.ndarray, b: np.ndarray, win) -> tuple[float, float, float] | No
     if not (math.isfinite(dx) and math.isfinite(dy)) or max(abs(dx), abs(dy)) >= m:
         return None
     if resp >= _MIN_RESPONSE and _ncc(a, b, dx, dy, m) >= _ncc(a, b, -dx, -dy, m) + _MIN_GAIN:
-        return dx, dy, resp
+        return dx, dy
     return None
 
 
@@ -168,7 +163,7 @@ def frame_shifts(planes: Sequence[np.ndarray], order: Sequence[int], zmax: int
                 win_f = cv2.createHanningWindow(fine[k].shape[::-1], cv2.CV_32F)
             full = _shift(fine[k - 1], fine[k], win_f)
             if full is not None:
-                acc = acc + np.array(full[:2])
+                acc = acc + np.array(full)
         pos[order[k]] = acc
     return pos, weak
 
