@@ -21,9 +21,9 @@ from pathlib import Path
 import numpy as np
 
 from measure import synth as S
-from measure.edges import find_edges
-from measure.geometry import find_geometry
-from measure.ingest import Plane, read_image
+from measure.ingest.decode import Plane, read_image
+from measure.mapping.edges import find_edges
+from measure.mapping.geometry import find_geometry
 
 TARGET_PX = {"dng": 0.03, "tiff16": 0.03, "jpeg": 0.08}
 

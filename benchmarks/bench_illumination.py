@@ -26,8 +26,8 @@ from dataclasses import replace
 import numpy as np
 
 from measure import synth as S
-from measure.illumination import fit_illumination
-from measure.ingest import Plane
+from measure.illumination.fit import fit_illumination
+from measure.ingest.decode import Plane
 
 TARGET_PP = 0.5
 PANS = (-60, -40, -20, 0, 20, 40, 60)

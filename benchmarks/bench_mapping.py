@@ -51,7 +51,7 @@ def _draw_lens(rng):
 
 
 def synthetic(n_sessions: int, seed: int) -> list[dict]:
-    from measure.fit import fit_mapping, synthetic_edge_sets
+    from measure.mapping.posterior import fit_mapping, synthetic_edge_sets
 
     rng = np.random.default_rng(seed)
     rows = []
@@ -89,9 +89,10 @@ def _row(post, alpha, f_mm, dt, **extra):
 def rendered(n: int, seed: int) -> list[dict]:
     import dataclasses
 
-    from measure import edges as edg
-    from measure import geometry, synth
-    from measure.fit import fit_mapping
+    from measure import synth
+    from measure.mapping import edges as edg
+    from measure.mapping import geometry
+    from measure.mapping.posterior import fit_mapping
 
     rng = np.random.default_rng(seed)
     cam0 = dataclasses.replace(synth.D1_CAMERA, capture="dng")
@@ -122,7 +123,7 @@ def rendered(n: int, seed: int) -> list[dict]:
 
 def _plane(data, rng):
     """A full-resolution linear plane with a little shot/read noise (raw-like)."""
-    from measure.ingest import Plane
+    from measure.ingest.decode import Plane
 
     noisy = data + rng.normal(0, 1, data.shape) * np.sqrt(1e-6 + 2e-5 * np.clip(data, 0, None))
     return Plane(data=noisy.astype(np.float32), valid=None, x0_px=0.0, y0_px=0.0, step_px=1.0)

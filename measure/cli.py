@@ -68,7 +68,7 @@ def _parser(command: str | None) -> argparse.ArgumentParser:
             from measure import synth
             synth.configure_parser(p)
         elif name == "table":
-            from measure import tables
+            from measure.report import tables
             tables.configure_parser(p)
         elif name == "bench":
             from measure import bench
@@ -95,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"wrote {out}")
             return 0
         if args.command == "table":
-            from measure import tables
+            from measure.report import tables
             return int(tables.run_from_args(args) or 0)
         if args.command == "bench":
             from measure import bench

@@ -16,16 +16,12 @@ handed to LibRaw), so that a cached run decides without decoding anything.
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import datetime as _dt
-import hashlib
 import math
 import os
-import pickle
 import sys
 import time
-from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,19 +30,18 @@ from typing import Any
 import numpy as np
 
 from measure import __version__
-from measure.errors import ImageError, MeasureError, StageError, TapeNotFound
+from measure.cache import CACHE_DIR, StageCache
+from measure.errors import MeasureError, StageError, TapeNotFound
 from measure.results import (
     SCHEMA,
-    atomic_write_bytes,
     atomic_write_csv,
     atomic_write_json,
     atomic_write_text,
     dumps_json,
 )
+from measure.store import ImageStore, is_raw
 
-RASTER_SUFFIXES = {".jpg", ".jpeg", ".png", ".tif", ".tiff"}
 STAGES = ("ingest", "response", "mapping", "illumination", "report")
-CACHE_DIR = ".cache"
 
 
 # --------------------------------------------------------------------------- results
@@ -81,147 +76,6 @@ class RunResult:
     @property
     def illumination_curve(self):
         return getattr(self.illumination, "table", None)
-
-
-# --------------------------------------------------------------------------- the cache
-
-
-def _code_version() -> str:
-    """Hash of the package's source: any code change invalidates every cached stage."""
-    h = hashlib.sha256(__version__.encode())
-    root = Path(__file__).resolve().parent
-    for p in sorted(root.rglob("*.py")):
-        h.update(p.relative_to(root).as_posix().encode())
-        h.update(p.read_bytes())
-    return h.hexdigest()[:16]
-
-
-def file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
-class StageCache:
-    """Pickled stage results under ``OUT/.cache/``, keyed by content.
-
-    A corrupt or unreadable entry is dropped and recomputed (with a note); ``enabled=False``
-    (``--no-cache``) neither reads nor writes.
-    """
-
-    def __init__(self, folder: Path, *, enabled: bool):
-        self.folder = folder
-        self.enabled = enabled
-        self.notes: list[str] = []
-        self._version = _code_version()
-
-    def key(self, stage: str, *parts) -> str:
-        text = repr((stage, self._version, parts))
-        return hashlib.sha256(text.encode()).hexdigest()[:24]
-
-    def _path(self, stage: str, key: str) -> Path:
-        return self.folder / f"{stage}-{key}.pkl"
-
-    def load(self, stage: str, key: str):
-        """(True, value) on a hit, (False, None) otherwise."""
-        if not self.enabled:
-            return False, None
-        p = self._path(stage, key)
-        if not p.is_file():
-            return False, None
-        try:
-            with open(p, "rb") as fh:
-                return True, pickle.load(fh)
-        except Exception as exc:
-            self.notes.append(f"cache entry {p.name} was unreadable ({type(exc).__name__}); "
-                              f"recomputed {stage}")
-            with contextlib.suppress(OSError):
-                p.unlink()
-            return False, None
-
-    def store(self, stage: str, key: str, value) -> None:
-        if not self.enabled:
-            return
-        try:
-            data = pickle.dumps(value, protocol=pickle.HIGHEST_PROTOCOL)
-        except Exception as exc:
-            self.notes.append(f"{stage} result not cached ({type(exc).__name__})")
-            return
-        for old in self.folder.glob(f"{stage}-*.pkl"):
-            if old.name != self._path(stage, key).name:
-                with contextlib.suppress(OSError):
-                    old.unlink()
-        atomic_write_bytes(self._path(stage, key), data)
-
-
-# --------------------------------------------------------------------------- images
-
-
-class ImageStore:
-    """Decodes each image once, in parallel across the cores, only the planes asked for."""
-
-    def __init__(self, *, workers: int | None = None, progress=None,
-                 f_number: float | None = None):
-        self.f_number = f_number
-        self.notes: list[str] = []
-        self._decoded: dict[tuple[Path, tuple[str, ...]], Any] = {}
-        self._hashes: dict[Path, str] = {}
-        self._size: tuple[int, int, str] | None = None
-        self.workers = workers or min(4, os.cpu_count() or 1)
-        self.progress = progress
-
-    def sha256(self, path: Path) -> str:
-        if path not in self._hashes:
-            self._hashes[path] = file_sha256(path)
-        return self._hashes[path]
-
-    def load(self, shots: Sequence, channels: tuple[str, ...], *, label: str) -> list:
-        from measure import ingest
-
-        todo = [s for s in shots if self._held(s.path, channels) is None]
-
-        def one(s):
-            return ingest.read_image(s.path, name=s.file, channels=channels,
-                                     exposure_s=s.exposure_s, f_number=self.f_number)
-
-        if todo:
-            bar = self.progress(total=len(todo), desc=f"decode {label}") if self.progress else None
-            with ThreadPoolExecutor(max_workers=self.workers) as pool:
-                for s, img in zip(todo, pool.map(one, todo), strict=False):
-                    self._decoded[(s.path, channels)] = img
-                    self.notes.extend(n for n in (getattr(img, "notes", ()) or ())
-                                      if n not in self.notes)
-                    self._hashes.setdefault(s.path, img.sha256)
-                    self._check_size(img)
-                    if bar is not None:
-                        bar.update(1)
-            if bar is not None:
-                bar.close()
-        return [self._held(s.path, channels) for s in shots]
-
-    def _held(self, path: Path, channels: tuple[str, ...]):
-        """The image decoded with at least these planes, or None (never decoded twice for a
-        subset: the report's thumbnail takes the mapping stage's decode)."""
-        want = set(channels)
-        for (p, chs), img in self._decoded.items():
-            if p == path and want <= set(chs):
-                return img
-        return None
-
-    def _check_size(self, img) -> None:
-        size = (img.width_px, img.height_px)
-        if self._size is None:
-            self._size = (*size, img.file)
-        elif size != self._size[:2]:
-            raise ImageError(f"{img.file}: {size[0]}×{size[1]} px, but {self._size[2]} is "
-                             f"{self._size[0]}×{self._size[1]} px (every image of a session "
-                             "must have the same size)")
-
-
-def is_raw(path: Path) -> bool:
-    return path.suffix.lower() not in RASTER_SUFFIXES
 
 
 # --------------------------------------------------------------------------- helpers
@@ -376,8 +230,9 @@ MIN_TAPE_HALFHEIGHT = 3.0  # plane pixels across half the tape, at least, for th
 
 
 def _fit_tape(ctx, session, curve) -> MappingOutcome:
-    from measure import edges as edg
-    from measure import fit, geometry
+    from measure.mapping import edges as edg
+    from measure.mapping import geometry
+    from measure.mapping import posterior as fit
 
     channels = ("green", "red", "blue")
     # raw: the green of every site too, from the same decode (used on small frames below)
@@ -538,7 +393,7 @@ def _mapping_stage(ctx) -> tuple[str, MappingOutcome | None]:
 
 
 def _points_stage(ctx) -> tuple[str, MappingOutcome]:
-    from measure import points as pts
+    from measure.mapping import points as pts
     from measure.model import CameraModel
 
     s = ctx.session
@@ -681,7 +536,7 @@ class _Context:
         """
         if self.figure_pool is not None:
             return
-        from measure.report import figure_pool
+        from measure.report.page import figure_pool
 
         try:
             n = int(os.environ.get("MEASURE_FIGURE_WORKERS", "0") or 0) or None
@@ -691,7 +546,7 @@ class _Context:
         if pool is None:
             self.figure_pool = False
             return
-        from measure import figures
+        from measure.report import figures
 
         try:
             for _ in range(pool._max_workers):

@@ -17,7 +17,7 @@ from scipy.special import erfc
 
 from measure import synth as S
 from measure.errors import IlluminationError, MeasureError
-from measure.illumination import fit_illumination, reference_cos4, reference_ftheta
+from measure.illumination.fit import fit_illumination, reference_cos4, reference_ftheta
 from measure.model import CameraModel, radius
 from measure.results import dumps_json
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from measure.errors import ImageError
-from measure.ingest import read_exif, read_image
+from measure.ingest.decode import read_exif, read_image
 
 pytestmark = pytest.mark.real
 

@@ -24,9 +24,9 @@ from typing import Any
 
 import numpy as np
 
-from measure import figures as F
-from measure import tables as T
 from measure.errors import MeasureError
+from measure.report import figures as F
+from measure.report import tables as T
 
 __all__ = [
     "FileRecord",

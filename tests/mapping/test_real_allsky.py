@@ -15,7 +15,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from measure.points import fit_equidistant_reference, fit_points, read_points_csv
+from measure.mapping.points import fit_equidistant_reference, fit_points, read_points_csv
 
 pytestmark = pytest.mark.real
 

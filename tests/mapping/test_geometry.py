@@ -10,8 +10,8 @@ import pytest
 
 from measure import synth as S
 from measure.errors import TapeNotFound
-from measure.geometry import find_geometry, find_image_circle, line_frame_coords
-from measure.ingest import Plane
+from measure.ingest.decode import Plane
+from measure.mapping.geometry import find_geometry, find_image_circle, line_frame_coords
 from measure.model import radius
 
 CENTRE_TOL_PX = 0.3      # circle centre vs the renderer's (noise on, 16-bit)

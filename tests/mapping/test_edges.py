@@ -10,10 +10,10 @@ import pytest
 from numpy.testing import assert_allclose
 
 from measure import synth as S
-from measure.edges import EdgeSet, find_edges, step_model
 from measure.errors import TapeNotFound
-from measure.geometry import find_geometry
-from measure.ingest import Plane, read_image
+from measure.ingest.decode import Plane, read_image
+from measure.mapping.edges import EdgeSet, find_edges, step_model
+from measure.mapping.geometry import find_geometry
 
 # the brief's accuracy targets (2000×1312 frames: benchmarks/bench_edges.py) hold here for
 # 16-bit and JPEG; the raw case is a half-size frame seen through the half-resolution green

@@ -443,7 +443,7 @@ def rendered_bracket(tmp_path_factory):
     surround, lamp flicker ±3 %), 400×300 px, and its truth."""
     import json
 
-    from measure.ingest import read_image
+    from measure.ingest.decode import read_image
 
     out = tmp_path_factory.mktemp("rendered-bracket")
     cam = synth.Camera(width_px=400, height_px=300, pixel_pitch_mm=0.059, capture="jpeg",

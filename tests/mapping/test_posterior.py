@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from measure.errors import ManifestError, MeasureError, NotConverged, StageError
-from measure.fit import IMAGE_SYSTEMATIC as FIT_IMAGE_SYSTEMATIC
-from measure.fit import (
+from measure.mapping.posterior import IMAGE_SYSTEMATIC as FIT_IMAGE_SYSTEMATIC
+from measure.mapping.posterior import (
     MappingPosterior,
     SyntheticEdgeSet,
     edge_positions_px,
@@ -379,9 +379,10 @@ def _rendered_image():
     """One rendered mapping frame (half the D1's resolution to keep it quick), raw-like."""
     import dataclasses
 
-    from measure import edges as edg
-    from measure import geometry, synth
-    from measure.ingest import Plane
+    from measure import synth
+    from measure.ingest.decode import Plane
+    from measure.mapping import edges as edg
+    from measure.mapping import geometry
 
     cam = dataclasses.replace(synth.D1_CAMERA, width_px=1000, height_px=656,
                               pixel_pitch_mm=2 * synth.D1_CAMERA.pixel_pitch_mm,

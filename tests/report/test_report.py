@@ -11,9 +11,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from measure import figures as F
-from measure import report as R
 from measure.model import CameraModel, radius
+from measure.report import figures as F
+from measure.report import page as R
 
 SECTIONS = ("summary", "warnings", "session", "response", "mapping", "lateral", "illumination",
             "wall", "tables")

@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from measure.geometry import find_image_circle
-from measure.ingest import read_image
+from measure.ingest.decode import read_image
+from measure.mapping.geometry import find_image_circle
 
 pytestmark = pytest.mark.real
 

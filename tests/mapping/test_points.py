@@ -10,8 +10,7 @@ import pytest
 from numpy.testing import assert_allclose
 
 from measure.errors import MeasureError, PointsError
-from measure.model import CameraModel
-from measure.points import (
+from measure.mapping.points import (
     PARAM_NAMES,
     fit_equidistant_reference,
     fit_points,
@@ -20,8 +19,9 @@ from measure.points import (
     read_points_csv,
     rotation_world_to_camera,
 )
+from measure.mapping.starfield import star_field
+from measure.model import CameraModel
 from measure.results import dumps_json
-from measure.starfield import star_field
 
 PITCH_MM = 0.0084          # Sony A7S, as the real all-sky camera
 FRAME_PX = 2832

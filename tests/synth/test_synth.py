@@ -399,7 +399,7 @@ def test_cli_options_write_a_session(tmp_path):
         S.paper_lens("peleng-8mm", 2.8)
 
 
-SAMPLE_DATA = Path(__file__).resolve().parents[1] / "sample_data"
+SAMPLE_DATA = Path(__file__).resolve().parents[2] / "sample_data"
 SAMPLE_BUDGET_MB = 20.0
 
 

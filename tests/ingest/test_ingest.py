@@ -13,7 +13,7 @@ import pytest
 import tifffile
 
 from measure.errors import ImageError, MeasureError
-from measure.ingest import Plane, check_same_size, read_exif, read_image
+from measure.ingest.decode import Plane, check_same_size, read_exif, read_image
 
 EXACT = 0.0            # integer codes must come back exactly
 FLOAT32_REL = 2e-7     # float32 rounding of (code - black) / (white - black)
@@ -178,7 +178,7 @@ def test_dng_manifest_exposure_wins_with_note(tmp_path, mosaic):
 
 def _synth_write_dng():
     try:
-        from measure.synth import write_dng
+        from measure.synth.render import write_dng
     except ImportError as exc:  # being written by another helper
         pytest.skip(f"measure.synth.write_dng not available yet ({exc})")
     return write_dng
@@ -463,7 +463,7 @@ def test_inputs_unchanged(tmp_path, mosaic):
 # --------------------------------------------------------------------------- a rendered session
 
 
-SAMPLE_DATA = Path(__file__).resolve().parents[1] / "sample_data"
+SAMPLE_DATA = Path(__file__).resolve().parents[2] / "sample_data"
 
 
 @pytest.mark.parametrize("session", ["nikon-8mm-f5.6", "paper/nikon-6mm-f5.6"])
@@ -528,7 +528,7 @@ def test_rendered_session_loads_and_ingests(synth_sessions, capture):
 def test_green_full_of_a_raw_frame(tmp_path, cfa):
     """Every site's green: the green sites exact, the others their 4 neighbours' mean."""
     from measure import synth
-    from measure.ingest import read_image
+    from measure.ingest.decode import read_image
 
     mosaic = np.random.default_rng(0).integers(1000, 3000, size=(64, 96)).astype(np.uint16)
     g = np.array([[cfa[2 * (r % 2) + (c % 2)] == "G" for c in range(96)] for r in range(64)])

@@ -12,10 +12,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from measure import tables as T
 from measure.model import radius
+from measure.report import tables as T
 
-PAPER = Path(__file__).resolve().parents[2] / "shared" / "paper" / "kumler-bauer-2000.txt"
+PAPER = Path(__file__).resolve().parents[3] / "shared" / "paper" / "kumler-bauer-2000.txt"
 ANGLES = (80.0, 88.0, 90.0, 100.0)
 HALF_CI95 = 0.01  # ±1 point, fraction
 

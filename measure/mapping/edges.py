@@ -42,7 +42,7 @@ from scipy import ndimage, signal
 from scipy.special import erf
 
 from measure.errors import TapeNotFound
-from measure.geometry import ImageGeometry, plane_arrays, resample_line_frame
+from measure.mapping.geometry import ImageGeometry, plane_arrays, resample_line_frame
 
 __all__ = ["EdgeSet", "find_edges", "step_model"]
 

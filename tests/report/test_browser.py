@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from measure import report as R
+from measure.report import page as R
 
 pytestmark = pytest.mark.browser
 

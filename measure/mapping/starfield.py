@@ -17,7 +17,7 @@ import numpy as np
 import pandas as pd
 
 from measure.errors import PointsError
-from measure.points import point_directions, project_directions
+from measure.mapping.points import point_directions, project_directions
 
 __all__ = ["star_field"]
 

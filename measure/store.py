@@ -1,0 +1,83 @@
+"""The image store: each image decoded once, in parallel, with only the planes asked for.
+
+Raw detection is by file extension (``RASTER_SUFFIXES`` are not raw; anything else is
+handed to LibRaw), so that a cached run decides without decoding anything.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Any
+
+from measure.cache import file_sha256
+from measure.errors import ImageError
+
+RASTER_SUFFIXES = {".jpg", ".jpeg", ".png", ".tif", ".tiff"}
+
+
+class ImageStore:
+    """Decodes each image once, in parallel across the cores, only the planes asked for."""
+
+    def __init__(self, *, workers: int | None = None, progress=None,
+                 f_number: float | None = None):
+        self.f_number = f_number
+        self.notes: list[str] = []
+        self._decoded: dict[tuple[Path, tuple[str, ...]], Any] = {}
+        self._hashes: dict[Path, str] = {}
+        self._size: tuple[int, int, str] | None = None
+        self.workers = workers or min(4, os.cpu_count() or 1)
+        self.progress = progress
+
+    def sha256(self, path: Path) -> str:
+        if path not in self._hashes:
+            self._hashes[path] = file_sha256(path)
+        return self._hashes[path]
+
+    def load(self, shots: Sequence, channels: tuple[str, ...], *, label: str) -> list:
+        from measure.ingest import decode as ingest
+
+        todo = [s for s in shots if self._held(s.path, channels) is None]
+
+        def one(s):
+            return ingest.read_image(s.path, name=s.file, channels=channels,
+                                     exposure_s=s.exposure_s, f_number=self.f_number)
+
+        if todo:
+            bar = self.progress(total=len(todo), desc=f"decode {label}") if self.progress else None
+            with ThreadPoolExecutor(max_workers=self.workers) as pool:
+                for s, img in zip(todo, pool.map(one, todo), strict=False):
+                    self._decoded[(s.path, channels)] = img
+                    self.notes.extend(n for n in (getattr(img, "notes", ()) or ())
+                                      if n not in self.notes)
+                    self._hashes.setdefault(s.path, img.sha256)
+                    self._check_size(img)
+                    if bar is not None:
+                        bar.update(1)
+            if bar is not None:
+                bar.close()
+        return [self._held(s.path, channels) for s in shots]
+
+    def _held(self, path: Path, channels: tuple[str, ...]):
+        """The image decoded with at least these planes, or None (never decoded twice for a
+        subset: the report's thumbnail takes the mapping stage's decode)."""
+        want = set(channels)
+        for (p, chs), img in self._decoded.items():
+            if p == path and want <= set(chs):
+                return img
+        return None
+
+    def _check_size(self, img) -> None:
+        size = (img.width_px, img.height_px)
+        if self._size is None:
+            self._size = (*size, img.file)
+        elif size != self._size[:2]:
+            raise ImageError(f"{img.file}: {size[0]}×{size[1]} px, but {self._size[2]} is "
+                             f"{self._size[0]}×{self._size[1]} px (every image of a session "
+                             "must have the same size)")
+
+
+def is_raw(path: Path) -> bool:
+    return path.suffix.lower() not in RASTER_SUFFIXES
