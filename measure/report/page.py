@@ -899,6 +899,21 @@ def _tables(results: Mapping, inputs: ReportInputs) -> str:
     return _section("tables", "The paper's tables (Kumler & Bauer 2000, §4)", body)
 
 
+def _exports(results: Mapping, inputs: ReportInputs) -> str | None:
+    """The exports and their residuals (:func:`measure.export.report_section`); None
+    without a mapping."""
+    if not isinstance(results.get("mapping"), Mapping):
+        return None
+    from measure.export import report_section
+
+    try:
+        return report_section(dict(results), image_size=inputs.extra.get("image_size"),
+                              illumination=getattr(inputs.illumination, "table", None))
+    except (MeasureError, ValueError, ArithmeticError, KeyError, TypeError) as exc:
+        return _section("exports", "Exports",
+                        _note(f"exports left out ({type(exc).__name__}: {exc})"))
+
+
 def _warnings(warnings: list[str]) -> str:
     if not warnings:
         return _section("warnings", "Warnings", _note("None."))
@@ -1018,6 +1033,9 @@ def render_report(results: Mapping[str, Any], inputs: ReportInputs | None = None
     if pts:
         sections.append(pts)
     sections.append(_tables(results, inputs))
+    exports = _exports(results, inputs)
+    if exports:
+        sections.append(exports)
     sections = page.resolve(sections)
     warnings = report_warnings(results, inputs) + page.problems
     rs = results.get("session") or {}

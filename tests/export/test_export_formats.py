@@ -262,6 +262,8 @@ def test_report_section_lists_the_exports(measured_a):
     for label in ("lensfun", "OpenCV", "Hugin", "mrcal"):
         assert any(label in c for c in cells), label
     assert report_section({"schema": "measure.results/1", "session": {}}).count("No export") == 1
+    page = (measured_a[1] / "report.html").read_text()   # the hook in measure.report.page
+    assert '<section id="exports"><h2>Exports</h2>' in page and 'href="#exports"' in page
 
 
 def test_import_measure_stays_light():
