@@ -8,7 +8,7 @@ from __future__ import annotations
 
 __version__ = "0.1.0"
 
-__all__ = ["__version__", "run"]
+__all__ = ["__version__", "export", "run"]
 
 
 def run(session, out=None, **options):
@@ -16,3 +16,16 @@ def run(session, out=None, **options):
     from measure.pipeline import run as _run
 
     return _run(session, out=out, **options)
+
+
+def __getattr__(name):
+    """``measure.export`` on first use, so that ``import measure`` stays light.
+
+    It is the package :mod:`measure.export`, which is callable:
+    ``measure.export(results, fmt)`` is :func:`measure.export.export`.
+    """
+    if name == "export":
+        import importlib
+
+        return importlib.import_module("measure.export")
+    raise AttributeError(f"module 'measure' has no attribute {name!r}")

@@ -16,6 +16,7 @@ COMMANDS = {
     "synth": "render a synthetic session (with its truth.json) into a new folder",
     "table": "the paper's tables 4.1 and 4.2 across result folders",
     "bench": "time against error on seeded synthetic sessions (Pareto front of the knobs)",
+    "export": "write a measured lens for lensfun, OpenCV/ROS/Kalibr, Hugin or mrcal",
 }
 
 
@@ -33,6 +34,10 @@ def _configure_run(p: argparse.ArgumentParser) -> None:
     p.add_argument("--response-method", default=None,
                    help="camera-response method (default: the stage's default)")
     p.add_argument("--seed", type=int, default=0, help="seed of the posterior samplers")
+    p.add_argument("--export", metavar="FMT", default=None,
+                   choices=("lensfun", "opencv", "ros", "kalibr", "hugin", "mrcal", "all"),
+                   help="after a successful run, export the lens into OUT/export/ "
+                        "(see `measure export --help`)")
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -46,6 +51,13 @@ def _run(args: argparse.Namespace) -> int:
         print(pipeline.summary(result))
     if result.error_line:
         print(f"measure: {result.error_line}", file=sys.stderr)
+    if args.export and result.exit_code == 0:
+        from measure import export
+
+        args.results, args.to, args.out = [result.out_dir], args.export, None
+        args.lensfun_version, args.crop_factor = 1, None
+        args.session, args.image_size = [str(result.session.root)], None
+        return export.run_from_args(args)
     return result.exit_code
 
 
@@ -73,6 +85,9 @@ def _parser(command: str | None) -> argparse.ArgumentParser:
         elif name == "bench":
             from measure import bench
             bench.configure_parser(p)
+        elif name == "export":
+            from measure import export
+            export.configure_parser(p)
     return top
 
 
@@ -100,6 +115,9 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "bench":
             from measure import bench
             return int(bench.run_from_args(args) or 0)
+        if args.command == "export":
+            from measure import export
+            return export.run_from_args(args)
     except MeasureError as exc:
         print(f"measure: {exc}", file=sys.stderr)
         return exc.exit_code
