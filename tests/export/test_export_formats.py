@@ -243,6 +243,11 @@ def test_cli_export_and_run_export(measured_a, tmp_path, capsys):
     # measure run --export: the cached run, then the export into OUT/export/
     assert main(["run", str(sess), "--out", str(out), "--quiet", "--export", "mrcal"]) == 0
     assert (out / "export" / "coastal-4.88-f5.2.cameramodel").is_file()
+    # the API on what measure.run returns: session folder and curve come with it
+    import measure
+
+    made = measure.export(measure.run(sess, out=out), "kalibr", out=tmp_path / "api")
+    assert [f.path.name for f in made] == ["coastal-4.88-f5.2-camchain.yaml"]
 
 
 def test_report_section_lists_the_exports(measured_a):
