@@ -8,7 +8,8 @@ import lazy_loader as _lazy
 
 __getattr__, __dir__, __all__ = _lazy.attach(
     __name__,
-    submodules=["edges", "geometry", "points", "posterior", "starfield"],
+    submodules=["edges", "forward", "geometry", "indexing", "lateral", "likelihood", "points",
+                "posterior", "sampler", "start", "starfield", "summary"],
     submod_attrs={
         "geometry": [
             "ImageGeometry",
@@ -35,6 +36,7 @@ __getattr__, __dir__, __all__ = _lazy.attach(
             "fit_mapping",
             "index_edges",
             "lateral_color",
+            "signed_theta",
             "synthetic_edge_sets",
         ],
         "points": [
