@@ -604,115 +604,166 @@ def run(session, out=None, *, use_cache: bool = True, quiet: bool = True,
     MeasureError
         When the session itself cannot be loaded (bad manifest): nothing is written.
     """
+    t_start = time.perf_counter()
+    s, out_dir = _open(session, out)
+    progress = _progress_factory(quiet)
+    ctx = _Context(s, StageCache(out_dir / CACHE_DIR, enabled=use_cache),
+                   ImageStore(progress=progress, f_number=s.f_number),
+                   {"allow_uncorrected": allow_uncorrected, "response_method": response_method,
+                    "seed": seed, "knobs": {k: dict(v) for k, v in (stage_options or {}).items()}},
+                   progress)
+    ledger = _Ledger()
+    ledger.attempt("ingest", lambda: _ingest_step(ctx, ledger))
+    if ledger.stages.get("ingest", "ran") == "ran":
+        ledger.attempt("response", lambda: _response_step(ctx, ledger))
+    ledger.attempt("mapping", lambda: _mapping_step(ctx, ledger))
+    prof = ledger.attempt("illumination", lambda: _illumination_step(ctx, ledger))
+
+    results = _results_document(ctx, ledger)
+    notes = tuple(ctx.cache.notes) + tuple(ctx.images.notes)
+    _write_tables(out_dir, ctx, prof, results)
+    _report_step(ctx, ledger, out_dir, results, prof, notes)
+    _write_results(out_dir, results, ledger, notes, t_start)
+    return RunResult(session=s, out_dir=out_dir, results=results, stages=dict(ledger.stages),
+                     response=ctx.response, mapping=ctx.mapping, illumination=prof,
+                     points=getattr(ctx.mapping, "posterior", None)
+                     if getattr(ctx.mapping, "source", "") == "points" else None,
+                     exit_code=1 if ledger.errors else 0,
+                     error_line=ledger.errors[0] if ledger.errors else None,
+                     timings_s=ledger.timings, notes=notes)
+
+
+# --------------------------------------------------------------------------- the run's steps
+
+
+@dataclass
+class _Ledger:
+    """What a run records as it goes: each stage's status and time, the errors in order,
+    and the results blocks the stages produced (in the order they ran)."""
+
+    stages: dict[str, str] = field(default_factory=dict)
+    timings: dict[str, float] = field(default_factory=dict)
+    errors: list[str] = field(default_factory=list)
+    blocks: dict[str, Any] = field(default_factory=dict)
+
+    def attempt(self, name: str, fn):
+        """Run one stage; a MeasureError becomes its status (``failed: ...``), not a crash."""
+        t0 = time.perf_counter()
+        try:
+            return fn()
+        except MeasureError as exc:
+            self.stages[name] = _status_of(exc)
+            self.errors.append(str(exc))
+            return None
+        finally:
+            self.timings[name] = time.perf_counter() - t0
+
+    def failed(self, stage: str) -> bool:
+        return self.stages.get(stage, "").startswith("failed")
+
+
+def _open(session, out) -> tuple[Any, Path]:
+    """The loaded session and its output folder (made; never inside the session)."""
     from measure.session import Session, load_session
 
-    t_start = time.perf_counter()
     s = session if isinstance(session, Session) else load_session(Path(session))
     out_dir = Path(out) if out is not None else default_out_dir(s)
     if _inside(out_dir, s.root):
         raise MeasureError(f"--out {out_dir}: the output folder must not be inside the session "
                            f"folder {s.root} (sessions are never written)")
     out_dir.mkdir(parents=True, exist_ok=True)
-    cache = StageCache(out_dir / CACHE_DIR, enabled=use_cache)
-    progress = _progress_factory(quiet)
-    ctx = _Context(s, cache, ImageStore(progress=progress, f_number=s.f_number),
-                   {"allow_uncorrected": allow_uncorrected, "response_method": response_method,
-                    "seed": seed, "knobs": {k: dict(v) for k, v in (stage_options or {}).items()}},
-                   progress)
-    stages: dict[str, str] = {}
-    timings: dict[str, float] = {}
-    errors: list[str] = []
-    results: dict[str, Any] = {"schema": SCHEMA}
+    return s, out_dir
 
-    def attempt(name, fn):
-        t0 = time.perf_counter()
-        try:
-            return fn()
-        except MeasureError as exc:
-            stages[name] = _status_of(exc)
-            errors.append(str(exc))
-            return None
-        finally:
-            timings[name] = time.perf_counter() - t0
 
-    # ingest: hashes of every file now (cheap); decoding happens lazily inside each stage
-    def ingest():
-        for sh in [*s.bracket, *s.mapping, *s.illumination]:
-            ctx.images.sha256(sh.path)
-        stages["ingest"] = "ran"
-    attempt("ingest", ingest)
+def _ingest_step(ctx, ledger: _Ledger) -> None:
+    """Hashes of every file now (cheap); decoding happens lazily inside each stage."""
+    s = ctx.session
+    for sh in [*s.bracket, *s.mapping, *s.illumination]:
+        ctx.images.sha256(sh.path)
+    ledger.stages["ingest"] = "ran"
 
-    def response():
-        status, curve, block = _response_stage(ctx)
-        stages["response"] = status
-        ctx.response = curve
-        ctx.response_key = cache.key("response-result", block) if block else ""
-        if block is not None:
-            results["response"] = block
-        return curve
-    if "ingest" not in stages or stages["ingest"] == "ran":
-        attempt("response", response)
-    response_failed = stages.get("response", "").startswith("failed")
 
-    def mapping():
-        if response_failed and any(not is_raw(sh.path) for sh in s.mapping):
-            stages["mapping"] = "skipped: needs the camera response, which failed"
-            return None
-        status, outcome = _mapping_stage(ctx)
-        stages["mapping"] = status
-        ctx.mapping = outcome
-        if outcome is not None:
-            results["mapping"] = outcome.block
-            if status == "ran":
-                ctx.prefetch_figures(results)
-        return outcome
-    attempt("mapping", mapping)
+def _response_step(ctx, ledger: _Ledger):
+    status, curve, block = _response_stage(ctx)
+    ledger.stages["response"] = status
+    ctx.response = curve
+    ctx.response_key = ctx.cache.key("response-result", block) if block else ""
+    if block is not None:
+        ledger.blocks["response"] = block
+    return curve
 
-    def illumination():
-        if response_failed and any(not is_raw(sh.path) for sh in s.illumination):
-            stages["illumination"] = "skipped: needs the camera response, which failed"
-            return None
-        if s.illumination and stages.get("mapping", "").startswith("failed"):
-            stages["illumination"] = "skipped: needs the mapping, which failed"
-            return None
-        status, prof = _illumination_stage(ctx)
-        stages["illumination"] = status
-        if prof is not None:
-            results["illumination"] = prof.block
-        return prof
-    prof = attempt("illumination", illumination)
 
-    results = {"schema": SCHEMA, "session": _session_block(s, ctx), "stages": stages,
-               **{k: v for k, v in results.items() if k != "schema"}}
-    stages.setdefault("report", "pending")
-    notes = tuple(cache.notes) + tuple(ctx.images.notes)
+def _needs_failed_response(ledger: _Ledger, shots) -> bool:
+    return ledger.failed("response") and any(not is_raw(sh.path) for sh in shots)
 
-    _write_tables(out_dir, ctx, prof, results)
 
+def _mapping_step(ctx, ledger: _Ledger):
+    if _needs_failed_response(ledger, ctx.session.mapping):
+        ledger.stages["mapping"] = "skipped: needs the camera response, which failed"
+        return None
+    status, outcome = _mapping_stage(ctx)
+    ledger.stages["mapping"] = status
+    ctx.mapping = outcome
+    if outcome is not None:
+        ledger.blocks["mapping"] = outcome.block
+        if status == "ran":
+            ctx.prefetch_figures({"schema": SCHEMA, **ledger.blocks})
+    return outcome
+
+
+def _illumination_step(ctx, ledger: _Ledger):
+    s = ctx.session
+    if _needs_failed_response(ledger, s.illumination):
+        ledger.stages["illumination"] = "skipped: needs the camera response, which failed"
+        return None
+    if s.illumination and ledger.failed("mapping"):
+        ledger.stages["illumination"] = "skipped: needs the mapping, which failed"
+        return None
+    status, prof = _illumination_stage(ctx)
+    ledger.stages["illumination"] = status
+    if prof is not None:
+        ledger.blocks["illumination"] = prof.block
+    return prof
+
+
+def _results_document(ctx, ledger: _Ledger) -> dict:
+    """results.json in the contract's order: schema, session, stages, the stage blocks."""
+    ledger.stages.setdefault("report", "pending")
+    return {"schema": SCHEMA, "session": _session_block(ctx.session, ctx),
+            "stages": ledger.stages, **ledger.blocks}
+
+
+def _report_step(ctx, ledger: _Ledger, out_dir: Path, results: dict, prof, notes) -> None:
+    """The page, re-rendered only when what it shows changed (timings and dates aside)."""
     def report():
-        # keyed by everything the page shows except timings and dates; a stage that was
-        # cached counts as the run that made it, so an unchanged re-run re-renders nothing
-        shown = {k: v for k, v in results.items() if k not in ("timings_s",)}
-        shown["session"] = {k: v for k, v in shown["session"].items() if k != "created"}
-        shown["stages"] = {k: ("ran" if v == "cached" else v) for k, v in stages.items()
-                           if k != "report"}
-        key = cache.key("report", dumps_json(shown), notes)
-        hit, html = cache.load("report", key)
+        key = ctx.cache.key("report", dumps_json(_shown(results, ledger.stages)), notes)
+        hit, html = ctx.cache.load("report", key)
         if not hit or not isinstance(html, str):
             ctx.warm_figures()
-            html = _render_report(ctx, results, prof, stages, notes)
-            cache.store("report", key, html)
+            html = _render_report(ctx, results, prof, ledger.stages, notes)
+            ctx.cache.store("report", key, html)
         atomic_write_text(out_dir / "report.html", html)
-        stages["report"] = "cached" if hit else "ran"
+        ledger.stages["report"] = "cached" if hit else "ran"
     try:
-        attempt("report", report)
+        ledger.attempt("report", report)
     finally:
         if ctx.figure_pool:
             ctx.figure_pool.shutdown(wait=True, cancel_futures=True)
 
-    results["stages"] = dict(stages)
-    timings["total"] = time.perf_counter() - t_start
-    results["timings_s"] = {k: round(v, 4) for k, v in timings.items()}
+
+def _shown(results: dict, stages: dict) -> dict:
+    """What the page shows: a stage that was cached counts as the run that made it."""
+    shown = {k: v for k, v in results.items() if k not in ("timings_s",)}
+    shown["session"] = {k: v for k, v in shown["session"].items() if k != "created"}
+    shown["stages"] = {k: ("ran" if v == "cached" else v) for k, v in stages.items()
+                       if k != "report"}
+    return shown
+
+
+def _write_results(out_dir: Path, results: dict, ledger: _Ledger, notes, t_start: float) -> None:
+    results["stages"] = dict(ledger.stages)
+    ledger.timings["total"] = time.perf_counter() - t_start
+    results["timings_s"] = {k: round(v, 4) for k, v in ledger.timings.items()}
     if notes:
         results["notes"] = list(notes)
     try:
@@ -720,14 +771,6 @@ def run(session, out=None, *, use_cache: bool = True, quiet: bool = True,
     except ValueError as exc:  # a stage let a NaN through: refuse to write it
         raise StageError(f"results.json not written: {exc}") from None
     atomic_write_json(out_dir / "results.json", results)
-
-    error_line = errors[0] if errors else None
-    return RunResult(session=s, out_dir=out_dir, results=results, stages=dict(stages),
-                     response=ctx.response, mapping=ctx.mapping, illumination=prof,
-                     points=getattr(ctx.mapping, "posterior", None)
-                     if getattr(ctx.mapping, "source", "") == "points" else None,
-                     exit_code=1 if errors else 0, error_line=error_line, timings_s=timings,
-                     notes=notes)
 
 
 def _inside(path: Path, root: Path) -> bool:
