@@ -8,7 +8,7 @@ from __future__ import annotations
 
 __version__ = "0.1.0"
 
-__all__ = ["__version__", "export", "run"]
+__all__ = ["__version__", "batch", "export", "run"]
 
 
 def run(session, out=None, **options):
@@ -19,13 +19,15 @@ def run(session, out=None, **options):
 
 
 def __getattr__(name):
-    """``measure.export`` on first use, so that ``import measure`` stays light.
+    """``measure.export`` and ``measure.batch`` on first use, so that ``import measure``
+    stays light (and imports no Dask).
 
-    It is the package :mod:`measure.export`, which is callable:
-    ``measure.export(results, fmt)`` is :func:`measure.export.export`.
+    Each is its package, which is callable: ``measure.export(results, fmt)`` is
+    :func:`measure.export.export`, ``measure.batch(paths, out=...)`` is
+    :func:`measure.batch.batch`.
     """
-    if name == "export":
+    if name in ("export", "batch"):
         import importlib
 
-        return importlib.import_module("measure.export")
+        return importlib.import_module(f"measure.{name}")
     raise AttributeError(f"module 'measure' has no attribute {name!r}")

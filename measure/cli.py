@@ -17,6 +17,7 @@ COMMANDS = {
     "table": "the paper's tables 4.1 and 4.2 across result folders",
     "bench": "time against error on seeded synthetic sessions (Pareto front of the knobs)",
     "export": "write a measured lens for lensfun, OpenCV/ROS/Kalibr, Hugin or mrcal",
+    "batch": "measure many sessions on a Dask cluster: batch.csv/.parquet, unit-to-unit page",
 }
 
 
@@ -88,6 +89,9 @@ def _parser(command: str | None) -> argparse.ArgumentParser:
         elif name == "export":
             from measure import export
             export.configure_parser(p)
+        elif name == "batch":
+            from measure.batch import command as batch_command
+            batch_command.configure_parser(p)
     return top
 
 
@@ -118,6 +122,9 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "export":
             from measure import export
             return export.run_from_args(args)
+        if args.command == "batch":
+            from measure.batch import command as batch_command
+            return batch_command.run_from_args(args)
     except MeasureError as exc:
         print(f"measure: {exc}", file=sys.stderr)
         return exc.exit_code

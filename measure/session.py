@@ -46,7 +46,7 @@ _TOP_KEYS = {"schema", "name", "protocol", "camera", "lens", "setup", "reuse", *
              "points"}
 _SECTION_KEYS = {
     "camera": {"model", "pixel_pitch_mm", "kind"},
-    "lens": {"model", "f_number"},
+    "lens": {"model", "f_number", "serial"},
     "setup": {"pupil_offset_mm"},
     "reuse": {"response", "mapping"},
 }
@@ -185,6 +185,7 @@ class Session:
     points: tuple[PointsSpec, ...] = ()
     notes: tuple[str, ...] = ()
     schema: int = SCHEMA
+    lens_serial: str | None = None
 
     @property
     def shots(self) -> tuple[Shot, ...]:
@@ -507,6 +508,7 @@ def load_session(folder: str | os.PathLike) -> Session:
     lens = c.table(data.get("lens", {}), "lens")
     _note_unknown(notes, label, lens.keys(), _SECTION_KEYS["lens"], "[lens]")
     lens_model = c.string(lens["model"], "lens.model") if "model" in lens else None
+    lens_serial = c.string(lens["serial"], "lens.serial") if "serial" in lens else None
     f_number = None
     if "f_number" in lens:
         f_number = c.number(lens["f_number"], "lens.f_number", positive=True)
@@ -557,7 +559,7 @@ def load_session(folder: str | os.PathLike) -> Session:
                    reuse_response=reuse_response, reuse_mapping=reuse_mapping,
                    bracket=sections["bracket"], mapping=sections["mapping"],
                    illumination=sections["illumination"], points=tuple(points),
-                   notes=tuple(notes), schema=schema)
+                   notes=tuple(notes), schema=schema, lens_serial=lens_serial)
 
 
 def _reuse_path(c: _Check, reuse: dict, key: str, root: Path, what: str,

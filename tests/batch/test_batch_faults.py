@@ -1,0 +1,107 @@
+"""Faults: a worker process killed while its task runs, and Ctrl-C in the middle."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pandas as pd
+import pytest
+from batch_support import comparable
+
+import measure
+from measure.batch.cluster import open_client
+
+pytestmark = pytest.mark.slow
+
+
+def _kill_a_busy_worker(client, seconds_into_task: float, killed: dict, stop: threading.Event):
+    """Wait until a worker has been running a task for a while, then SIGKILL its process."""
+    pids = client.run(os.getpid)  # worker address → pid
+    started: dict[str, float] = {}
+    while not stop.is_set():
+        for address, keys in client.processing().items():
+            if not keys:
+                started.pop(address, None)
+                continue
+            t0 = started.setdefault(address, time.monotonic())
+            if time.monotonic() - t0 >= seconds_into_task:
+                killed.update(address=address, pid=pids[address], key=str(keys[0]))
+                os.kill(pids[address], signal.SIGKILL)
+                return
+        time.sleep(0.1)
+
+
+def test_a_worker_killed_mid_task_is_replaced_and_its_task_rerun(two_units, plain_run,
+                                                                    tmp_path):
+    out = tmp_path / "batch"
+    killed: dict = {}
+    stop = threading.Event()
+    with open_client(workers=2) as client:
+        killer = threading.Thread(target=_kill_a_busy_worker, args=(client, 3.0, killed, stop))
+        killer.start()
+        try:
+            frame = measure.batch(two_units, out=out, client=client)
+        finally:
+            stop.set()
+            killer.join(timeout=30)
+        client.wait_for_workers(2, timeout=60)  # the nanny started a new worker
+        workers_after = len(client.scheduler_info()["workers"])
+    assert killed, "no task ran long enough to be killed"
+    assert workers_after == 2
+    # every session present once, measured, and not by the killed process
+    assert sorted(frame["name"]) == ["unit-SN-A", "unit-SN-B"]
+    assert list(frame["status"]) == ["ok", "ok"]
+    victim = next(n for n in frame["name"] if killed["key"].startswith(f"measure-{n}-"))
+    assert not frame.loc[frame["name"] == victim, "worker"].iloc[0].endswith(f":{killed['pid']}")
+    assert len(pd.read_csv(out / "batch.csv")) == 2
+    for session in two_units:  # the re-run task's outputs are whole and identical
+        doc = json.loads((out / session.name / "results.json").read_text())
+        assert comparable(doc) == comparable(plain_run(session))
+
+
+def _wait_for(path: Path, timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not path.is_file():
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"{path} did not appear in {timeout_s:.0f} s")
+        time.sleep(0.2)
+
+
+def test_ctrl_c_keeps_every_finished_session_whole(two_units, bad_session, sessions_dir,
+                                                  plain_run, tmp_path):
+    """One worker, three sessions: Ctrl-C (SIGINT to the whole process group, as a terminal
+    sends it) once the first has finished. Exit 130, the finished session's outputs whole,
+    the tables written with the others "interrupted"."""
+    out = tmp_path / "batch"
+    a, b = two_units
+    cmd = [sys.executable, "-m", "measure.cli", "batch", str(a), str(bad_session), str(b),
+           "--out", str(out), "--workers", "1"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    try:
+        _wait_for(out / a.name / "results.json", 600)
+        time.sleep(1.0)  # the third is running now
+        os.killpg(proc.pid, signal.SIGINT)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode == 130, err
+    assert err.strip().splitlines()[-1] == "measure: interrupted"
+    table = pd.read_csv(out / "batch.csv")
+    assert list(table["name"]) == [a.name, "broken", b.name]
+    assert table["status"].iloc[0] == "ok"
+    assert table["status"].iloc[1] in ("bad session", "interrupted")  # run order is Dask's
+    assert table["status"].iloc[2] == "interrupted"
+    doc = json.loads((out / a.name / "results.json").read_text())
+    assert comparable(doc) == comparable(plain_run(a))
+    assert (out / a.name / "report.html").stat().st_size > 10_000
+    assert not list((out / a.name).glob(".*.tmp"))
