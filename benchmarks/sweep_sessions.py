@@ -35,7 +35,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from measure.model import radius
-from measure.synth.render import Camera, Lens, Scene, make_session
+from measure.synth import Camera, Lens, Scene, make_session
 
 DEG = math.pi / 180.0
 W_PX, H_PX, PITCH_MM = 1000, 656, 0.0236

@@ -13,7 +13,7 @@ import pytest
 
 from measure import pipeline
 from measure.errors import MeasureError
-from measure.synth.render import Camera, Lens, Scene, make_session
+from measure.synth import Camera, Lens, Scene, make_session
 
 SMALL = dict(width_px=640, height_px=420, pixel_pitch_mm=0.0118 * 3.1, supersample=3)
 

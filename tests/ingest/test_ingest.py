@@ -178,7 +178,7 @@ def test_dng_manifest_exposure_wins_with_note(tmp_path, mosaic):
 
 def _synth_write_dng():
     try:
-        from measure.synth.render import write_dng
+        from measure.synth import write_dng
     except ImportError as exc:  # being written by another helper
         pytest.skip(f"measure.synth.write_dng not available yet ({exc})")
     return write_dng

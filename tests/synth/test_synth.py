@@ -420,3 +420,21 @@ def test_sample_data_sessions_are_complete():
         assert session.bracket or session.reuse_response is not None
     total = sum(f.stat().st_size for f in SAMPLE_DATA.rglob("*") if f.is_file())
     assert total / 1e6 <= SAMPLE_BUDGET_MB
+
+
+def test_package_names_resolve_to_their_objects_not_submodules():
+    """Every public name of measure.synth is the function/class it names even after all
+    submodules are imported (a submodule named like a function would shadow it)."""
+    import importlib
+    import types
+
+    mods = [n for n in S.__all__ if isinstance(getattr(S, n), types.ModuleType)]
+    for m in mods:
+        importlib.import_module(f"measure.synth.{m}")
+    for n in set(S.__all__) - set(mods):
+        obj = getattr(S, n)
+        assert not isinstance(obj, types.ModuleType), n
+        home = getattr(obj, "__module__", None)
+        if callable(obj) and home and home.startswith("measure.synth."):
+            assert getattr(importlib.import_module(home), n) is obj, n
+    assert callable(S.capture) and callable(S.truth) and callable(S.configure_parser)
