@@ -10,7 +10,8 @@ least squares and F is the root of F⁴ − A F³ − B R F² − C R² F − D 
 
 Vignetting: Va = 1 and Vb, Vc, Vd of 1 + Vb x² + Vc x⁴ + Vd x⁶, x = the radius in px over
 the image's half-diagonal hypot(W/2, H/2), about ((W − 1)/2 + Vx, (H − 1)/2 + Vy); the
-distortion centre is (W/2 + d, H/2 + e) (Hugin's SrcPanoImage; research notes §2).
+distortion centre is (W/2 + d, H/2 + e) in Hugin's pixel frame, where pixel i spans
+[i, i + 1]: ((W − 1)/2 + d, (H − 1)/2 + e) in ours (checked with nona).
 """
 
 from __future__ import annotations
@@ -106,8 +107,11 @@ def write_hugin(m: Measurement, *, image_name: str | None = None) -> list[Export
     w, h = m.size("hugin")
     p, res = fit_hugin(m)
     vig, vnote = _vignetting(m, w, h)
-    d, e = m.centre_x_px - w / 2, m.centre_y_px - h / 2
-    vx, vy = m.centre_x_px - (w - 1) / 2, m.centre_y_px - (h - 1) / 2
+    # Hugin's pixel i spans [i, i + 1] (its centre W/2 + d is ours (W − 1)/2 + d): checked
+    # with nona, which puts rays at known θ at their yaw to 0.003° this way, 0.19° off
+    # with d = cx − W/2 (tests/export)
+    d, e = m.centre_x_px - (w - 1) / 2, m.centre_y_px - (h - 1) / 2
+    vx, vy = d, e
     notes = [f"projection f{p['code']} ({p['name']}), v {p['v']:.6f} deg; "
              f"f {m.f_mm:.6f} mm, alpha {m.alpha:.6f}, pitch {m.pitch_mm:g} mm", vnote,
              "the i-line names the session's picture: point n\"...\" at your own image"]

@@ -24,7 +24,17 @@ def measured_a(tmp_path_factory) -> tuple[Path, Path]:
     out = root / "out"
     res = measure.run(sess, out=out)
     assert res.exit_code == 0, res.error_line
+    RUNS["a"] = res
     return sess, out
+
+
+RUNS: dict = {}   # what measure.run returned for each session (the API test exports it)
+
+
+@pytest.fixture(scope="session")
+def run_a(measured_a):
+    """What :func:`measure.run` returned for session A."""
+    return RUNS["a"]
 
 
 @pytest.fixture(scope="session")

@@ -180,27 +180,42 @@ def test_mrcal_file_is_a_literal_dict_with_exact_cahvore(files_a, measured_a):
     assert np.allclose(d["intrinsics"][0] * chi, m.radius_px(theta), rtol=1e-14, atol=1e-12)
 
 
-def test_hugin_pto_is_read_by_nona(files_a, tmp_path):
+def test_hugin_pto_puts_rays_at_their_angle_through_nona(files_a, measured_a, tmp_path):
+    """nona remaps a picture of lines at known field angles (along the horizon, through the
+    measured model) to an equirectangular strip: each line lands at its yaw."""
     nona = shutil.which("nona")
     if nona is None:
         pytest.skip("nona not installed (Debian's hugin-tools; .ci/run installs it where apt "
                     "works)")
     import tifffile
 
-    from measure.synth import Scene, render_linear
-
-    wall = render_linear("wall", lens_a(), camera(), Scene(), channels=("green",))["green"]
-    tif = tmp_path / "wall.tif"
-    tifffile.imwrite(tif, np.clip(np.asarray(wall) * 40000, 0, 65535).astype(np.uint16))
+    m = load_measurement(measured_a[1], session=measured_a[0])
+    angles_deg = np.arange(-80.0, 81.0, 20.0)
+    _, xx = np.mgrid[0:HEIGHT, 0:WIDTH]
+    img = np.zeros((HEIGHT, WIDTH))
+    for t in angles_deg:
+        x0 = m.centre_x_px + np.sign(t) * m.radius_px(np.radians(abs(t)))
+        img += np.exp(-0.5 * ((xx - x0) / 1.2) ** 2)
+    tif = tmp_path / "lines.tif"
+    tifffile.imwrite(tif, (img / img.max() * 60000).astype(np.uint16))
+    w_out, h_out = 3600, 100                       # 0.1° per output pixel
     text = files_a["hugin"].text
-    line = next(ln for ln in text.splitlines() if ln.startswith("i "))
-    pto = tmp_path / "wall.pto"
-    pto.write_text(text.replace(line, line.rsplit(' n"', 1)[0] + f' n"{tif}"'))
-    out = tmp_path / "remapped"
-    run = subprocess.run([nona, "-o", str(out), "-m", "TIFF", str(pto)], capture_output=True,
+    p_line = next(ln for ln in text.splitlines() if ln.startswith("p "))
+    i_line = next(ln for ln in text.splitlines() if ln.startswith("i "))
+    pto = tmp_path / "lines.pto"
+    pto.write_text(text.replace(p_line, f'p f2 w{w_out} h{h_out} v360 E0 R0 n"TIFF c:NONE"')
+                   .replace(i_line, i_line.rsplit(' n"', 1)[0] + f' n"{tif}"'))
+    run = subprocess.run([nona, "-o", str(tmp_path / "out"), str(pto)], capture_output=True,
                          text=True, timeout=120)
     assert run.returncode == 0, run.stderr
-    assert list(tmp_path.glob("remapped*.tif"))
+    out = tifffile.imread(next(tmp_path.glob("out*.tif"))).astype(np.float64)
+    row = out[h_out // 2, :, 0] if out.ndim == 3 else out[h_out // 2]
+    yaw = (np.arange(w_out) + 0.5 - w_out / 2) * 360.0 / w_out
+    for t in angles_deg:
+        sel = np.abs(yaw - t) < 1.5
+        got = (yaw[sel] * row[sel]).sum() / row[sel].sum()
+        # 0.01° is 0.02 px at the rim; half a pixel of centre convention would be 0.19°
+        assert abs(got - t) < 0.01, (t, got)
 
 
 def test_hugin_fit_residual_and_lens_file(files_a):
@@ -230,7 +245,7 @@ def test_refusals_are_one_line(measured_a):
         prepare(measured_a[1], "opencv")
 
 
-def test_cli_export_and_run_export(measured_a, tmp_path, capsys):
+def test_cli_export_and_run_export(measured_a, run_a, tmp_path, capsys):
     from measure.cli import main
 
     sess, out = measured_a
@@ -246,7 +261,7 @@ def test_cli_export_and_run_export(measured_a, tmp_path, capsys):
     # the API on what measure.run returns: session folder and curve come with it
     import measure
 
-    made = measure.export(measure.run(sess, out=out), "kalibr", out=tmp_path / "api")
+    made = measure.export(run_a, "kalibr", out=tmp_path / "api")
     assert [f.path.name for f in made] == ["coastal-4.88-f5.2-camchain.yaml"]
 
 
