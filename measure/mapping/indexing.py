@@ -24,6 +24,11 @@ __all__ = ["MATCH_TOLERANCE_SQUARES", "PhaseLayout", "assign", "edge_arrays", "i
            "index_images", "phase_layout", "share_known_pans"]
 
 MATCH_TOLERANCE_SQUARES = 0.3      # an edge is indexed to k within this fraction of a square
+#: The start's centre prior (px about the EdgeSet's origin), as the posterior's: near f-theta
+#: (α ≈ 0, pupil at the table's centre) s_c, the phase and a shift of every label are one
+#: direction, and without it the fit wandered along it (issue 19: s_c +1014 px, labels 43
+#: squares off, the mapping failed; smaller drifts published θ tens of degrees wrong).
+START_CENTRE_PRIOR_PX = 10.0
 
 
 def _central_spacing(s: np.ndarray, pol: np.ndarray) -> float:
@@ -139,12 +144,15 @@ def _ls_one(s, sig, k, x0, geo: Geometry, fixed_phase: float | None = None):
     def res(p):
         return (s - predict(k, unpack(p), geo)) / sig
 
+    def res_prior(p):  # the centre prior as one more residual (in z units)
+        return np.append(res(p), p[2] / START_CENTRE_PRIOR_PX)
+
     p0 = list(x0) if fixed_phase is None else list(x0[:3])
     lo = [1e-9, ALPHA_BOUNDS[0], -np.inf] + ([-np.inf] if fixed_phase is None else [])
     hi = [np.inf, ALPHA_BOUNDS[1], np.inf] + ([np.inf] if fixed_phase is None else [])
     p0[1] = float(np.clip(p0[1], lo[1] + 1e-6, hi[1] - 1e-6))
     sc = float(np.median(np.abs(res(np.array(p0)))))
-    sol = optimize.least_squares(res, p0, bounds=(lo, hi), loss="soft_l1",
+    sol = optimize.least_squares(res_prior, p0, bounds=(lo, hi), loss="soft_l1",
                                  f_scale=max(3.0, 3 * sc), x_scale="jac", max_nfev=200)
     return np.array(unpack(sol.x), float), res(sol.x)
 
