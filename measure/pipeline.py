@@ -287,7 +287,7 @@ def _fit_tape(ctx, session, curve) -> MappingOutcome:
     post = fit.fit_mapping(
         sets["green"], pixel_pitch_mm=session.pixel_pitch_mm,
         table_radius_mm=p.table_diameter_m * 500.0, square_deg=p.square_deg,
-        pupil_offset_mm=session.pupil_offset_mm,
+        pupil_offset_mm=session.pupil_offset_mm, rig=fit.RigPriors(**session.rig_priors()),
         rotations_deg=[sh.rotation_deg for sh in session.mapping], seed=ctx.options["seed"],
         angles_deg=tuple(a for a in p.report_angles_deg if a <= p.compression_angle_deg),
         red_sets=sets["red"] if all(sets["red"]) else None,
@@ -370,6 +370,7 @@ def _mapping_key(ctx, session) -> str:
     return ctx.cache.key("mapping", [ctx.images.sha256(sh.path) for sh in session.mapping],
                          [sh.rotation_deg for sh in session.mapping], session.pixel_pitch_mm,
                          session.pupil_offset_mm, dataclasses.astuple(session.protocol)[2:],
+                         sorted(session.rig_priors().items()),
                          ctx.response_key, ctx.options["seed"],
                          sorted(ctx.options["knobs"].get("edges", {}).items()),
                          sorted(ctx.options["knobs"].get("fit", {}).items()))

@@ -47,7 +47,8 @@ _TOP_KEYS = {"schema", "name", "protocol", "camera", "lens", "setup", "reuse", *
 _SECTION_KEYS = {
     "camera": {"model", "pixel_pitch_mm", "kind"},
     "lens": {"model", "f_number", "serial"},
-    "setup": {"pupil_offset_mm"},
+    "setup": {"pupil_offset_mm", "pupil_offset_tolerance_mm", "tape_scale_tolerance",
+              "table_diameter_tolerance_mm", "tilt_tolerance_deg"},
     "reuse": {"response", "mapping"},
 }
 _SHOT_KEYS = {
@@ -57,7 +58,11 @@ _SHOT_KEYS = {
 }
 _POINTS_KEYS = {"file", "image"}
 _PROTOCOL_KEYS = {"schema", "name", "description", "table_diameter_m", "square_deg",
-                  "tape_height_mm", "channel", "report_angles_deg", "compression_angle_deg"}
+                  "tape_height_mm", "channel", "report_angles_deg", "compression_angle_deg",
+                  "pupil_offset_prior_mm", "tape_scale_tolerance",
+                  "table_diameter_tolerance_mm", "tilt_tolerance_deg"}
+_RIG_KEYS = ("pupil_offset_prior_mm", "tape_scale_tolerance", "table_diameter_tolerance_mm",
+             "tilt_tolerance_deg")   # the protocol's rig priors (optional)
 
 
 # --------------------------------------------------------------------------- dataclasses
@@ -85,6 +90,11 @@ class Protocol:
     compression_angle_deg : float
         Field angle of the outer edge of the compression square, degrees.
     description : str
+    pupil_offset_prior_mm : float
+        sd of the pupil offset's prior about 0 where the manifest gives no offset, mm.
+    tape_scale_tolerance, table_diameter_tolerance_mm, tilt_tolerance_deg : float
+        The rig's build tolerances (1σ of their priors; 0 = exact): the tape's relative
+        print scale, the table's diameter (mm), the camera's tilt off horizontal (degrees).
     """
 
     name: str
@@ -96,6 +106,10 @@ class Protocol:
     report_angles_deg: tuple[float, ...]
     compression_angle_deg: float
     description: str = ""
+    pupil_offset_prior_mm: float = 20.0
+    tape_scale_tolerance: float = 0.0
+    table_diameter_tolerance_mm: float = 0.0
+    tilt_tolerance_deg: float = 0.0
 
     @property
     def table_radius_mm(self) -> float:
@@ -186,6 +200,21 @@ class Session:
     notes: tuple[str, ...] = ()
     schema: int = SCHEMA
     lens_serial: str | None = None
+    pupil_offset_given: bool = True
+    rig_tolerances: tuple[tuple[str, float], ...] = ()
+
+    def rig_priors(self) -> dict[str, float | bool]:
+        """The rig's prior sds, the manifest's ``[setup]`` over the protocol's: the pupil
+        offset's (its tolerance where given, 0 = exact; the protocol's wide prior where
+        not), the tape's print scale, the table's diameter (mm), the tilt (degrees)."""
+        p, m = self.protocol, dict(self.rig_tolerances)
+        pupil_sd = (m.get("pupil_offset_tolerance_mm", 0.0) if self.pupil_offset_given
+                    else p.pupil_offset_prior_mm)
+        return dict(pupil_offset_sd_mm=pupil_sd, pupil_offset_given=self.pupil_offset_given,
+                    tape_scale_sd=m.get("tape_scale_tolerance", p.tape_scale_tolerance),
+                    table_diameter_sd_mm=m.get("table_diameter_tolerance_mm",
+                                               p.table_diameter_tolerance_mm),
+                    tilt_sd_deg=m.get("tilt_tolerance_deg", p.tilt_tolerance_deg))
 
     @property
     def shots(self) -> tuple[Shot, ...]:
@@ -420,9 +449,18 @@ def _read_protocol(path: Path) -> Protocol:
     comp = c.number(data["compression_angle_deg"], "compression_angle_deg", positive=True)
     if not square < comp < 180:
         c.fail(f"compression_angle_deg must lie between square_deg and 180 (got {comp:g})")
+    rig = {k: _tolerance(c, data, k, k) for k in _RIG_KEYS if k in data}
     return Protocol(name=name, source=str(path), table_diameter_m=table_d, square_deg=square,
                     tape_height_mm=tape_h, channel=channel, report_angles_deg=vals,
-                    compression_angle_deg=comp, description=desc)
+                    compression_angle_deg=comp, description=desc, **rig)
+
+
+def _tolerance(c: _Check, table: dict, key: str, label: str) -> float:
+    """A rig tolerance (a 1σ prior width): a finite number ≥ 0."""
+    x = c.number(table[key], label)
+    if x < 0:
+        c.fail(f"{label} must be ≥ 0 (got {x:g})")
+    return x
 
 
 def _read_toml(path: Path, label: str) -> dict:
@@ -530,6 +568,11 @@ def load_session(folder: str | os.PathLike) -> Session:
         if abs(pupil) >= protocol.table_radius_mm:
             c.fail(f"setup.pupil_offset_mm must lie within the table (|offset| < "
                    f"{protocol.table_radius_mm:g} mm; got {pupil:g})")
+    rig_tol = tuple((k, _tolerance(c, setup, k, f"setup.{k}"))
+                    for k in sorted(_SECTION_KEYS["setup"] - {"pupil_offset_mm"}) if k in setup)
+    if "pupil_offset_tolerance_mm" in setup and "pupil_offset_mm" not in setup:
+        c.fail("setup.pupil_offset_tolerance_mm needs setup.pupil_offset_mm (the centre of "
+               "its prior)")
 
     # [reuse]
     reuse = c.table(data.get("reuse", {}), "reuse")
@@ -559,7 +602,8 @@ def load_session(folder: str | os.PathLike) -> Session:
                    reuse_response=reuse_response, reuse_mapping=reuse_mapping,
                    bracket=sections["bracket"], mapping=sections["mapping"],
                    illumination=sections["illumination"], points=tuple(points),
-                   notes=tuple(notes), schema=schema, lens_serial=lens_serial)
+                   notes=tuple(notes), schema=schema, lens_serial=lens_serial,
+                   pupil_offset_given="pupil_offset_mm" in setup, rig_tolerances=rig_tol)
 
 
 def _reuse_path(c: _Check, reuse: dict, key: str, root: Path, what: str,

@@ -31,6 +31,7 @@ __getattr__, __dir__, __all__ = _lazy.attach(
             "MappingPosterior",
             "OUTLIER_FRACTION",
             "OUTLIER_WIDTH_SQUARES",
+            "RigPriors",
             "SyntheticEdgeSet",
             "edge_positions_px",
             "fit_mapping",

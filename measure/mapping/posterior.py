@@ -60,24 +60,27 @@ from measure.mapping.likelihood import (
     OUTLIER_FRACTION,
     OUTLIER_WIDTH_SQUARES,
     EdgeLikelihood,
-    Nuisances,
 )
+from measure.mapping.rig import RigPriors, nuisances
 from measure.mapping.sampler import MIN_TAU_MULTIPLE, run_sampler
 from measure.mapping.start import least_squares_start, stray_widths
 from measure.mapping.summary import (
     MAX_RMS_SQUARES,
     MappingPosterior,
+    convolve_scale,
     draw_samples,
     edges_table,
     field_reach,
     quality_gate,
     results_block,
+    rig_summary,
 )
 
 __all__ = ["ALPHA_BOUNDS", "CENTRE_PRIOR_PX", "IMAGE_SYSTEMATIC", "LOG_NOISE_PRIOR_SD",
            "MATCH_TOLERANCE_SQUARES", "MAX_RMS_SQUARES", "MIN_TAU_MULTIPLE", "OUTLIER_FRACTION",
-           "OUTLIER_WIDTH_SQUARES", "MappingPosterior", "SyntheticEdgeSet", "edge_positions_px",
-           "fit_mapping", "index_edges", "lateral_color", "signed_theta", "synthetic_edge_sets"]
+           "OUTLIER_WIDTH_SQUARES", "MappingPosterior", "RigPriors", "SyntheticEdgeSet",
+           "edge_positions_px", "fit_mapping", "index_edges", "lateral_color", "signed_theta",
+           "synthetic_edge_sets"]
 
 CENTRE_PRIOR_PX = 10.0             # s_c ~ N(0, 10²): the origin is near the image centre
 
@@ -130,7 +133,8 @@ def fit_mapping(edge_sets: Sequence[Any], *, pixel_pitch_mm: float, table_radius
                 field_reach_deg: float | None = None,
                 picture_extent_px: Sequence[tuple[float, float] | None] | None = None,
                 require_converged: bool = False,
-                systematic: tuple[float, float] = (0.0, 0.0)) -> MappingPosterior:
+                systematic: tuple[float, float] = (0.0, 0.0),
+                rig: RigPriors | None = None) -> MappingPosterior:
     """The posterior of (f, α) from the checker-tape edges of one or more images.
 
     Parameters
@@ -182,6 +186,11 @@ def fit_mapping(edge_sets: Sequence[Any], *, pixel_pitch_mm: float, table_radius
         itself have none (the default).
     require_converged : bool
         Raise :class:`NotConverged` instead of returning ``converged=False``.
+    rig : RigPriors, optional
+        The rig's tolerances (:mod:`measure.mapping.rig`): the pupil offset (about
+        ``pupil_offset_mm``) and the squares' scale are then sampled with their priors and
+        α, f marginalised over them; the block gains ``pupil_offset_mm``,
+        ``square_scale``, ``rig`` and the error ``budget``. None: the rig is exact (v1).
 
     Returns
     -------
@@ -217,7 +226,9 @@ def fit_mapping(edge_sets: Sequence[Any], *, pixel_pitch_mm: float, table_radius
     share_known_pans(per, geo, notes)
     lay = phase_layout(per)
     data = _stack(per)
-    nuis = Nuisances()
+    rig_p = rig if rig is not None else RigPriors()
+    n_panned = len({p["pan"] for p in per if p["pan"] is not None})
+    nuis = nuisances(rig_p, pupil_offset_mm, table_radius_mm, sample_scale=n_panned >= 2)
     # 2. the least-squares start, 3. the posterior, 4. the sampler
     start = least_squares_start(per, data, lay, nuis, geo, centre_prior_px=centre_prior_px)
     problem = EdgeLikelihood(*data[:2], data[3], data[2], start.kept.astype(float),
@@ -233,6 +244,9 @@ def fit_mapping(edge_sets: Sequence[Any], *, pixel_pitch_mm: float, table_radius
     # 5. draws, edges table, quality gate, results block
     dr = draw_samples(problem, flat, seed=seed, systematic=systematic,
                       pixel_pitch_mm=pixel_pitch_mm, phase_names=lay.names)
+    scale_draws = None
+    if nuis.scale_sd is None and rig_p.square_scale_sd(table_radius_mm) > 0:
+        dr, scale_draws = convolve_scale(dr, rig_p.square_scale_sd(table_radius_mm), seed=seed)
     if not converged:
         notes.append(str(NotConverged(tau, total)))
         if require_converged:
@@ -245,6 +259,8 @@ def fit_mapping(edge_sets: Sequence[Any], *, pixel_pitch_mm: float, table_radius
     block = results_block(dr, sq=geo.square_rad, rms=rms, n_used=n_used, reach=reach,
                           angles_deg=angles_deg, converged=converged, tau=tau, total=total,
                           images_block=images_block, notes=notes)
+    rig_summary(block, dr, problem, rig_p, used, seed=seed, notes=notes, n_panned=n_panned,
+                scale_prior_draws=scale_draws)
     setup = dict(pixel_pitch_mm=float(pixel_pitch_mm), table_radius_mm=float(table_radius_mm),
                  square_deg=float(square_deg), pupil_offset_mm=float(med["d"]),
                  square_scale=float(med["sq"] / geo.square_rad - 1.0),

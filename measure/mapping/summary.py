@@ -9,6 +9,7 @@ results.json.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -118,6 +119,19 @@ def draw_samples(problem: EdgeLikelihood, flat, *, seed: int, systematic, pixel_
     assert samples.shape[1] == len(names) and flat.shape[1] == 2 + n_phase + len(
         problem.nuis.names)
     return Draws(flat, f_px_s, alpha_s, sc_s, lam_s, f_mm_s, samples, tuple(names))
+
+
+def convolve_scale(dr: Draws, sd: float, *, seed: int) -> tuple[Draws, np.ndarray]:
+    """Marginalise the squares' scale s where the pictures cannot measure it (no two known
+    pans): the mapping family maps (f, α) → (f, α)·(1 + s) exactly for a pupil at the
+    centre (to O(s·d/R) otherwise), so the draws are divided by 1 + s, s ~ N(0, sd²)."""
+    s = sd * np.random.default_rng(seed + 13).standard_normal(dr.alpha.size)
+    g = 1.0 / (1.0 + s)
+    samples = dr.samples.copy()
+    samples[:, 0] *= g
+    samples[:, 1] *= g
+    return dataclasses.replace(dr, f_px=dr.f_px * g, alpha=dr.alpha * g, f_mm=dr.f_mm * g,
+                               samples=samples), s
 
 
 def _medians(problem: EdgeLikelihood, dr: Draws) -> dict[str, Any]:
@@ -262,3 +276,45 @@ def results_block(dr: Draws, *, sq, rms, n_used, reach, angles_deg, converged, t
         notes.append(f"α is poorly constrained by these edges (95 % interval {a_ci[0]:.3f} to "
                      f"{a_ci[1]:.3f})")
     return block
+
+
+def rig_summary(block: dict[str, Any], dr: Draws, problem: EdgeLikelihood, rig, used, *,
+                seed: int, n_panned: int, notes: list[str],
+                scale_prior_draws: np.ndarray | None = None) -> None:
+    """Add the rig's estimates and the error budget to ``block`` (in place).
+
+    ``pupil_offset_mm`` (an estimate: exact values get zero-width intervals),
+    ``square_scale`` (estimate or None where taken as exact), ``rig`` (the priors) and
+    ``budget`` (:func:`measure.mapping.rig.budget_rows`); a note where the offset is
+    unknown and no panned pictures measure it.
+    """
+    from measure.mapping.rig import budget_rows, tilt_effect
+
+    R = problem.geo.table_radius_mm
+    pupil = scale = None
+    if problem.i_d is not None:
+        pupil = dr.flat[:, problem.i_d].copy()
+        if rig.table_diameter_sd_mm > 0:   # the geometry fixes d/R: d in mm scales with R
+            trng = np.random.default_rng(seed + 11)
+            pupil *= 1.0 + rig.table_diameter_sd_mm / (2 * R) * trng.standard_normal(pupil.size)
+    if problem.i_s is not None:
+        scale = dr.flat[:, problem.i_s]
+    elif scale_prior_draws is not None:
+        scale = scale_prior_draws
+    d_const = problem.geo.pupil_offset_mm
+    block["pupil_offset_mm"] = estimate(pupil if pupil is not None else np.full(2, d_const))
+    block["square_scale"] = estimate(scale) if scale is not None else None
+    block["rig"] = rig.as_block()
+    x_med = np.median(dr.flat, axis=0)
+    th = problem.theta(x_med[None])[0]
+    tilt = tilt_effect(th[used], problem.img[used], problem.sigma[used],
+                       float(np.median(dr.f_px)), float(np.median(dr.alpha)), rig.tilt_sd_deg)
+    block["budget"] = budget_rows(alpha=dr.alpha, f_mm=dr.f_mm, pupil=pupil, scale=scale,
+                                  rig=rig, table_radius_mm=R, tilt=tilt)
+    if pupil is not None and not rig.pupil_offset_given and n_panned < 2:
+        from measure.mapping.rig import PANS_FOR_1MM
+
+        notes.append(f"the pupil offset is not in the manifest and no panned pictures "
+                     f"measure it: α and f are marginalised over its prior "
+                     f"(sd {rig.pupil_offset_sd_mm:g} mm), hence their wide intervals; "
+                     f"{PANS_FOR_1MM} with rotation_deg would pin it to ±1 mm")
