@@ -23,7 +23,12 @@ from pathlib import PurePosixPath
 import numpy as np
 
 from measure.export.common import ExportError, ExportFile, Measurement, header_lines, slug
-from measure.export.residuals import Residual, fit_even_polynomial, theta_grid
+from measure.export.residuals import (
+    Residual,
+    beyond_reach_note,
+    fit_even_polynomial,
+    theta_grid,
+)
 from measure.model import radius
 
 __all__ = ["BASES", "fit_hugin", "write_hugin"]
@@ -98,8 +103,11 @@ def _vignetting(m: Measurement, w: int, h: int) -> tuple[np.ndarray, str]:
     k = fit_even_polynomial(x, ri, 1.0 / np.maximum(ri, 1e-3))
     k = np.array([float(f"{v:.9g}") for v in k])
     err = np.max(np.abs((1 + k[0] * x**2 + k[1] * x**4 + k[2] * x**6) / ri - 1))
-    return k, (f"vignetting Vb Vc Vd: max relative error {100 * err:.2f} % of the measured "
-               f"illumination over 0-{math.degrees(th.max()):.1f} deg")
+    note = (f"vignetting Vb Vc Vd: max relative error {100 * err:.2f} % of the measured "
+            f"illumination over 0-{math.degrees(th.max()):.1f} deg")
+    if x.max() < 1:
+        note += "; " + beyond_reach_note(k, float(x.max()), math.degrees(th.max()), "V")
+    return k, note
 
 
 def write_hugin(m: Measurement, *, image_name: str | None = None) -> list[ExportFile]:

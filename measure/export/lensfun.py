@@ -30,7 +30,12 @@ from xml.sax.saxutils import escape, quoteattr
 import numpy as np
 
 from measure.export.common import ExportError, ExportFile, Measurement, header_lines
-from measure.export.residuals import Residual, fit_even_polynomial, theta_grid
+from measure.export.residuals import (
+    Residual,
+    beyond_reach_note,
+    fit_even_polynomial,
+    theta_grid,
+)
 from measure.model import radius
 
 __all__ = ["DIAGONAL_35MM", "crop_factor_of", "fit_poly5", "fit_vignetting", "write_lensfun"]
@@ -69,7 +74,10 @@ def fit_poly5(m: Measurement, h_mm: float) -> tuple[float, float, Residual]:
 def fit_vignetting(m: Measurement, norm_mm: float) -> tuple[np.ndarray, float, float] | None:
     """(k1, k2, k3) of V = 1 + k1 x² + k2 x⁴ + k3 x⁶, x = ρ/norm_mm, from the measured
     relative illumination; with the largest relative error max|V/RI − 1| and the angle
-    (deg) up to which it was taken. None where the session has no illumination."""
+    (deg) up to which it was taken. None where the session has no illumination.
+
+    The fit is unconstrained: beyond the measured reach (outside the image circle for a
+    circular fisheye) V may fall to zero; :func:`beyond_reach_note` says where."""
     if m.ri is None:
         return None
     th = np.radians(m.ri_theta_deg)
@@ -185,6 +193,10 @@ def write_lensfun(sessions: Sequence[Measurement], *, version: int = 1,
         (v1, v2, v3), err, upto = fit
         notes.append(f"vignetting pa f/{m.f_number:g} from {m.name}: max relative error "
                      f"{100 * err:.2f} % of the measured illumination over 0-{upto:.1f} deg")
+        x_r = float(radius(math.radians(upto), m.f_mm, m.alpha)) / (DIAGONAL_35MM / 2 / cf)
+        if x_r < 1:
+            notes.append(beyond_reach_note(np.array([v1, v2, v3]), x_r, upto,
+                                           f"pa f/{m.f_number:g}"))
         vig_lines.append(f'      <vignetting model="pa" focal="{f_nom:g}" aperture='
                          f'"{m.f_number:g}" distance="1000" k1="{v1:.9g}" k2="{v2:.9g}" '
                          f'k3="{v3:.9g}"/>')

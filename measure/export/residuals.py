@@ -13,7 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["N_GRID", "Residual", "fit_even_polynomial", "radial_residual", "theta_grid"]
+__all__ = ["N_GRID", "Residual", "beyond_reach_note", "fit_even_polynomial", "radial_residual",
+           "theta_grid"]
 
 N_GRID = 1801  # θ samples over the field (0.05° steps over 90°)
 
@@ -71,3 +72,21 @@ def fit_even_polynomial(x: np.ndarray, y: np.ndarray, w: np.ndarray | None = Non
         A = A * np.asarray(w)[:, None]
         b = b * np.asarray(w)
     return np.linalg.lstsq(A, b, rcond=None)[0] + 0.0
+
+
+def beyond_reach_note(k: np.ndarray, x_reach: float, reach_deg: float, who: str) -> str:
+    """What the vignetting polynomial does between the measured reach and the corner
+    (x = 1), where readers still apply it: its least value, and where it reaches zero.
+
+    >>> beyond_reach_note(np.array([-0.5, 0.0, 0.0]), 0.8, 90.0, "pa")
+    'pa beyond the measured reach (90.0 deg, x 0.80): V falls to 0.500 at the corner'
+    """
+    xs = np.linspace(x_reach, 1.0, 401)
+    v = 1 + k[0] * xs**2 + k[1] * xs**4 + k[2] * xs**6
+    head = f"{who} beyond the measured reach ({reach_deg:.1f} deg, x {x_reach:.2f}): "
+    if v.min() > 0:
+        where = "the corner" if v.argmin() == xs.size - 1 else f"x {xs[v.argmin()]:.2f}"
+        return head + f"V falls to {v.min():.3f} at {where}"
+    x0 = float(xs[np.argmax(v <= 0)])
+    return head + (f"V reaches 0 at x {x0:.2f}: the correction is meaningless there (mask the "
+                   f"picture beyond {reach_deg:.1f} deg)")
