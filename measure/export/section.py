@@ -68,9 +68,10 @@ def report_section(results, *, image_size: tuple[int, int] | None = None,
     intro = (f"<p>What <code>measure export RESULTS_DIR --to {'|'.join(FORMATS)}|all</code> "
              "writes for this session, and how far each format's model departs from the "
              f"measured r(θ) (max and rms over the measured field, pixels).{escape(note)}</p>")
-    table = ("<table class=\"exports\"><thead><tr><th>Format</th><th>max (px)</th>"
-             "<th>rms (px)</th><th>over</th><th>valid</th><th>notes</th></tr></thead><tbody>"
-             + "".join(rows) + "</tbody></table>")
+    head = "".join(f"<th scope=\"col\">{h}</th>" for h in
+                   ("Format", "max (px)", "rms (px)", "over", "valid", "notes"))
+    table = ("<div class=\"scroll\"><table class=\"grid exports\"><thead><tr>" + head
+             + "</tr></thead><tbody>" + "".join(rows) + "</tbody></table></div>")
     return _wrap(heading, intro + table)
 
 
