@@ -38,9 +38,11 @@ def _draw_lens(rng) -> tuple[float, float, float]:
 
 
 def standardised_errors(n: int, *, rng_seed: int = 5) -> dict[str, np.ndarray]:
-    """z of α and f over ``n`` seeded synthetic edge lists (noise 0.01–0.05 px)."""
+    """z of α and f over ``n`` seeded synthetic edge lists (noise 0.01–0.05 px), with
+    the true α and the raw errors of α and f (relative)."""
     rng = np.random.default_rng(rng_seed)
-    z: dict[str, list[float]] = {"alpha": [], "f": []}
+    z: dict[str, list[float]] = {"alpha": [], "f": [], "alpha_true": [], "d_alpha": [],
+                                 "df_rel": []}
     for i in range(n):
         alpha, f_mm, half = _draw_lens(rng)
         sets = synthetic_edge_sets(f_mm=f_mm, alpha=alpha, pixel_pitch_mm=PITCH_MM,
@@ -53,6 +55,9 @@ def standardised_errors(n: int, *, rng_seed: int = 5) -> dict[str, np.ndarray]:
                                 ("f", post.block["focal_length_mm"], f_mm)):
             sigma = (est["ci95"][1] - est["ci95"][0]) / 2 / 1.96
             z[key].append((est["value"] - truth) / sigma)
+        z["alpha_true"].append(alpha)
+        z["d_alpha"].append(post.block["alpha"]["value"] - alpha)
+        z["df_rel"].append(post.block["focal_length_mm"]["value"] / f_mm - 1)
     return {k: np.asarray(v) for k, v in z.items()}
 
 
@@ -85,3 +90,13 @@ def full_z():
 @pytest.mark.parametrize("key", ["alpha", "f"])
 def test_intervals_are_calibrated_over_sixty_seeds(full_z, key):
     _check(full_z[key], rms_band=(0.75, 1.35), min_cover=0.90, max_cover=0.99, label=key)
+
+
+@pytest.mark.slow
+def test_accuracy_over_sixty_seeds(full_z):
+    """α within 0.002 away from α = 0 and f within 0.1 % everywhere. Near α = 0 the edges
+    measure α·|α| (r = fθ(1 − α|α|θ²/6 + …)), so α itself is known only to ~√(σ of α|α|):
+    there the intervals, not the target, are what holds (checked above)."""
+    far = np.abs(full_z["alpha_true"]) >= 0.05
+    assert np.max(np.abs(full_z["d_alpha"][far])) <= 0.002
+    assert np.max(np.abs(full_z["df_rel"])) <= 1e-3

@@ -345,34 +345,8 @@ def _draw_session(rng):
     return alpha, f_mm, half
 
 
-@pytest.mark.slow
-def test_interval_coverage_over_seeded_sessions():
-    """95 % intervals of α and f hold the truth in 90–99 % of 60 seeded sessions."""
-    rng = np.random.default_rng(77)
-    cov_a, cov_f, width_a, err_a, err_f, alphas = [], [], [], [], [], []
-    for i in range(60):
-        alpha, f_mm, half = _draw_session(rng)
-        alphas.append(alpha)
-        sets = synthetic_edge_sets(f_mm=f_mm, alpha=alpha, pixel_pitch_mm=PITCH_MM,
-                                   noise_px=rng.uniform(0.01, 0.05), phi0_deg=rng.uniform(-2, 2),
-                                   centre_s_px=[rng.uniform(-6, 6)], max_theta_deg=half,
-                                   s_range_px=(-1000, 1000), seed=int(rng.integers(1 << 31)))
-        post = fit_mapping(sets, **GEOM, seed=i)
-        a, f = post.block["alpha"], post.block["focal_length_mm"]
-        cov_a.append(_covers(a, alpha))
-        cov_f.append(_covers(f, f_mm))
-        width_a.append(a["ci95"][1] - a["ci95"][0])
-        err_a.append(abs(a["value"] - alpha))
-        err_f.append(abs(f["value"] / f_mm - 1))
-        assert post.converged
-    assert 0.90 <= np.mean(cov_a) <= 0.99 or (np.mean(cov_a) == 1.0 and np.median(width_a) < 0.01)
-    assert 0.90 <= np.mean(cov_f) <= 1.0
-    # near α = 0 the edges measure α·|α| (r = fθ(1 − α|α|θ²/6 + …)), so α itself is known
-    # only to ~√(σ of α|α|): the 0.002 target holds away from it, the intervals everywhere
-    far = np.abs(np.array(alphas)) >= 0.05
-    assert np.max(np.array(err_a)[far]) <= TOL_ALPHA and max(err_f) <= TOL_F_REL
-    print(f"coverage α {np.mean(cov_a):.2f} f {np.mean(cov_f):.2f}, "
-          f"median α width {np.median(width_a):.2e}")
+# interval coverage over seeded fits (fast by default, 60 seeds under -m slow): see
+# tests/mapping/test_coverage.py, which also bounds the intervals' width (no escape clause)
 
 
 def _rendered_image():
