@@ -180,6 +180,34 @@ def test_mrcal_file_is_a_literal_dict_with_exact_cahvore(files_a, measured_a):
     assert np.allclose(d["intrinsics"][0] * chi, m.radius_px(theta), rtol=1e-14, atol=1e-12)
 
 
+MRCAL_CHECK = """
+import sys, ast, numpy as np, mrcal
+m = mrcal.cameramodel(sys.argv[1])
+d = ast.literal_eval(open(sys.argv[1]).read())
+alpha = -float(d["lensmodel"].split("=")[1])
+th = np.radians(np.linspace(0.5, float(sys.argv[2]), 200))
+q = mrcal.project(np.stack([np.sin(th), 0 * th, np.cos(th)], 1), *m.intrinsics())
+r = np.hypot(q[:, 0] - d["intrinsics"][2], q[:, 1] - d["intrinsics"][3])
+print(np.abs(r - d["intrinsics"][0] * np.sin(alpha * th) / alpha).max())
+"""
+
+
+def test_mrcal_itself_projects_the_file_as_r_theta(files_a, measured_a):
+    """mrcal's wheels are for CPython 3.12 only: set MEASURE_MRCAL_PYTHON to an interpreter
+    with mrcal (e.g. a 3.12 venv with `pip install mrcal`) to run this."""
+    import os
+
+    py = os.environ.get("MEASURE_MRCAL_PYTHON")
+    if not py:
+        pytest.skip("mrcal is not installable here (wheels for CPython 3.12 only, no sdist): "
+                    "set MEASURE_MRCAL_PYTHON to an interpreter that has it")
+    m = load_measurement(measured_a[1], session=measured_a[0])
+    run = subprocess.run([py, "-c", MRCAL_CHECK, str(files_a["mrcal"].path), str(m.field_deg)],
+                         capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr
+    assert float(run.stdout.split()[-1]) < 1e-9
+
+
 def test_hugin_pto_puts_rays_at_their_angle_through_nona(files_a, measured_a, tmp_path):
     """nona remaps a picture of lines at known field angles (along the horizon, through the
     measured model) to an equirectangular strip: each line lands at its yaw."""
