@@ -166,9 +166,13 @@ def header_lines(fmt: str, sessions: Sequence[Measurement], residual_max_px: flo
 
     names = ", ".join(m.name for m in sessions)
     lines = [f"{fmt} export by measure {__version__} from session(s) {names}",
-             f"lens {sessions[0].lens}; camera {sessions[0].camera}",
-             f"conversion residual against the measured r(theta): max {residual_max_px:.3g} px, "
-             f"rms {residual_rms_px:.3g} px over 0-{field_deg:.2f} deg"]
+             f"lens {sessions[0].lens}; camera {sessions[0].camera}"]
+    lines += [f"{m.name}: measured f {m.f_mm:.5f} mm (95 % {m.f_ci95_mm[0]:.5f} to "
+              f"{m.f_ci95_mm[1]:.5f}), alpha {m.alpha:.5f} (95 % {m.alpha_ci95[0]:.5f} to "
+              f"{m.alpha_ci95[1]:.5f}); the file holds the posterior medians" for m in sessions]
+    lines.append(f"conversion residual against the measured r(theta): max "
+                 f"{residual_max_px:.3g} px, rms {residual_rms_px:.3g} px over 0-"
+                 f"{field_deg:.2f} deg")
     lines += [str(n) for n in notes]
     return lines
 
