@@ -171,7 +171,8 @@ def collect(client, plan, options: dict[str, Any], progress: Progress) -> list[d
                 rows[i] = _row_of(fut, plan[i])
                 ok = rows[i]["status"] == "ok"
                 done, failed = done + ok, failed + (not ok)
-            progress.update(done=done, failed=failed, running=_running(client))
+            if progress.bar is not None:
+                progress.update(done=done, failed=failed, running=_running(client))
     except KeyboardInterrupt:
         client.cancel(list(pending))
         for i, r in enumerate(rows):

@@ -104,6 +104,7 @@ def _dask_cluster(tmp: Path, n_workers: int = 2):
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(2400)
 def test_dask_scheduler_and_two_workers_started_by_hand(two_units, plain_run, tmp_path):
     out = tmp_path / "batch"
     with _dask_cluster(tmp_path) as address:

@@ -18,7 +18,7 @@ from batch_support import comparable
 import measure
 from measure.batch.cluster import open_client
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(2400)]  # minutes on a loaded machine
 
 
 def _kill_a_busy_worker(client, seconds_into_task: float, killed: dict, stop: threading.Event):
