@@ -309,8 +309,7 @@ SAMPLES = sorted(SAMPLE_DATA.rglob("session.toml"))
                          or ["none"])
 def test_sample_sessions_load(manifest):
     """Every committed sample session passes validation (the renderer writes the contract)."""
-    if manifest is None:
-        pytest.skip("no sample sessions committed yet")
+    assert manifest is not None, f"no sample sessions committed under {SAMPLE_DATA}"
     s = load_session(manifest.parent)
     assert s.notes == (), s.notes
     assert s.shots or s.points or s.reuse_mapping
@@ -372,8 +371,7 @@ def test_bundled_protocol_resolves_from_built_wheel(tmp_path):
     import sys
     import zipfile
 
-    wheel_builder = pytest.importorskip("hatchling.builders.wheel",
-                                        reason="hatchling is needed to build the wheel")
+    import hatchling.builders.wheel as wheel_builder  # a test extra: missing is a failure
     repo = Path(__file__).resolve().parents[1]
     # the build backend of pyproject.toml, in-process (pip would add seconds of start-up)
     built = list(wheel_builder.WheelBuilder(str(repo)).build(directory=str(tmp_path),

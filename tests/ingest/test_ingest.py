@@ -177,10 +177,8 @@ def test_dng_manifest_exposure_wins_with_note(tmp_path, mosaic):
 
 
 def _synth_write_dng():
-    try:
-        from measure.synth import write_dng
-    except ImportError as exc:  # being written by another helper
-        pytest.skip(f"measure.synth.write_dng not available yet ({exc})")
+    from measure.synth import write_dng
+
     return write_dng
 
 
@@ -472,8 +470,7 @@ def test_sample_session_ingests(session):
     from measure.session import load_session
 
     folder = SAMPLE_DATA / session
-    if not (folder / "session.toml").is_file():
-        pytest.skip(f"sample session {session} not present")
+    assert (folder / "session.toml").is_file(), f"committed sample session {session} missing"
     s = load_session(folder)
     ims = [read_image(sh.path, name=sh.file, exposure_s=sh.exposure_s, f_number=s.f_number)
            for sh in s.shots]
@@ -487,10 +484,8 @@ def test_sample_session_ingests(session):
 def synth_sessions(tmp_path_factory):
     """Two tiny sessions written by the renderer (DNG and JPEG capture), rendered once
     (slow: rendering costs more than the ingest it checks; the committed samples are fast)."""
-    try:
-        from measure import synth
-    except ImportError as exc:
-        pytest.skip(f"measure.synth not available yet ({exc})")
+    from measure import synth
+
     root = tmp_path_factory.mktemp("synth")
     out = {}
     for capture in ("dng", "jpeg"):

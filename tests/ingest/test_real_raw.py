@@ -40,6 +40,31 @@ def _check_plausible(im, raw_path):
         assert float(p.data.max()) <= 1.0 + 1e-6
 
 
+def _check_exact(im, raw_path):
+    """Every plane equals LibRaw's own sites, black-subtracted and scaled, where valid:
+    red and blue their one site per 2×2 block, green the mean of its two."""
+    import rawpy
+
+    with rawpy.imread(str(raw_path)) as raw:
+        codes = raw.raw_image_visible.astype(np.float64)
+        colours = raw.raw_colors_visible
+        desc = raw.color_desc.decode()
+        black = np.asarray(raw.black_level_per_channel, np.float64)[colours]
+    lin = (codes - black) / (im.white_level - black)
+    h2, w2 = im.height_px // 2, im.width_px // 2
+    sites = lin[:2 * h2, :2 * w2].reshape(h2, 2, w2, 2).transpose(0, 2, 1, 3).reshape(h2, w2, 4)
+    letters = [desc[c] for c in colours[:2, :2].ravel()]
+    for name, letter in (("red", "R"), ("green", "G"), ("blue", "B")):
+        if name not in im.planes:
+            continue
+        idx = [i for i, c in enumerate(letters) if c == letter]
+        want = sites[..., idx].mean(axis=-1)
+        plane = im.planes[name]
+        ok = plane.valid_mask()
+        assert ok.mean() > 0.5, name
+        np.testing.assert_allclose(plane.data[ok], want[ok], rtol=0, atol=1e-6, err_msg=name)
+
+
 def test_blackmagic_dng(real_dir):
     f = real_dir / "raw" / "Blackmagic.dng"
     before = _sha(f)
@@ -51,6 +76,7 @@ def test_blackmagic_dng(real_dir):
     # saturated sites sit at 65472 and must be masked
     assert im.white_level == 65472
     _check_plausible(im, f)
+    _check_exact(im, f)
     assert im.exposure_source == "none"  # the README: no exposure EXIF
 
 
@@ -61,6 +87,7 @@ def test_kodak_kdc(real_dir):
     assert _sha(f) == before
     assert (im.width_px, im.height_px) == (768, 512)
     _check_plausible(im, f)
+    _check_exact(im, f)
     exif = read_exif(f)
     print(f"{f.name}: EXIF {exif}")
     assert exif["exposure_s"] == pytest.approx(87 / 20000)
