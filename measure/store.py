@@ -7,6 +7,7 @@ handed to LibRaw), so that a cached run decides without decoding anything.
 from __future__ import annotations
 
 import os
+import threading
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -19,7 +20,12 @@ RASTER_SUFFIXES = {".jpg", ".jpeg", ".png", ".tif", ".tiff"}
 
 
 class ImageStore:
-    """Decodes each image once, in parallel across the cores, only the planes asked for."""
+    """Decodes each image once, in parallel across the cores, only the planes asked for.
+
+    :meth:`load` keeps what it decodes (the stages that read an image more than once, or
+    whose images the report shows); :meth:`read` decodes one image and keeps nothing but
+    its hash and notes, for a stage that streams its pictures (illumination).
+    """
 
     def __init__(self, *, workers: int | None = None, progress=None,
                  f_number: float | None = None):
@@ -30,6 +36,7 @@ class ImageStore:
         self._size: tuple[int, int, str] | None = None
         self.workers = workers or min(4, os.cpu_count() or 1)
         self.progress = progress
+        self._lock = threading.Lock()
 
     def sha256(self, path: Path) -> str:
         if path not in self._hashes:
@@ -59,6 +66,23 @@ class ImageStore:
             if bar is not None:
                 bar.close()
         return [self._held(s.path, channels) for s in shots]
+
+    def read(self, shot, channels: tuple[str, ...]):
+        """Decode one image with these planes, not kept (thread-safe; an image already held
+        with them is returned as held)."""
+        from measure.ingest import decode as ingest
+
+        img = self._held(shot.path, channels)
+        if img is not None:
+            return img
+        img = ingest.read_image(shot.path, name=shot.file, channels=channels,
+                                exposure_s=shot.exposure_s, f_number=self.f_number)
+        with self._lock:
+            self.notes.extend(n for n in (getattr(img, "notes", ()) or ())
+                              if n not in self.notes)
+            self._hashes.setdefault(shot.path, img.sha256)
+            self._check_size(img)
+        return img
 
     def _held(self, path: Path, channels: tuple[str, ...]):
         """The image decoded with at least these planes, or None (never decoded twice for a

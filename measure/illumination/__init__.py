@@ -1,5 +1,10 @@
 """Relative illumination: the separable wall × lens model fitted to the panned wall pictures.
 
+The steps, one module each: ``binning`` (the pictures into binned samples, one at a
+time), ``design`` (the log-linear model's basis), ``solve`` (normal equations, Cholesky,
+Cauchy IRLS), ``intervals`` (the cluster-robust covariance and the systematic terms),
+``profile`` (the result and the continuation to the field stop); ``fit`` runs them.
+
 Public names are re-exported here and imported lazily (on first use), so that importing
 the package costs nothing until a step is called; see ``docs/architecture.md``.
 """
@@ -8,21 +13,22 @@ import lazy_loader as _lazy
 
 __getattr__, __dir__, __all__ = _lazy.attach(
     __name__,
-    submodules=["fit"],
+    submodules=["binning", "design", "fit", "intervals", "profile", "solve"],
     submod_attrs={
-        "fit": [
+        "binning": ["EXTRA_MARGIN_PX", "Samples", "bin_pictures", "camera_theta"],
+        "design": ["Design", "bspline_rows", "make_design"],
+        "fit": ["HORIZON_BAND_DEG", "fit_illumination"],
+        "intervals": ["robust_variance"],
+        "profile": [
             "CORE_FIELD_DEG",
-            "EXTRA_MARGIN_PX",
-            "HORIZON_BAND_DEG",
-            "IlluminationProfile",
             "MAX_EXTRAPOLATION_DEG",
             "NONRAW_SYSTEMATIC",
             "STOP_TOLERANCE_DEG",
+            "IlluminationProfile",
             "WallMap",
-            "camera_theta",
-            "fit_illumination",
             "reference_cos4",
             "reference_ftheta",
         ],
+        "solve": ["irls"],
     },
 )

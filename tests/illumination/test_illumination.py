@@ -346,12 +346,19 @@ def test_synth_session_raw_green_plane():
     # band (off the horizon the frame's corners see further), never beyond the stop
     assert prof.reach_deg <= lens.field_stop_deg
     n = 0
+    continued = prof.block["extrapolated_deg"]
     for a in (80, 88, 90, 100):
         e = prof.at_angles[f"{a}"]
-        if a > prof.reach_deg:
+        F = float(lens.relative_illumination(math.radians(a)))
+        if a in continued:
+            # past the measured reach, continued to the field stop's edge: published, and
+            # its interval (the neglected curvature in it) holds the truth
+            assert a <= prof.block["reach_deg"] + 1e-9
+            assert e["ci95"][0] <= F <= e["ci95"][1], (a, e, F)
+            assert abs(e["value"] - F) * 100 <= ERR_PP
+        elif a > prof.reach_deg:
             assert e is None
         else:
-            F = float(lens.relative_illumination(math.radians(a)))
             assert abs(e["value"] - F) * 100 <= ERR_PP
             n += 1
     assert n >= 2

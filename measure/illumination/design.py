@@ -1,0 +1,257 @@
+"""The separable log-linear model's basis: log value = f(θ) + w(ψ, e) + γ_i.
+
+f is a clamped cubic B-spline in the field angle θ (F(0) = 1, and F′(0) = 0 when one
+falloff serves both halves; two falloffs, left and right, for the halves fit), w a tensor
+cubic B-spline in world azimuth ψ and elevation e, γ a gain per image (the first image's
+is the gauge when there is a wall). Every sample's row has 4 + 16 + 1 non-zeros; they are
+kept as (column, value) arrays (:class:`Rows`), from which :mod:`.solve` assembles the
+normal equations directly.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["Design", "Rows", "bspline_rows", "make_design"]
+
+
+def bspline_rows(x: np.ndarray, t: np.ndarray):
+    """Cubic B-spline basis at x: column indices and values, each shape (N, 4).
+
+    The non-zero basis functions of the clamped knot vector ``t`` (Cox–de Boor, as in
+    Piegl & Tiller's algorithm A2.2), x clipped to [t[3], t[-4]]; the same numbers as
+    ``scipy.interpolate.BSpline.design_matrix`` without building a sparse matrix.
+
+    Examples
+    --------
+    >>> t = np.r_[[0.0] * 3, np.linspace(0, 1, 5), [1.0] * 3]
+    >>> idx, val = bspline_rows(np.array([0.3]), t)
+    >>> idx.tolist(), round(float(val.sum()), 12)
+    ([[1, 2, 3, 4]], 1.0)
+    """
+    k = 3
+    x = np.clip(np.asarray(x, dtype=np.float64).ravel(), t[k], t[-k - 1])
+    i = np.clip(np.searchsorted(t, x, side="right") - 1, k, len(t) - k - 2)
+    n = np.zeros((x.size, k + 1))
+    n[:, 0] = 1.0
+    left = np.empty((x.size, k + 1))
+    right = np.empty((x.size, k + 1))
+    for j in range(1, k + 1):
+        left[:, j] = x - t[i + 1 - j]
+        right[:, j] = t[i + j] - x
+        saved = np.zeros(x.size)
+        for r in range(j):
+            temp = n[:, r] / (right[:, r + 1] + left[:, j - r])
+            n[:, r] = saved + right[:, r + 1] * temp
+            saved = left[:, j - r] * temp
+        n[:, j] = saved
+    return (i - k)[:, None] + np.arange(k + 1)[None, :], n
+
+
+def _knots(lo: float, hi: float, spacing: float) -> np.ndarray:
+    n = max(1, math.ceil((hi - lo) / spacing - 1e-9))
+    inner = np.linspace(lo, hi, n + 1)
+    return np.r_[[lo] * 3, inner, [hi] * 3]
+
+
+def _second_diff(n: int) -> np.ndarray:
+    if n < 3:
+        return np.zeros((0, n))
+    return np.diff(np.eye(n), n=2, axis=0)
+
+
+@dataclass(frozen=True)
+class Rows:
+    """The non-zeros of the design's rows: f (N, 4), w (N, 16; None without a wall), γ (N,).
+
+    ``cell`` is each row's wall cell (ψ interval × e interval: the rows of one cell share
+    their 16 wall columns), −1 without a wall.
+    """
+
+    f_col: np.ndarray
+    f_val: np.ndarray
+    w_col: np.ndarray | None
+    w_val: np.ndarray | None
+    cell: np.ndarray
+    g_col: np.ndarray
+    g_val: np.ndarray
+
+    def dot(self, beta: np.ndarray) -> np.ndarray:
+        """A·β, shape (N,)."""
+        out = np.einsum("ij,ij->i", self.f_val, beta[self.f_col])
+        if self.w_col is not None:
+            out += np.einsum("ij,ij->i", self.w_val, beta[self.w_col])
+        return out + self.g_val * beta[self.g_col]
+
+    def tdot(self, v: np.ndarray, n_params: int) -> np.ndarray:
+        """Aᵀ·v, shape (n_params,)."""
+        out = np.bincount(self.f_col.ravel(), (self.f_val * v[:, None]).ravel(),
+                          minlength=n_params)
+        if self.w_col is not None:
+            out += np.bincount(self.w_col.ravel(), (self.w_val * v[:, None]).ravel(),
+                               minlength=n_params)
+        return out + np.bincount(self.g_col, self.g_val * v, minlength=n_params)
+
+
+@dataclass(frozen=True)
+class Design:
+    """The linear model log value = A·β: column blocks for f (one or two halves), w and γ."""
+
+    t_f: np.ndarray
+    t_psi: np.ndarray
+    t_e: np.ndarray
+    f_free: np.ndarray      # indices of the free f basis functions
+    n_sides: int            # 1 (symmetric) or 2 (left, right)
+    n_w: int
+    n_images: int
+    has_wall: bool
+
+    @property
+    def n_fb(self) -> int:
+        return len(self.t_f) - 4
+
+    @property
+    def n_f(self) -> int:
+        return self.n_sides * len(self.f_free)
+
+    @property
+    def n_wcols(self) -> int:
+        return self.n_w if self.has_wall else 0
+
+    @property
+    def n_g(self) -> int:
+        return self.n_images - 1 if self.has_wall else self.n_images
+
+    @property
+    def n_params(self) -> int:
+        return self.n_f + self.n_wcols + self.n_g
+
+    def f_rows(self, theta: np.ndarray, side: np.ndarray | None = None):
+        """Columns and values of the f part for field angles (side 0 left / 1 right)."""
+        idx, val = bspline_rows(theta, self.t_f)
+        pos = np.full(self.n_fb, -1, dtype=np.int64)
+        pos[self.f_free] = np.arange(len(self.f_free))
+        col = pos[idx]
+        val = np.where(col >= 0, val, 0.0)
+        col = np.maximum(col, 0)
+        if self.n_sides == 2 and side is not None:
+            col = col + side[:, None] * len(self.f_free)
+        return col, val
+
+    def f_matrix(self, theta: np.ndarray, side: int = 0) -> np.ndarray:
+        """Dense (M, n_params) matrix giving f(θ) (log falloff) from β."""
+        theta = np.asarray(theta, dtype=np.float64).ravel()
+        col, val = self.f_rows(theta, np.full(theta.shape, side, dtype=np.int64))
+        out = np.zeros((theta.size, self.n_params))
+        np.add.at(out, (np.arange(theta.size)[:, None], col), val)
+        return out
+
+    def wall_rows(self, psi: np.ndarray, elev: np.ndarray):
+        """Columns (within the w block), values and cell of the wall part, (N, 16)."""
+        n = psi.size
+        ip, vp = bspline_rows(psi, self.t_psi)
+        ie, ve = bspline_rows(elev, self.t_e)
+        n_e = len(self.t_e) - 4
+        cw = (ip[:, :, None] * n_e + ie[:, None, :]).reshape(n, 16)
+        vw = (vp[:, :, None] * ve[:, None, :]).reshape(n, 16)
+        return cw, vw, ip[:, 0] * n_e + ie[:, 0]
+
+    def rows(self, s, wall: tuple | None = None) -> Rows:
+        """The rows of the samples ``s`` (``wall``: :meth:`wall_rows` already computed for
+        the same wall knots, reused)."""
+        side = (~s.left).astype(np.int64)
+        cf, vf = self.f_rows(s.theta, side)
+        off = self.n_f
+        if self.has_wall:
+            cw, vw, cell = wall if wall is not None else self.wall_rows(s.psi, s.elev)
+            cw = cw + off
+            off += self.n_w
+            g = s.image - 1
+            gv = (g >= 0).astype(np.float64)
+        else:
+            cw = vw = None
+            cell = np.full(s.theta.size, -1, dtype=np.int64)
+            g = s.image
+            gv = np.ones(s.theta.size)
+        return Rows(cf, vf, cw, vw, cell, np.maximum(g, 0) + off, gv)
+
+    def penalty(self, lam_f: float, lam_w: float) -> np.ndarray:
+        """The second-difference penalty, dense (n_params, n_params)."""
+        p = np.zeros((self.n_params, self.n_params))
+        d = _second_diff(self.n_fb)[:, self.f_free]
+        pf = lam_f * d.T @ d
+        nf1 = len(self.f_free)
+        for k in range(self.n_sides):
+            p[k * nf1:(k + 1) * nf1, k * nf1:(k + 1) * nf1] = pf
+        if self.has_wall:
+            n_p, n_e = len(self.t_psi) - 4, len(self.t_e) - 4
+            dp = _second_diff(n_p)
+            de = _second_diff(n_e)
+            pw = (np.kron(dp.T @ dp, np.eye(n_e)) + np.kron(np.eye(n_p), de.T @ de))
+            pw = pw + 1e-6 * np.eye(self.n_w)
+            o = self.n_f
+            p[o:o + self.n_w, o:o + self.n_w] = lam_w * pw
+        return p
+
+
+def falloff_knots(reach: float, spacing: float, edge_spacing: float,
+                  edge_zone: float) -> np.ndarray:
+    """Clamped cubic knots on [0, reach] at multiples of ``spacing`` (so that whole degrees
+    are knots), of ``edge_spacing`` in the last ``edge_zone`` before the reach (where
+    fisheye falloff bends fastest); the last interval is merged when shorter than a third
+    of ``edge_spacing``."""
+    a = math.floor(max(reach - edge_zone, 0.0) / spacing + 1e-9) * spacing
+    inner = list(np.arange(0.0, a + 1e-12, spacing))
+    k = a + edge_spacing
+    while k < reach - edge_spacing / 3:
+        inner.append(k)
+        k += edge_spacing
+    inner = [t for t in inner if t < reach - 1e-12] + [reach]
+    return np.r_[[0.0] * 3, inner, [reach] * 3]
+
+
+def make_design(s, *, reach_rad: float, n_sides: int, knot_f_rad: float,
+                knot_w_rad: float, n_images: int, has_wall: bool,
+                knot_edge_rad: float = math.radians(1.0),
+                edge_zone_rad: float = math.radians(12.0)) -> Design:
+    """The design for samples ``s``: falloff knots to the reach, wall knots over the
+    directions seen."""
+    t_f = falloff_knots(reach_rad, knot_f_rad, knot_edge_rad, edge_zone_rad)
+    n_fb = len(t_f) - 4
+    first = 2 if n_sides == 1 else 1      # F(0) = 1 (and F'(0) = 0 when symmetric)
+    f_free = np.arange(first, n_fb)
+    pad = 1e-6
+    t_psi = _knots(s.psi.min() - pad, s.psi.max() + pad, knot_w_rad)
+    t_e = _knots(s.elev.min() - pad, s.elev.max() + pad, knot_w_rad)
+    n_w = (len(t_psi) - 4) * (len(t_e) - 4)
+    return Design(t_f, t_psi, t_e, f_free, n_sides, n_w, n_images, has_wall)
+
+
+def wall_map(design: Design, beta: np.ndarray, s, step_deg: float = 1.0):
+    """The wall's relative radiance on a 1° grid of the directions seen (a WallMap)."""
+    from scipy import ndimage
+
+    from measure.illumination.profile import WallMap
+
+    psi = np.arange(s.psi.min(), s.psi.max() + 1e-9, math.radians(step_deg))
+    el = np.arange(s.elev.min(), s.elev.max() + 1e-9, math.radians(step_deg))
+    ip, vp = bspline_rows(psi, design.t_psi)
+    ie, ve = bspline_rows(el, design.t_e)
+    n_p, n_e = len(design.t_psi) - 4, len(design.t_e) - 4
+    Bp = np.zeros((psi.size, n_p))
+    np.put_along_axis(Bp, ip, vp, axis=1)
+    Be = np.zeros((el.size, n_e))
+    np.put_along_axis(Be, ie, ve, axis=1)
+    C = beta[design.n_f:design.n_f + design.n_w].reshape(n_p, n_e)
+    logw = Be @ C.T @ Bp.T                       # shape (m, n)
+    seen = np.zeros(logw.shape, dtype=bool)
+    jp = np.clip(np.round((s.psi - psi[0]) / math.radians(step_deg)).astype(int), 0, psi.size - 1)
+    je = np.clip(np.round((s.elev - el[0]) / math.radians(step_deg)).astype(int), 0, el.size - 1)
+    seen[je, jp] = True
+    seen = ndimage.binary_closing(seen, iterations=2) | seen
+    w = np.exp(logw)
+    w = np.where(seen, w / np.median(w[seen]), np.nan)
+    return WallMap(np.degrees(psi), np.degrees(el), w)

@@ -1,0 +1,127 @@
+"""Intervals of the falloff: the two-way cluster-robust covariance and the systematic terms.
+
+Residuals are correlated within an image tile (compression, glare, specks: the image's
+own clusters) and across all images within a patch of wall (where the smooth wall model
+misses the real wall, every image that sees the patch misses alike). The two-way
+sandwich V = V_tile + V_wall − V_tile∩wall (Cameron, Gelbach & Miller 2011) counts both;
+each V_c = H⁻¹ (Σ_c s_c s_cᵀ) H⁻¹ with the scores s_c of cluster c, H⁻¹ from the fit's own
+Cholesky factor. The sandwich has fewer clusters than the model has coefficients (~500
+tiles for ~600 spline coefficients), and its scores are shrunk by the fit: on seeded
+synthetic sessions the scatter of the estimates is 1.3–1.5 times the sandwich σ (even
+with a uniform wall and plain least squares), so σ is scaled by ``SANDWICH_INFLATION``,
+which the coverage tests (slow) and the benchmark validate on other walls and formats.
+
+Added in quadrature: the PSF's blur of sharp bends of F (σ from the field stop's edge) and
+a 0.1 px uncertainty of each sample's radius (:func:`blur_bias`).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from measure.illumination.solve import Fit
+from measure.model import radius, radius_derivative
+
+__all__ = ["SANDWICH_INFLATION", "blur_bias", "noise_sd_and_confounding", "robust_variance"]
+
+SANDWICH_INFLATION = 1.4
+_PLACE_PX = 0.1            # uncertainty of a sample's radius (sensor px): a systematic σ
+
+
+def _scores(fit: Fit, cluster: np.ndarray, n_c: int) -> np.ndarray:
+    """Dense (n_c, p) scores A_cᵀ (w r)_c of the clusters (np.bincount over the non-zeros)."""
+    r, p = fit.rows, fit.design.n_params
+    wr = fit.weights * fit.resid
+    base = cluster * p
+    parts = [((base[:, None] + r.f_col).ravel(), (r.f_val * wr[:, None]).ravel()),
+             (base + r.g_col, r.g_val * wr)]
+    if r.w_col is not None:
+        parts.append(((base[:, None] + r.w_col).ravel(), (r.w_val * wr[:, None]).ravel()))
+    out = np.zeros(n_c * p)
+    for idx, val in parts:
+        out += np.bincount(idx, val, minlength=n_c * p)
+    return out.reshape(n_c, p)
+
+
+def robust_variance(fit: Fit, s, M: np.ndarray, *, wall_cell_rad: float) -> np.ndarray:
+    """Two-way cluster-robust variance of M·β, shape (m,) (M dense (m, p))."""
+    from scipy import sparse
+
+    Z = fit.solve(np.ascontiguousarray(np.asarray(M).T))     # shape (p, m)
+    n, p = fit.resid.size, fit.design.n_params
+    ip = np.floor(s.psi / wall_cell_rad).astype(np.int64)
+    ie = np.floor(s.elev / wall_cell_rad).astype(np.int64)
+    wall = np.unique(ip * 100003 + ie, return_inverse=True)[1]
+    key = wall.astype(np.int64) * (int(s.cluster.max()) + 1) + s.cluster
+    ukey, both = np.unique(key, return_inverse=True)
+    n_both = ukey.size
+    T_both = _scores(fit, both, n_both) @ Z                     # shape (n_both, m)
+    # every (wall, tile) cluster lies in one tile and one wall patch: their scores add up
+    of_tile = ukey % (int(s.cluster.max()) + 1)
+    of_wall = ukey // (int(s.cluster.max()) + 1)
+    out = []
+    for parent in (of_tile, of_wall, None):
+        if parent is None:
+            T, c = T_both, n_both
+        else:
+            c = int(parent.max()) + 1
+            C = sparse.csr_array((np.ones(n_both), (parent, np.arange(n_both))),
+                                 shape=(c, n_both))
+            T = C @ T_both
+        out.append(np.sum(T * T, axis=0) * c / max(c - 1, 1) * (n - 1) / max(n - p, 1))
+    v_tile, v_wall, v_both = out
+    v = np.maximum(v_tile + v_wall - v_both, np.maximum(v_tile, v_wall))
+    return v * SANDWICH_INFLATION ** 2
+
+
+def noise_sd_and_confounding(fit: Fit, theta: np.ndarray):
+    """Noise-only σ of f at θ, s·√(M H⁻¹ Mᵀ), and how much not knowing the wall and the
+    gains inflates it (over s·√(M H_ff⁻¹ Mᵀ)); both shape θ.shape."""
+    M = fit.design.f_matrix(theta)
+    X = fit.solve(np.ascontiguousarray(M.T))
+    full = np.maximum(np.einsum("ij,ji->i", M, X), 0.0)
+    nf = fit.design.n_f
+    Hff = fit.H[:nf, :nf]
+    Mf = M[:, :nf]
+    known = np.einsum("ij,ji->i", Mf, np.linalg.solve(Hff, Mf.T))
+    infl = np.where(known > 0, np.sqrt(full / np.where(known > 0, known, 1.0)), 1.0)
+    return fit.scale * np.sqrt(full), infl
+
+
+def blur_bias(design, beta: np.ndarray, theta: np.ndarray, camera,
+              sigma_px: float) -> np.ndarray:
+    """|σ²/2·∇²F| / F at θ for the fitted radial falloff (a log-scale σ, shape θ.shape)."""
+    from scipy.interpolate import BSpline
+
+    if not sigma_px > 0:
+        return np.zeros(theta.shape)
+    c = np.zeros(design.n_fb)
+    c[design.f_free] = beta[:len(design.f_free)]
+    spl = BSpline(design.t_f, c, 3, extrapolate=False)
+    th = np.clip(theta, design.t_f[0], design.t_f[-1])
+    f1, f2 = spl.derivative(1)(th), spl.derivative(2)(th)
+    r1 = radius_derivative(th, camera.f_px, camera.alpha)
+    h = 1e-4
+    r2 = (radius_derivative(th + h, camera.f_px, camera.alpha)
+          - radius_derivative(th - h, camera.f_px, camera.alpha)) / (2 * h)
+    r = np.maximum(radius(th, camera.f_px, camera.alpha), 1.0)
+    # with F = exp f: F_θ/F = f′, F_θθ/F = f″ + f′²; in the image F_r = F_θ/r′ and
+    # F_rr = (F_θθ − F_θ·r″/r′)/r′²; the 2-D Laplacian of a radial F is F_rr + F_r/r
+    lap = ((f2 + f1 * f1) - f1 * r2 / r1) / (r1 * r1) + f1 / (r1 * r)
+    smooth = 0.5 * sigma_px ** 2 * np.abs(lap)
+    # a bend sharper than the PSF (a kink in slope Δs per px) is blurred by up to
+    # Δs·σ/√(2π); Δs is the change of the fitted slope over ±2σ
+    w = 2.0 * sigma_px / r1
+    hi = np.clip(th + w, design.t_f[0], design.t_f[-1])
+    lo = np.clip(th - w, design.t_f[0], design.t_f[-1])
+    d1 = spl.derivative(1)
+
+    def slope(t):
+        return d1(t) / radius_derivative(t, camera.f_px, camera.alpha)
+
+    kink = np.abs(slope(hi) - slope(lo)) * sigma_px / math.sqrt(2 * math.pi)
+    # and a bin's place is uncertain by ~0.1 px (bin centroids, the mapping's centre)
+    place = np.abs(f1 / r1) * _PLACE_PX
+    return np.nan_to_num(np.hypot(np.maximum(smooth, kink), place))
