@@ -467,6 +467,14 @@ def _reused_mapping(ctx, src: Path) -> tuple[str, MappingOutcome]:
     return "ran", out
 
 
+def _wall_loader(ctx, shot):
+    """A callable giving the linear green plane of one wall picture (decoded, not kept)."""
+    def load():
+        img = ctx.images.read(shot, ("green",))
+        return _linear_plane(img, "green", ctx.response, per_second=True)
+    return load
+
+
 def _illumination_stage(ctx) -> tuple[str, Any]:
     from measure import illumination as ill
 
@@ -487,12 +495,13 @@ def _illumination_stage(ctx) -> tuple[str, Any]:
     hit, prof = ctx.cache.load("illumination", key)
     if not hit:
         ctx.warm_figures()
-        imgs = ctx.images.load(s.illumination, ("green",), label="illumination")
-        planes = [_linear_plane(im, "green", ctx.response, per_second=True) for im in imgs]
+        # streamed: each wall picture is decoded, linearised, binned and released in the
+        # fit (two at a time), never all held (no other stage reads them)
         prof = ill.fit_illumination(
-            planes, [math.radians(sh.rotation_deg) for sh in s.illumination], cam,
+            [_wall_loader(ctx, sh) for sh in s.illumination],
+            [math.radians(sh.rotation_deg) for sh in s.illumination], cam,
             angles_deg=tuple(s.protocol.report_angles_deg), allow_uncorrected=opts[0],
-            seed=opts[1], **{"systematic": 0.0 if all(im.linear for im in imgs)
+            seed=opts[1], **{"systematic": 0.0 if all(is_raw(sh.path) for sh in s.illumination)
                              else ill.NONRAW_SYSTEMATIC,
                              **ctx.options["knobs"].get("illumination", {})})
         ctx.cache.store("illumination", key, prof)
