@@ -8,8 +8,9 @@ import lazy_loader as _lazy
 
 __getattr__, __dir__, __all__ = _lazy.attach(
     __name__,
-    submodules=["edges", "forward", "geometry", "indexing", "lateral", "likelihood", "points",
-                "posterior", "sampler", "start", "starfield", "summary"],
+    submodules=["circle", "edges", "forward", "geometry", "indexing", "lateral", "likelihood",
+                "planes", "points", "posterior", "sampler", "start", "starfield", "stepfit",
+                "summary", "tapeline"],
     submod_attrs={
         "geometry": [
             "ImageGeometry",
@@ -18,8 +19,17 @@ __getattr__, __dir__, __all__ = _lazy.attach(
             "line_frame_coords",
             "plane_arrays",
             "resample_line_frame",
+            "block_image",
+            "coarse_tape_line",
         ],
-        "edges": ["EdgeSet", "find_edges", "step_model"],
+        "circle": ["fit_circle", "refine_rim", "rim_level", "rim_points", "coarse_circle"],
+        "tapeline": ["LineBounds", "MidLine", "coarse_line", "refine_line", "line_range",
+                     "band_edges", "band_chunks", "fit_midline", "strip_energy"],
+        "planes": ["block_mean"],
+        "stepfit": ["StepFit", "fit_steps", "model_and_jacobian", "step_terms"],
+        "edges": ["EdgeSet", "Windows", "detect_transitions", "edge_windows", "find_edges",
+                  "fit_fixed", "fit_free", "gather_windows", "k_hints", "screen_edges",
+                  "step_model"],
         "posterior": [
             "ALPHA_BOUNDS",
             "CENTRE_PRIOR_PX",

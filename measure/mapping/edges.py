@@ -18,9 +18,9 @@ small error in the line's roll).
 smooth trend κ(s) over all edges and the edges refitted with it fixed (the same result
 with a much smaller variance of s0).
 
-The fits are damped Gauss–Newton (Levenberg–Marquardt) steps, batched over all edges.
-The 1σ of s0 comes from the fit's covariance scaled by its residuals (white noise
-assumed: JPEG's correlated noise makes it somewhat optimistic).
+The fits are damped Gauss–Newton (Levenberg–Marquardt) steps, batched over all edges
+(:mod:`measure.mapping.stepfit`). The 1σ of s0 comes from the fit's covariance scaled by
+its residuals (white noise assumed: JPEG's correlated noise makes it somewhat optimistic).
 
 Edges are first detected as extrema of the along-line derivative of the log profile
 (the mean over the middle of the tape's height), then each is fitted in a window reaching
@@ -29,25 +29,31 @@ mostly invalid (saturated, masked), reaches beyond the usable range (field stop,
 the fit fails or is implausible (blur, shift, uncertainty), or the levels of the two sides
 disagree with the black and white levels of the tape around it (an occluder, a stray
 object).
+
+The steps of :func:`find_edges`, in order: :func:`detect_transitions` (the profile's
+extrema), :func:`edge_windows` (half-way to the neighbours, inside the usable range),
+:func:`gather_windows` (each window's pixels), :func:`fit_free` (pass 1, everything free,
+then the smooth trends of κ and the blur), :func:`fit_fixed` (pass 2, κ and the blur held
+to their trends), :func:`screen_edges` (the reasons an edge is dropped) and
+:func:`k_hints`.
 """
 
 from __future__ import annotations
 
-import contextlib
 import warnings
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 from scipy import ndimage, signal
-from scipy.special import erf
 
 from measure.errors import TapeNotFound
 from measure.mapping.geometry import ImageGeometry, plane_arrays, resample_line_frame
+from measure.mapping.stepfit import fit_steps, step_model
 
-__all__ = ["EdgeSet", "find_edges", "step_model"]
+__all__ = ["EdgeSet", "Windows", "detect_transitions", "edge_windows", "find_edges",
+           "fit_fixed", "fit_free", "gather_windows", "k_hints", "screen_edges", "step_model"]
 
-_SQRT2 = np.sqrt(2.0)
-_SQRT2_PI = np.sqrt(2.0 / np.pi)
 _ROW_FRACTION = 0.8        # rows used: |t| ≤ this × the tape's half-height (away from borders)
 _PROFILE_FRACTION = 0.6    # rows averaged for detection
 _MIN_EDGES = 6             # fewer accepted edges than this: no tape
@@ -131,146 +137,6 @@ class EdgeSet:
 
 
 # --------------------------------------------------------------------------------------
-# the step model
-
-
-def _big_f(v, w):
-    """Antiderivative of erf(v/(√2 w)) in v."""
-    return v * erf(v / (_SQRT2 * w)) + _SQRT2_PI * w * np.exp(-0.5 * (v / w) ** 2)
-
-
-def step_model(u, w, footprint):
-    """Blurred unit step (−1 → +1) integrated over a pixel footprint.
-
-    Parameters
-    ----------
-    u : array_like
-        Signed distance of the pixel centre from the edge (sensor px).
-    w : float or array_like
-        Gaussian blur σ (sensor px), > 0.
-    footprint : float
-        Pixel footprint width A along u (sensor px), > 0.
-
-    Returns
-    -------
-    ndarray
-        ``(1/A)∫ erf(v/(√2 w)) dv`` over [u − A/2, u + A/2]; tends to erf(u/(√2 w)) as A → 0.
-
-    Examples
-    --------
-    >>> float(step_model(0.0, 0.7, 1.0)), round(float(step_model(10.0, 0.7, 1.0)), 12)
-    (0.0, 1.0)
-    """
-    u = np.asarray(u, dtype=float)
-    half = 0.5 * footprint
-    return (_big_f(u + half, w) - _big_f(u - half, w)) / footprint
-
-
-def _steps(u, w, foot):
-    """B(u), dB/du, dB/dw of :func:`step_model`, elementwise."""
-    half = 0.5 * foot
-    up, um = u + half, u - half
-    rw = 1.0 / (_SQRT2 * w)
-    ep, em = erf(up * rw), erf(um * rw)
-    gp, gm = np.exp(-0.5 * (up / w) ** 2), np.exp(-0.5 * (um / w) ** 2)
-    big_b = (up * ep - um * em + _SQRT2_PI * w * (gp - gm)) / foot
-    return big_b, (ep - em) / foot, _SQRT2_PI * (gp - gm) / foot
-
-
-def _model_and_jac(p, s, t, sc, hw, foot, s_prev, s_next, mult):
-    """Model and Jacobian, batched. ``p`` shape (E, 7): s0, λ, log w, a, b, g, κ; s, t
-    shape (E, n). The neighbouring edges (opposite polarity, at the fixed positions
-    ``s_prev``, ``s_next``, shape (E,)) are part of the model, so their blur tails inside
-    the window bias nothing. Returns model (E, n) and Jacobian (E, n, 7)."""
-    s0, lam, lw, a, b, g, kap = (p[:, k:k + 1] for k in range(7))
-    w = np.exp(lw)
-    bend = lam * t + kap * t * t
-    b0, d0, w0 = _steps(s - s0 - bend, w, foot)
-    # the neighbours: +1 and −1 far away; computed only where their tails reach the window
-    shape_ = b0.copy()
-    wsum = w0.copy()
-    near = hw < 4.5 * w[:, 0] + foot
-    if near.any():
-        wn_ = w[near]
-        bp, _dp, wp = _steps(s[near] - s_prev[near, None] - bend[near], wn_, foot)
-        bn, _dn, wn = _steps(s[near] - s_next[near, None] - bend[near], wn_, foot)
-        shape_[near] = b0[near] - bp - bn
-        wsum[near] = w0[near] - wp - wn
-    x = (s - sc[:, None]) / hw[:, None]
-    # the lens's falloff multiplies the pattern: levels × (1 + g·x), not levels + g·x (an
-    # additive slope would leave a V-shaped misfit that pulls s0 where the falloff is steep)
-    # (windows narrower than 4 plane pixels cannot tell the falloff's product term from the
-    # step, and take the additive slope: ``mult`` 0)
-    m = mult[:, None]
-    shade = 1.0 + m * g * x
-    pattern = a + b * shape_
-    model = pattern * shade + (1.0 - m) * g * x
-    cols = [-b * d0 * shade, -b * d0 * t * shade, b * wsum * w * shade, shade,
-            shape_ * shade, (m * pattern + 1.0 - m) * x, -b * d0 * t * t * shade]
-    return model, np.stack(cols, axis=-1)
-
-
-def _fit_batch(p0, s, t, z, wt, sc, hw, foot, s_prev, s_next, free, n_iter=30, mult=None):
-    """Levenberg–Marquardt over a batch of edges, for the parameters ``free`` (indices into
-    s0, λ, log w, a, b, g, κ; the others stay at ``p0``). Returns (p, cov, rss, dof, ok)
-    with ``cov`` over the free parameters."""
-    p = p0.copy()
-    mult = np.ones(p.shape[0]) if mult is None else mult
-    free = list(free)
-    n_par = len(free)
-    mu = np.full(p.shape[0], 1e-3)
-    model, jac = _model_and_jac(p, s, t, sc, hw, foot, s_prev, s_next, mult)
-    res = (z - model) * wt
-    cost = np.einsum("en,en->e", res, res)
-    eye = np.eye(n_par)
-    done = np.zeros(p.shape[0], dtype=bool)
-    for it in range(n_iter):
-        jw = jac[..., free] * wt[..., None]
-        jwt = jw.transpose(0, 2, 1)
-        jtj = jwt @ jw
-        jtr = (jwt @ res[..., None])[..., 0]
-        diag = np.einsum("epp->ep", jtj)
-        a_mat = jtj + mu[:, None, None] * (diag[:, :, None] * eye + 1e-12 * eye)
-        try:
-            dpf = np.linalg.solve(a_mat, jtr[..., None])[..., 0]
-        except np.linalg.LinAlgError:
-            dpf = np.zeros((p.shape[0], n_par))
-            for e in range(p.shape[0]):
-                dpf[e] = np.linalg.lstsq(a_mat[e], jtr[e], rcond=None)[0]
-        dp = np.zeros_like(p)
-        dp[:, free] = dpf
-        # keep the step sane: |Δs0| ≤ half the window, |Δ log w| ≤ 1
-        dp[:, 0] = np.clip(dp[:, 0], -0.5 * hw, 0.5 * hw)
-        dp[:, 2] = np.clip(dp[:, 2], -1.0, 1.0)
-        p_new = p + dp
-        m_new, j_new = _model_and_jac(p_new, s, t, sc, hw, foot, s_prev, s_next, mult)
-        r_new = (z - m_new) * wt
-        c_new = np.einsum("en,en->e", r_new, r_new)
-        better = np.isfinite(c_new) & (c_new <= cost)
-        p[better] = p_new[better]
-        model[better], jac[better], res[better] = m_new[better], j_new[better], r_new[better]
-        rel = (cost - c_new) / np.maximum(cost, 1e-300)
-        cost[better] = c_new[better]
-        mu = np.where(better, mu * 0.3, mu * 10.0)
-        mu = np.clip(mu, 1e-7, 1e7)
-        tiny = (np.abs(dp[:, 0]) < 1e-5) & (np.abs(dp[:, 2]) < 1e-4)
-        done |= tiny & (better | (np.abs(rel) < 1e-9))
-        if it > 1 and done.all():
-            break
-    jw = jac[..., free] * wt[..., None]
-    jtj = jw.transpose(0, 2, 1) @ jw
-    n_obs = (wt > 0).sum(axis=1)
-    dof = np.maximum(n_obs - n_par, 1)
-    cov = np.full_like(jtj, np.nan)
-    for e in range(p.shape[0]):
-        with contextlib.suppress(np.linalg.LinAlgError):
-            cov[e] = np.linalg.inv(jtj[e])
-    cov = cov * (cost / dof)[:, None, None]
-    ok = np.isfinite(cost) & np.all(np.isfinite(p), axis=1)
-    return p, cov, cost, dof, ok
-
-
-# --------------------------------------------------------------------------------------
 # detection
 
 
@@ -322,7 +188,7 @@ def _detect(prof, prof_a, prof_b, ds, step):
 
 
 # --------------------------------------------------------------------------------------
-# main
+# robust trends along the tape
 
 
 def _robust_trend(x, y, wgt, deg, n_iter=4):
@@ -382,6 +248,240 @@ def _running_median(x, half):
     return out
 
 
+# --------------------------------------------------------------------------------------
+# the steps of find_edges
+
+
+class Windows(NamedTuple):
+    """Pixels of every edge's window, padded to the largest (weight 0 on the padding):
+    along-line s, across-line t, value z and weight, each shape (E, n); and the fraction of
+    each window's pixels that are valid (E,)."""
+
+    s: np.ndarray
+    t: np.ndarray
+    z: np.ndarray
+    w: np.ndarray
+    frac: np.ndarray
+
+
+def detect_transitions(data_f, ok_f, plane, geometry: ImageGeometry, *, image: str):
+    """Candidate edges along the usable range: positions (sensor px) and polarities.
+
+    The profile (the mean over the middle of the tape's height, every half plane step) is
+    differentiated in log; its extrema above the noise are the transitions.
+
+    Raises
+    ------
+    TapeNotFound
+        Fewer than a handful of transitions.
+    """
+    step = float(plane.step_px)
+    ds = 0.5 * step
+    s_grid = np.arange(geometry.s_min_px, geometry.s_max_px + 1e-9, ds)
+    prof, prof_a, prof_b = _profile(data_f, ok_f, plane, geometry, s_grid)
+    pk, sign, _strength = _detect(prof, prof_a, prof_b, ds, step)
+    if pk.size < _MIN_EDGES:
+        raise TapeNotFound(image, f"only {pk.size} transitions along the tape line")
+    return s_grid[pk], sign
+
+
+def edge_windows(s_det, geometry: ImageGeometry, step: float):
+    """Each edge's window: half-width (half-way to the nearer neighbour), the tape's
+    half-height there, and whether the whole window lies in the usable range (and is at
+    least a plane step wide)."""
+    gaps = np.diff(s_det)
+    d_prev = np.concatenate([[np.inf], gaps])
+    d_next = np.concatenate([gaps, [np.inf]])
+    dmin = np.minimum(d_prev, d_next)
+    dmin[~np.isfinite(dmin)] = np.median(gaps)
+    hw = 0.5 * dmin
+    hh = geometry.halfheight_at(s_det)
+    inside = (s_det - hw >= geometry.s_min_px) & (s_det + hw <= geometry.s_max_px) & \
+        (hw >= 1.0 * step)
+    return hw, hh, inside
+
+
+def gather_windows(data, valid, plane, geometry: ImageGeometry, s_centre, halfw, hh,
+                   row_fraction: float) -> Windows:
+    """The valid pixels of each window |s − s_centre| ≤ halfw, |t| ≤ row_fraction·hh."""
+    step = float(plane.step_px)
+    h, w = data.shape
+    ox, oy = geometry.line_x_px, geometry.line_y_px
+    c, sn = np.cos(geometry.roll_rad), np.sin(geometry.roll_rad)
+    rows = []
+    for sc, hwi, hhi in zip(s_centre, halfw, hh, strict=True):
+        tmax = row_fraction * hhi
+        # bounding box in plane indices
+        cx_ = ox + c * sc
+        cy_ = oy + sn * sc
+        ext = hwi * abs(c) + tmax * abs(sn) + step
+        eyt = hwi * abs(sn) + tmax * abs(c) + step
+        j0 = max(0, int(np.floor((cx_ - ext - plane.x0_px) / step)))
+        j1 = min(w - 1, int(np.ceil((cx_ + ext - plane.x0_px) / step)))
+        i0 = max(0, int(np.floor((cy_ - eyt - plane.y0_px) / step)))
+        i1 = min(h - 1, int(np.ceil((cy_ + eyt - plane.y0_px) / step)))
+        if j1 < j0 or i1 < i0:
+            rows.append((np.zeros(0), np.zeros(0), np.zeros(0), 0))
+            continue
+        jj, ii = np.meshgrid(np.arange(j0, j1 + 1), np.arange(i0, i1 + 1))
+        x = plane.x0_px + step * jj
+        y = plane.y0_px + step * ii
+        dx, dy = x - ox, y - oy
+        sp = c * dx + sn * dy
+        tp = -sn * dx + c * dy
+        inwin = (np.abs(sp - sc) <= hwi) & (np.abs(tp) <= tmax)
+        n_all = int(inwin.sum())
+        ok = inwin & valid[i0:i1 + 1, j0:j1 + 1]
+        rows.append((sp[ok], tp[ok], data[i0:i1 + 1, j0:j1 + 1][ok].astype(float), n_all))
+    n_max = max(1, max(r[0].size for r in rows))
+    ne = len(rows)
+    S = np.zeros((ne, n_max))
+    T = np.zeros((ne, n_max))
+    Z = np.zeros((ne, n_max))
+    W = np.zeros((ne, n_max))
+    frac = np.zeros(ne)
+    for e, (sp, tp, zp, n_all) in enumerate(rows):
+        k = sp.size
+        S[e, :k], T[e, :k], Z[e, :k], W[e, :k] = sp, tp, zp, 1.0
+        S[e, k:] = s_centre[e]
+        frac[e] = k / n_all if n_all else 0.0
+    return Windows(S, T, Z, W, frac)
+
+
+def _normalised(win: Windows):
+    """The window values over each window's largest |value| (levels of order 1), the scale."""
+    scale = np.maximum(np.abs(win.z).max(1, initial=0.0), 1e-30)[:, None]
+    return win.z / scale, scale
+
+
+def _start(S, Z, W, sgn, sc, step):
+    """Start parameters: s0 at the window centre, a blur of ~0.4 plane steps, the levels
+    from the two halves' means (b given the detected polarity)."""
+    ne = S.shape[0]
+    p0 = np.zeros((ne, 7))
+    p0[:, 0] = sc
+    p0[:, 2] = np.log(max(0.8, 0.4 * step))
+    wsum = np.maximum(W.sum(1), 1)
+    left = (sc[:, None] > S) & (W > 0)
+    right = (sc[:, None] <= S) & (W > 0)
+    zl = np.where(left, Z, 0).sum(1) / np.maximum(left.sum(1), 1)
+    zr = np.where(right, Z, 0).sum(1) / np.maximum(right.sum(1), 1)
+    p0[:, 3] = (Z * W).sum(1) / wsum
+    p0[:, 4] = 0.5 * (zr - zl)
+    bad = np.sign(p0[:, 4]) != sgn
+    p0[bad, 4] = sgn[bad] * np.maximum(np.abs(p0[bad, 4]), 1e-6)
+    return p0
+
+
+def fit_free(win: Windows, s_det, sign, hw, step: float):
+    """Pass 1: every parameter free; then the smooth trends of κ and the blur along the tape.
+
+    Returns ``(p1, good1, kappa, log_w)``: the pass-1 parameters (E, 7), which fits are
+    sound, and κ and log w per edge from robust polynomial trends over the sound ones
+    (the small squares near the rim, where blur and amplitude trade off, get the blur of
+    their neighbours).
+    """
+    Zn, _scale = _normalised(win)
+    p0 = _start(win.s, Zn, win.w, sign, s_det, step)
+    s_prev, s_next = _neighbours(s_det, sign)
+    mult = (hw >= 4.0 * step).astype(float)
+    p1, cov1, _rss1, _dof1, ok1 = fit_steps(p0, win.s, win.t, Zn, win.w, s_det, hw, step,
+                                            s_prev, s_next, free=range(7), mult=mult)
+    sig_k = np.sqrt(np.abs(cov1[:, 6, 6]))
+    sig_w = np.sqrt(np.abs(cov1[:, 2, 2]))
+    good1 = ok1 & (win.frac >= 0.8) & (np.abs(p1[:, 0] - s_det) < 0.5 * hw) & \
+        np.isfinite(sig_k) & (sig_k > 0) & np.isfinite(sig_w) & (sig_w > 0) & \
+        (p1[:, 2] > np.log(0.05)) & (p1[:, 2] < np.log(hw))
+    kap_all = np.zeros(s_det.size)
+    lw_all = np.full(s_det.size, np.log(max(0.8, 0.4 * step)))
+    if good1.sum() >= 8:
+        deg = min(5, max(1, int(good1.sum()) // 8))
+        sg = p1[good1, 0]
+        o = np.argsort(sg)
+        kap = _robust_trend(sg, p1[good1, 6], 1.0 / sig_k[good1] ** 2, deg=deg)
+        lwt = _robust_trend(sg, p1[good1, 2], 1.0 / sig_w[good1] ** 2, deg=deg)
+        kap_all = np.interp(s_det, sg[o], kap[o])
+        lw_all = np.interp(s_det, sg[o], lwt[o])
+    return p1, good1, kap_all, lw_all
+
+
+def fit_fixed(win: Windows, s_c, sign, hw, step: float, p1, good1, kappa, log_w):
+    """Pass 2, on windows re-centred on the pass-1 positions ``s_c``: κ and the blur held to
+    their trends, the position, λ, the levels and the falloff free.
+
+    Returns ``(p2, sigma_s0, rss, scale)``: parameters (E, 7) (levels normalised by
+    ``scale`` (E, 1)), the 1σ of s0 and the residual sum of squares.
+    """
+    Zn, scale = _normalised(win)
+    p0 = _start(win.s, Zn, win.w, sign, s_c, step)
+    p0[good1, :6] = p1[good1, :6]
+    # (a start only: the shading slope refers to the old window centre)
+    p0[:, 2] = log_w
+    p0[:, 6] = kappa
+    s_prev, s_next = _neighbours(s_c, sign)
+    mult = (hw >= 4.0 * step).astype(float)
+    p2, cov2, rss2, _dof2, ok2 = fit_steps(p0, win.s, win.t, Zn, win.w, s_c, hw, step,
+                                           s_prev, s_next, free=(0, 1, 3, 4, 5), mult=mult)
+    return p2, np.sqrt(np.abs(cov2[:, 0, 0])), rss2, scale, ok2
+
+
+def _level_outliers(s0, lv_lo, lv_hi, cand):
+    """Edges whose levels are unlike the tape's squares around them (an occluder): the
+    dark/bright ratio off its running median, or the log bright level off its running
+    line (the bright level follows the lens's falloff, slowly; the dark one is too noisy)."""
+    idx = np.nonzero(cand)[0]
+    half = 4
+    q_db = lv_lo[idx] / np.maximum(lv_hi[idx], 1e-30)
+    lh = np.log(np.maximum(lv_hi[idx], 1e-30))
+    off = np.zeros(s0.size, bool)
+    dq = q_db - _running_median(q_db, half)
+    dl = lh - _running_line(s0[idx], lh, half)
+    tol_q = max(_RATIO_TOL, 5 * 1.4826 * float(np.median(np.abs(dq))))
+    tol_l = max(_LEVEL_TOL_LOG, 5 * 1.4826 * float(np.median(np.abs(dl))))
+    off[idx] = (np.abs(dq) > tol_q) | (np.abs(dl) > tol_l)
+    return off
+
+
+def screen_edges(*, ok, frac, n_obs, s0, s_c, hw, s_lo, s_hi, b, sign, wfit, sig, contrast,
+                 lv_lo, lv_hi) -> np.ndarray:
+    """Why each fitted edge is dropped ("" where it is kept), first reason only."""
+    reasons = np.full(s0.size, "", dtype=object)
+
+    def flag(mask, why):
+        m = mask & (reasons == "")
+        reasons[m] = why
+
+    flag(~ok, "fit failed")
+    flag(frac < 0.8, "window mostly invalid (saturated or masked)")
+    flag(n_obs < 10, "too few pixels")
+    flag(np.abs(s0 - s_c) > 0.5 * hw, "fit left its window")
+    flag((s0 < s_lo) | (s0 > s_hi), "outside the usable range")
+    flag(np.sign(b) != sign, "polarity flipped")
+    flag(~((wfit > 0.05) & (wfit < 0.8 * hw)), "implausible blur")
+    flag(~(np.isfinite(sig) & (sig < _MAX_SIGMA_PX)), "uncertain")
+    flag(~(contrast > 0.05), "low contrast")
+    cand = reasons == ""
+    if cand.sum() >= 5:
+        flag(_level_outliers(s0, lv_lo, lv_hi, cand),
+             "levels unlike the tape's squares (occluded?)")
+        # a tape edge fits about as well as its neighbours; a boundary of some other object
+        # next to a square (a board, a cable) fits the step model far worse
+        idx = np.nonzero(reasons == "")[0]
+        if idx.size >= 5:
+            bad = np.zeros(s0.size, bool)
+            bad[idx] = sig[idx] > _SIGMA_RATIO * _running_median(sig[idx], 4)
+            flag(bad, "fits far worse than its neighbours")
+    return reasons
+
+
+def k_hints(s_out) -> np.ndarray:
+    """Consecutive edge count from the first edge, gaps counted in the local spacing."""
+    gaps = np.diff(s_out)
+    loc = np.array([np.median(gaps[max(0, i - 3): i + 4]) for i in range(gaps.size)])
+    steps = np.maximum(1, np.round(gaps / np.maximum(loc, 1e-9))).astype(int)
+    return np.concatenate([[0], np.cumsum(steps)])
+
+
 def find_edges(plane, geometry: ImageGeometry, *, image: str = "mapping/m00.jpg",
                channel: str = "green", row_fraction: float = _ROW_FRACTION) -> EdgeSet:
     """Every black/white transition along the tape, to a fraction of a pixel.
@@ -392,7 +492,7 @@ def find_edges(plane, geometry: ImageGeometry, *, image: str = "mapping/m00.jpg"
         The linear plane the geometry was found on (or another channel of the same frame):
         ``data`` (H, W) float, ``valid`` or None, ``x0_px``, ``y0_px``, ``step_px``.
     geometry : ImageGeometry
-        From :func:`measure.geometry.find_geometry`.
+        From :func:`measure.mapping.geometry.find_geometry`.
     image, channel : str
         Names carried into the result and the messages.
     row_fraction : float
@@ -417,217 +517,46 @@ def find_edges(plane, geometry: ImageGeometry, *, image: str = "mapping/m00.jpg"
     all_valid = bool(valid.all())
     data_f = data if all_valid else np.nan_to_num(data, nan=0.0)
     ok_f = None if all_valid else valid.astype(np.float32)
-    roll = geometry.roll_rad
-    ox, oy = geometry.line_x_px, geometry.line_y_px
     s_lo, s_hi = geometry.s_min_px, geometry.s_max_px
     if not (np.isfinite(s_lo) and np.isfinite(s_hi) and s_hi > s_lo):
         raise TapeNotFound(image, "no usable range along the tape line")
-
-    # ---- detection on the profile
-    ds = 0.5 * step
-    s_grid = np.arange(s_lo, s_hi + 1e-9, ds)
-    prof, prof_a, prof_b = _profile(data_f, ok_f, plane, geometry, s_grid)
-    pk, sign, _strength = _detect(prof, prof_a, prof_b, ds, step)
-    if pk.size < _MIN_EDGES:
-        raise TapeNotFound(image, f"only {pk.size} transitions along the tape line")
-    s_det = s_grid[pk]
-    # neighbour spacing and symmetric window half-widths
-    gaps = np.diff(s_det)
-    d_prev = np.concatenate([[np.inf], gaps])
-    d_next = np.concatenate([gaps, [np.inf]])
-    dmin = np.minimum(d_prev, d_next)
-    dmin[~np.isfinite(dmin)] = np.median(gaps)
-    hw = 0.5 * dmin
-    hh = geometry.halfheight_at(s_det)
-
-    rejected_s: list[float] = []
-    rejected_why: list[str] = []
-
-    def reject(mask, why):
-        for v in s_det_now[mask]:
-            rejected_s.append(float(v))
-            rejected_why.append(why)
-
-    # inside the usable range with the whole window
-    inside = (s_det - hw >= s_lo) & (s_det + hw <= s_hi) & (hw >= 1.0 * step)
-    s_det_now = s_det
-    reject(~inside, "window outside the usable range or too narrow")
+    s_det, sign = detect_transitions(data_f, ok_f, plane, geometry, image=image)
+    hw, hh, inside = edge_windows(s_det, geometry, step)
+    rejected_s = [float(v) for v in s_det[~inside]]
+    rejected_why = ["window outside the usable range or too narrow"] * len(rejected_s)
     s_det, sign, hw, hh = s_det[inside], sign[inside], hw[inside], hh[inside]
     if s_det.size < _MIN_EDGES:
         raise TapeNotFound(image, f"only {s_det.size} transitions inside the usable range")
 
-    h, w = data.shape
-    c, sn = np.cos(roll), np.sin(roll)
-    foot = step
-
-    def gather(s_centre, halfw):
-        """Pixels of each window: arrays (E, n) of s, t, z, weight (0 = padding)."""
-        rows = []
-        for sc, hwi, hhi in zip(s_centre, halfw, hh, strict=True):
-            tmax = row_fraction * hhi
-            # bounding box in plane indices
-            cx_ = ox + c * sc
-            cy_ = oy + sn * sc
-            ext = hwi * abs(c) + tmax * abs(sn) + step
-            eyt = hwi * abs(sn) + tmax * abs(c) + step
-            j0 = max(0, int(np.floor((cx_ - ext - plane.x0_px) / step)))
-            j1 = min(w - 1, int(np.ceil((cx_ + ext - plane.x0_px) / step)))
-            i0 = max(0, int(np.floor((cy_ - eyt - plane.y0_px) / step)))
-            i1 = min(h - 1, int(np.ceil((cy_ + eyt - plane.y0_px) / step)))
-            if j1 < j0 or i1 < i0:
-                rows.append((np.zeros(0), np.zeros(0), np.zeros(0), 0))
-                continue
-            jj, ii = np.meshgrid(np.arange(j0, j1 + 1), np.arange(i0, i1 + 1))
-            x = plane.x0_px + step * jj
-            y = plane.y0_px + step * ii
-            dx, dy = x - ox, y - oy
-            sp = c * dx + sn * dy
-            tp = -sn * dx + c * dy
-            inwin = (np.abs(sp - sc) <= hwi) & (np.abs(tp) <= tmax)
-            n_all = int(inwin.sum())
-            ok = inwin & valid[i0:i1 + 1, j0:j1 + 1]
-            rows.append((sp[ok], tp[ok], data[i0:i1 + 1, j0:j1 + 1][ok].astype(float), n_all))
-        n_max = max(1, max(r[0].size for r in rows))
-        ne = len(rows)
-        S = np.zeros((ne, n_max))
-        T = np.zeros((ne, n_max))
-        Z = np.zeros((ne, n_max))
-        W = np.zeros((ne, n_max))
-        frac = np.zeros(ne)
-        for e, (sp, tp, zp, n_all) in enumerate(rows):
-            k = sp.size
-            S[e, :k], T[e, :k], Z[e, :k], W[e, :k] = sp, tp, zp, 1.0
-            S[e, k:] = s_centre[e]
-            frac[e] = k / n_all if n_all else 0.0
-        return S, T, Z, W, frac
-
-    def start(S, Z, W, sgn, sc):
-        ne = S.shape[0]
-        p0 = np.zeros((ne, 7))
-        p0[:, 0] = sc
-        p0[:, 2] = np.log(max(0.8, 0.4 * step))
-        wsum = np.maximum(W.sum(1), 1)
-        left = (sc[:, None] > S) & (W > 0)
-        right = (sc[:, None] <= S) & (W > 0)
-        zl = np.where(left, Z, 0).sum(1) / np.maximum(left.sum(1), 1)
-        zr = np.where(right, Z, 0).sum(1) / np.maximum(right.sum(1), 1)
-        p0[:, 3] = (Z * W).sum(1) / wsum
-        p0[:, 4] = 0.5 * (zr - zl)
-        bad = np.sign(p0[:, 4]) != sgn
-        p0[bad, 4] = sgn[bad] * np.maximum(np.abs(p0[bad, 4]), 1e-6)
-        return p0
-
-    # ---- pass 1: everything free
-    S, T, Z, W, frac = gather(s_det, hw)
-    scale = np.maximum(np.abs(Z).max(1, initial=0.0), 1e-30)[:, None]   # normalise levels
-    Zn = Z / scale
-    p0 = start(S, Zn, W, sign, s_det)
-    s_prev, s_next = _neighbours(s_det, sign)
-    mult = (hw >= 4.0 * step).astype(float)
-    p1, cov1, _rss1, _dof1, ok1 = _fit_batch(p0, S, T, Zn, W, s_det, hw, foot, s_prev, s_next,
-                                             free=range(7), mult=mult)
-    sig_k = np.sqrt(np.abs(cov1[:, 6, 6]))
-    sig_w = np.sqrt(np.abs(cov1[:, 2, 2]))
-    good1 = ok1 & (frac >= 0.8) & (np.abs(p1[:, 0] - s_det) < 0.5 * hw) & \
-        np.isfinite(sig_k) & (sig_k > 0) & np.isfinite(sig_w) & (sig_w > 0) & \
-        (p1[:, 2] > np.log(0.05)) & (p1[:, 2] < np.log(hw))
-    # κ and the blur change smoothly along the tape: robust trends over all edges, then
-    # fixed in pass 2 (the position's variance drops; the small squares near the rim,
-    # where blur and amplitude trade off, get the blur of their neighbours)
-    kap_all = np.zeros(s_det.size)
-    lw_all = np.full(s_det.size, np.log(max(0.8, 0.4 * step)))
-    if good1.sum() >= 8:
-        deg = min(5, max(1, int(good1.sum()) // 8))
-        sg = p1[good1, 0]
-        o = np.argsort(sg)
-        kap = _robust_trend(sg, p1[good1, 6], 1.0 / sig_k[good1] ** 2, deg=deg)
-        lwt = _robust_trend(sg, p1[good1, 2], 1.0 / sig_w[good1] ** 2, deg=deg)
-        kap_all = np.interp(s_det, sg[o], kap[o])
-        lw_all = np.interp(s_det, sg[o], lwt[o])
-
-    # ---- pass 2: windows re-centred on the pass-1 positions, κ and w fixed to their trends
+    win = gather_windows(data, valid, plane, geometry, s_det, hw, hh, row_fraction)
+    p1, good1, kappa, log_w = fit_free(win, s_det, sign, hw, step)
     s_c = np.where(good1, p1[:, 0], s_det)
-    S, T, Z, W, frac = gather(s_c, hw)
-    scale = np.maximum(np.abs(Z).max(1, initial=0.0), 1e-30)[:, None]
-    Zn = Z / scale
-    p0 = start(S, Zn, W, sign, s_c)
-    p0[good1, :6] = p1[good1, :6]
-    # (a start only: the shading slope refers to the old window centre)
-    p0[:, 2] = lw_all
-    p0[:, 6] = kap_all
-    s_prev, s_next = _neighbours(s_c, sign)
-    p2, cov2, rss2, _dof2, ok2 = _fit_batch(p0, S, T, Zn, W, s_c, hw, foot, s_prev, s_next,
-                                            free=(0, 1, 3, 4, 5), mult=mult)
+    win = gather_windows(data, valid, plane, geometry, s_c, hw, hh, row_fraction)
+    p2, sig, rss2, scale, ok2 = fit_fixed(win, s_c, sign, hw, step, p1, good1, kappa, log_w)
+
     s0 = p2[:, 0]
-    sig = np.sqrt(np.abs(cov2[:, 0, 0]))
     wfit = np.exp(p2[:, 2])
     a_, b_ = p2[:, 3] * scale[:, 0], p2[:, 4] * scale[:, 0]
     lv_lo, lv_hi = a_ - np.abs(b_), a_ + np.abs(b_)
-    n_obs = (W > 0).sum(1)
+    n_obs = (win.w > 0).sum(1)
     rms_rel = np.sqrt(rss2 / np.maximum(n_obs, 1)) / np.maximum(np.abs(p2[:, 4]), 1e-30) / 2
     with np.errstate(invalid="ignore", divide="ignore"):
         contrast = (lv_hi - lv_lo) / (lv_hi + lv_lo)
-
-    reasons = np.full(s0.size, "", dtype=object)
-    s_det_now = s_c
-
-    def flag(mask, why):
-        m = mask & (reasons == "")
-        reasons[m] = why
-
-    flag(~ok2, "fit failed")
-    flag(frac < 0.8, "window mostly invalid (saturated or masked)")
-    flag(n_obs < 10, "too few pixels")
-    flag(np.abs(s0 - s_c) > 0.5 * hw, "fit left its window")
-    flag((s0 < s_lo) | (s0 > s_hi), "outside the usable range")
-    flag(np.sign(b_) != sign, "polarity flipped")
-    flag(~((wfit > 0.05) & (wfit < 0.8 * hw)), "implausible blur")
-    flag(~(np.isfinite(sig) & (sig < _MAX_SIGMA_PX)), "uncertain")
-    flag(~(contrast > 0.05), "low contrast")
-    # levels consistent with the tape's black and white around it
-    cand = reasons == ""
-    if cand.sum() >= 5:
-        # dark/bright does not change with the lens's falloff; the bright level does, slowly
-        # (the dark level alone is too noisy to judge: it is near zero)
-        idx = np.nonzero(cand)[0]
-        half = 4
-        q_db = lv_lo[idx] / np.maximum(lv_hi[idx], 1e-30)
-        lh = np.log(np.maximum(lv_hi[idx], 1e-30))
-        off = np.zeros(s0.size, bool)
-        dq = q_db - _running_median(q_db, half)
-        dl = lh - _running_line(s0[idx], lh, half)
-        tol_q = max(_RATIO_TOL, 5 * 1.4826 * float(np.median(np.abs(dq))))
-        tol_l = max(_LEVEL_TOL_LOG, 5 * 1.4826 * float(np.median(np.abs(dl))))
-        off[idx] = (np.abs(dq) > tol_q) | (np.abs(dl) > tol_l)
-        flag(off, "levels unlike the tape's squares (occluded?)")
-        # a tape edge fits about as well as its neighbours; a boundary of some other object
-        # next to a square (a board, a cable) fits the step model far worse
-        cand = reasons == ""
-        idx = np.nonzero(cand)[0]
-        if idx.size >= 5:
-            sig_tr = _running_median(sig[idx], 4)
-            bad = np.zeros(s0.size, bool)
-            bad[idx] = sig[idx] > _SIGMA_RATIO * sig_tr
-            flag(bad, "fits far worse than its neighbours")
+    reasons = screen_edges(ok=ok2, frac=win.frac, n_obs=n_obs, s0=s0, s_c=s_c, hw=hw,
+                           s_lo=s_lo, s_hi=s_hi, b=b_, sign=sign, wfit=wfit, sig=sig,
+                           contrast=contrast, lv_lo=lv_lo, lv_hi=lv_hi)
     keep = reasons == ""
-    for v, why in zip(s0[~keep], reasons[~keep], strict=True):
-        rejected_s.append(float(v))
-        rejected_why.append(str(why))
+    rejected_s += [float(v) for v in s0[~keep]]
+    rejected_why += [str(why) for why in reasons[~keep]]
     if keep.sum() < _MIN_EDGES:
         raise TapeNotFound(image, f"only {int(keep.sum())} edges could be measured")
-    order = np.argsort(s0[keep])
-    sel = np.nonzero(keep)[0][order]
-    s_out = s0[sel]
-    # k hint: gaps in units of the local spacing
-    gaps = np.diff(s_out)
-    loc = np.array([np.median(gaps[max(0, i - 3): i + 4]) for i in range(gaps.size)])
-    steps = np.maximum(1, np.round(gaps / np.maximum(loc, 1e-9))).astype(int)
-    k_hint = np.concatenate([[0], np.cumsum(steps)])
+    sel = np.nonzero(keep)[0][np.argsort(s0[keep])]
     return EdgeSet(
-        image=image, channel=channel, origin_x_px=float(ox), origin_y_px=float(oy),
-        roll_rad=float(roll), s_px=s_out, sigma_px=sig[sel],
-        polarity=np.sign(b_[sel]).astype(int), contrast=contrast[sel], width_px=wfit[sel],
-        kappa_per_px=kap_all[sel], level_dark=lv_lo[sel], level_bright=lv_hi[sel],
-        rms_residual=rms_rel[sel], n_pixels=n_obs[sel].astype(int), k_hint=k_hint,
+        image=image, channel=channel, origin_x_px=float(geometry.line_x_px),
+        origin_y_px=float(geometry.line_y_px), roll_rad=float(geometry.roll_rad),
+        s_px=s0[sel], sigma_px=sig[sel], polarity=np.sign(b_[sel]).astype(int),
+        contrast=contrast[sel], width_px=wfit[sel], kappa_per_px=kappa[sel],
+        level_dark=lv_lo[sel], level_bright=lv_hi[sel], rms_residual=rms_rel[sel],
+        n_pixels=n_obs[sel].astype(int), k_hint=k_hints(s0[sel]),
         rejected_s_px=np.asarray(rejected_s), rejected_reason=tuple(rejected_why),
         tape_halfheight_px=float(geometry.tape_halfheight_px))

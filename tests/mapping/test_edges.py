@@ -249,3 +249,48 @@ def test_row_fraction_knob(frames):
     assert np.median(thin.sigma_px) > np.median(full.sigma_px)  # fewer pixels per edge
     with pytest.raises(ValueError, match="row_fraction"):
         find_edges(pl, g, row_fraction=1.5)
+
+
+# ---- the steps on their own (measure.mapping.stepfit, the screening, the k hints)
+
+
+def test_fit_steps_recovers_a_modelled_edge():
+    from measure.mapping.stepfit import fit_steps, model_and_jacobian
+    rng = np.random.default_rng(3)
+    s, t = np.meshgrid(np.arange(-6.0, 6.01), np.arange(-4.0, 4.01))
+    s, t = s.ravel()[None, :] + 100.0, t.ravel()[None, :]
+    truth = np.array([[100.37, 0.01, np.log(0.9), 0.5, 0.4, 0.02, 0.003]])
+    args = (np.array([100.0]), np.array([6.0]), 1.0, np.array([-1e9]), np.array([1e9]))
+    z, _j = model_and_jacobian(truth, s, t, *args, np.ones(1))
+    z = z + rng.normal(0, 0.002, z.shape)
+    p0 = np.array([[100.0, 0.0, np.log(0.8), 0.5, 0.3, 0.0, 0.0]])
+    fit = fit_steps(p0, s, t, z, np.ones_like(z), args[0], args[1], args[2], args[3], args[4],
+                    free=range(7))
+    sigma = math.sqrt(fit.cov[0, 0, 0])
+    assert fit.ok[0] and abs(fit.p[0, 0] - 100.37) < 4 * sigma and sigma < 0.01
+
+
+def test_k_hints_count_across_gaps():
+    from measure.mapping.edges import k_hints
+    s = np.r_[np.arange(0, 50, 5.0), np.arange(65, 100, 5.0)]   # three edges missing
+    assert k_hints(s).tolist() == [*range(10), *range(13, 20)]
+
+
+def test_screen_edges_gives_the_first_reason():
+    from measure.mapping.edges import screen_edges
+    n = 12
+    s0 = np.arange(n) * 10.0
+    kw = dict(ok=np.ones(n, bool), frac=np.ones(n), n_obs=np.full(n, 50), s0=s0, s_c=s0,
+              hw=np.full(n, 5.0), s_lo=-1.0, s_hi=200.0, b=np.ones(n), sign=np.ones(n),
+              wfit=np.full(n, 0.8), sig=np.full(n, 0.01), contrast=np.full(n, 0.8),
+              lv_lo=np.full(n, 0.1), lv_hi=np.full(n, 0.9))
+    assert (screen_edges(**kw) == "").all()
+    kw["frac"] = kw["frac"].copy()
+    kw["frac"][2] = 0.5
+    kw["sig"] = kw["sig"].copy()
+    kw["sig"][2] = kw["sig"][7] = 0.2                         # 20× its neighbours
+    kw["lv_lo"] = kw["lv_lo"].copy()
+    kw["lv_lo"][5] = 0.6                                      # dark side too bright: occluded
+    why = screen_edges(**kw)
+    assert why[2].startswith("window mostly invalid") and why[7].startswith("fits far worse")
+    assert why[5].startswith("levels unlike") and (why[[0, 1, 3, 4, 6, 8, 9, 10, 11]] == "").all()

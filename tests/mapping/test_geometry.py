@@ -134,3 +134,40 @@ def test_blank_and_tapeless_pictures_raise():
     nan = Plane(np.full((200, 300), np.nan, np.float32), None)
     with pytest.raises(TapeNotFound):
         find_geometry(nan, width_px=300, height_px=200)
+
+
+# ---- the steps on their own (measure.mapping.circle, measure.mapping.tapeline)
+
+
+def test_fit_circle_rejects_points_inside_the_rim():
+    from measure.mapping.circle import fit_circle
+    rng = np.random.default_rng(4)
+    a = rng.uniform(0, 2 * np.pi, 200)
+    x, y = 310.4 + 250 * np.cos(a), 205.9 + 250 * np.sin(a)
+    x, y = x + rng.normal(0, 0.2, a.size), y + rng.normal(0, 0.2, a.size)
+    x[:20], y[:20] = x[:20] - 30 * np.cos(a[:20]), y[:20] - 30 * np.sin(a[:20])  # dark objects
+    cx, cy, r, used, rms = fit_circle(x, y)
+    assert abs(cx - 310.4) < 0.1 and abs(cy - 205.9) < 0.1 and abs(r - 250) < 0.1
+    assert not used[:20].any() and used[20:].all() and rms < 0.3
+
+
+def test_band_edges_and_midline():
+    from measure.mapping.tapeline import band_edges, fit_midline
+    t = np.arange(-40, 40.01, 0.5)
+    p = np.where(np.abs(t - 3.2) < 9.0, 1.0, 0.05) + 0.0
+    lo, hi, peak = band_edges(p, t, 0.0)
+    assert abs(0.5 * (lo + hi) - 3.2) < 0.3 and abs(0.5 * (hi - lo) - 9.0) < 0.6 and peak > 0.9
+    cs = np.linspace(-500, 500, 20)
+    ct = 1.5 + 0.002 * cs
+    ct[3] += 5.0                                              # one chunk off the band
+    slope, offset, used, rms = fit_midline(cs, ct, np.ones(cs.size), 1.0)
+    assert abs(slope - 0.002) < 1e-9 and abs(offset - 1.5) < 1e-6 and not used[3] and rms < 1e-6
+
+
+def test_line_range_inside_frame_and_circle():
+    from measure.mapping.tapeline import LineBounds
+    b = LineBounds(1000, 600, (500.0, 300.0, 280.0), margin_rim=4.0, margin_frame=2.0)
+    lo, hi = b.range(500.0, 300.0, 0.0)
+    assert (lo, hi) == pytest.approx((-276.0, 276.0))
+    lo, hi = LineBounds(1000, 600, (np.nan,) * 3, 4.0, 2.0).range(500.0, 300.0, 0.0)
+    assert (lo, hi) == pytest.approx((-498.5, 497.5))  # 2 px inside the pixel border
