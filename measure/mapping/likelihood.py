@@ -21,13 +21,20 @@ import numpy as np
 from measure.mapping.forward import ALPHA_BOUNDS, Geometry, signed_theta
 from measure.model import radius
 
-__all__ = ["LOG_NOISE_PRIOR_SD", "OUTLIER_FRACTION", "OUTLIER_WIDTH_SQUARES", "EdgeLikelihood",
-           "Nuisances"]
+__all__ = ["LOG_NOISE_PRIOR_SD", "OUTLIER_FRACTION", "OUTLIER_WIDTH_SQUARES", "STOP_FLOOR_PX",
+           "EdgeLikelihood", "Nuisances", "near_stop_sigma"]
 
 LOG_NOISE_PRIOR_SD = 2.0           # log λ ~ N(0, 2²): λ = 1 when sigma_px is honest
 OUTLIER_FRACTION = 0.02            # prior probability that an indexed edge is stray
 OUTLIER_WIDTH_SQUARES = 0.6        # a stray edge lies anywhere within ±0.3 square of its slot
 _N_EM = 0                          # EM refinements of the outlier weights per evaluation
+#: Edges next to the picture's end (the field stop) carry a bias their noise does not state:
+#: the stop's blurred edge darkens one side of the last squares and pulls them inward
+#: (rendered pictures, stop at 95°: 0.03 px at 17 px from the stop, 0.008 px at 40 px,
+#: against a stated σ of 0.005 px). Where the pupil offset is sampled (the rim's edges fix
+#: it) their σ gets this floor, fading over the scale from the end.
+STOP_FLOOR_PX = 0.03
+STOP_FLOOR_SCALE_PX = 15.0
 
 
 @dataclass(frozen=True)
@@ -49,6 +56,20 @@ class Nuisances:
     def names(self) -> tuple[str, ...]:
         return ((("pupil_offset_mm",) if self.pupil_prior_mm is not None else ())
                 + (("square_scale",) if self.scale_sd is not None else ()))
+
+
+def near_stop_sigma(s_px, sigma_px, extent) -> np.ndarray:
+    """``sigma_px`` with the floor :data:`STOP_FLOOR_PX` added in quadrature near the
+    picture's ends ``extent = (s_lo, s_hi)`` (the EdgeSet's s coordinates)."""
+    s_px, sigma_px = np.asarray(s_px, float), np.asarray(sigma_px, float)
+    if extent is None:
+        return sigma_px
+    dist = np.minimum(s_px - extent[0], extent[1] - s_px)
+    with np.errstate(over="ignore", invalid="ignore"):
+        floor = STOP_FLOOR_PX * np.exp(-np.clip(dist - STOP_FLOOR_SCALE_PX, 0, None)
+                                       / STOP_FLOOR_SCALE_PX)
+    floor = np.where(np.isfinite(floor), floor, 0.0)
+    return np.sqrt(sigma_px**2 + floor**2)
 
 
 class EdgeLikelihood:

@@ -60,6 +60,7 @@ from measure.mapping.likelihood import (
     OUTLIER_FRACTION,
     OUTLIER_WIDTH_SQUARES,
     EdgeLikelihood,
+    near_stop_sigma,
 )
 from measure.mapping.rig import RigPriors, nuisances
 from measure.mapping.sampler import MIN_TAU_MULTIPLE, run_sampler
@@ -67,6 +68,7 @@ from measure.mapping.start import least_squares_start, stray_widths
 from measure.mapping.summary import (
     MAX_RMS_SQUARES,
     MappingPosterior,
+    convolve_pupil_systematic,
     convolve_scale,
     draw_samples,
     edges_table,
@@ -91,7 +93,10 @@ CENTRE_PRIOR_PX = 10.0             # s_c ~ N(0, 10²): the origin is near the im
 #: the posterior alone covered the truth in 95 % intervals for 82 % (f) and 84 % (α) of
 #: them; edge positions on real pixels carry PSF-, JPEG- and footprint-dependent biases of
 #: a few thousandths of a pixel that the per-edge noise does not describe.
-IMAGE_SYSTEMATIC = (4.9e-5, 2.3e-4)
+#: The third term: the pupil offset's (mm), where it is sampled: the rms error of d on the
+#: rendered tape pictures of benchmarks/bench_pupil.py (offsets −15…+15 mm, three pans);
+#: the stop's blur pulls the rim's last edges inward, which reads as a smaller offset.
+IMAGE_SYSTEMATIC = (4.9e-5, 2.3e-4, 0.5)
 
 
 # ----------------------------------------------------------------------------- public API
@@ -114,10 +119,13 @@ def _validate(pixel_pitch_mm, table_radius_mm, square_deg, pupil_offset_mm, rota
 
 
 
-def _stack(per):
-    """All indexed edges as one problem: positions, sigmas, labels, image index."""
+def _stack(per, extents=None):
+    """All indexed edges as one problem: positions, sigmas, labels, image index (with
+    ``extents``, the sigmas of edges next to the picture's ends get their floor)."""
+    extents = extents or [None] * len(per)
     y = np.concatenate([p["s"][p["ok"]] for p in per])
-    sig = np.concatenate([p["sg"][p["ok"]] for p in per])
+    sig = np.concatenate([near_stop_sigma(p["s"][p["ok"]], p["sg"][p["ok"]], ext)
+                          for p, ext in zip(per, extents, strict=True)])
     kk = np.concatenate([p["k"][p["ok"]] for p in per])
     img = np.concatenate([np.full(int(p["ok"].sum()), j) for j, p in enumerate(per)])
     return y, sig, kk, img
@@ -179,8 +187,10 @@ def fit_mapping(edge_sets: Sequence[Any], *, pixel_pitch_mm: float, table_radius
         reach is the largest field angle of these ends under the fitted model (the
         picture's own reach, not that of the last edge found) unless ``field_reach_deg``
         is given too.
-    systematic : (float, float)
-        Type-B standard uncertainties (relative in f, absolute in α) convolved into the
+    systematic : (float, float[, float])
+        Type-B standard uncertainties (relative in f, absolute in α[, the pupil offset in
+        mm where it is sampled, carried into α and f along their posterior correlation
+        with it]) convolved into the
         posterior draws: what the edges of real pictures carry beyond their noise (see
         :data:`IMAGE_SYSTEMATIC`). The pipeline passes that; edge lists drawn from the model
         itself have none (the default).
@@ -229,6 +239,8 @@ def fit_mapping(edge_sets: Sequence[Any], *, pixel_pitch_mm: float, table_radius
     rig_p = rig if rig is not None else RigPriors()
     n_panned = len({p["pan"] for p in per if p["pan"] is not None})
     nuis = nuisances(rig_p, pupil_offset_mm, table_radius_mm, sample_scale=n_panned >= 2)
+    if nuis.pupil_prior_mm is not None and picture_extent_px is not None:
+        data = _stack(per, extents=[picture_extent_px[p["i"]] for p in per])
     # 2. the least-squares start, 3. the posterior, 4. the sampler
     start = least_squares_start(per, data, lay, nuis, geo, centre_prior_px=centre_prior_px)
     problem = EdgeLikelihood(*data[:2], data[3], data[2], start.kept.astype(float),
@@ -244,6 +256,8 @@ def fit_mapping(edge_sets: Sequence[Any], *, pixel_pitch_mm: float, table_radius
     # 5. draws, edges table, quality gate, results block
     dr = draw_samples(problem, flat, seed=seed, systematic=systematic,
                       pixel_pitch_mm=pixel_pitch_mm, phase_names=lay.names)
+    if problem.i_d is not None and len(systematic) > 2:
+        dr = convolve_pupil_systematic(dr, problem.i_d, float(systematic[2]), seed=seed)
     scale_draws = None
     if nuis.scale_sd is None and rig_p.square_scale_sd(table_radius_mm) > 0:
         dr, scale_draws = convolve_scale(dr, rig_p.square_scale_sd(table_radius_mm), seed=seed)

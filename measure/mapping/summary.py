@@ -105,7 +105,7 @@ def draw_samples(problem: EdgeLikelihood, flat, *, seed: int, systematic, pixel_
     rng = np.random.default_rng(seed + 1)
     f_px_s, sc_s = problem.draw_linear(flat, rng)
     alpha_s = flat[:, 0]
-    u_f, u_a = (float(x) for x in systematic)
+    u_f, u_a = (float(x) for x in systematic[:2])
     if u_f > 0 or u_a > 0:  # the Type-B terms, independent of the noise (docs/method.md)
         srng = np.random.default_rng(seed + 7)
         f_px_s = f_px_s * (1.0 + u_f * srng.standard_normal(f_px_s.size))
@@ -132,6 +132,29 @@ def convolve_scale(dr: Draws, sd: float, *, seed: int) -> tuple[Draws, np.ndarra
     samples[:, 1] *= g
     return dataclasses.replace(dr, f_px=dr.f_px * g, alpha=dr.alpha * g, f_mm=dr.f_mm * g,
                                samples=samples), s
+
+
+def convolve_pupil_systematic(dr: Draws, i_d: int, u_mm: float, *, seed: int) -> Draws:
+    """A Type-B term of the pupil offset (what the edges of real pictures carry beyond
+    their noise, e.g. the stop's blur on the rim's last squares), convolved into the draws
+    of d and carried into α and f along their posterior regression on d."""
+    d = dr.flat[:, i_d]
+    var = float(np.var(d))
+    if not (u_mm > 0 and var > 0):
+        return dr
+    delta = u_mm * np.random.default_rng(seed + 17).standard_normal(d.size)
+    b_a = float(np.cov(dr.alpha, d)[0, 1]) / var
+    b_f = float(np.cov(np.log(dr.f_px), d)[0, 1]) / var
+    flat = dr.flat.copy()
+    flat[:, i_d] += delta
+    g = np.exp(b_f * delta)
+    alpha = dr.alpha + b_a * delta
+    samples = dr.samples.copy()
+    samples[:, 0] *= g
+    samples[:, 1] = alpha
+    samples[:, list(dr.names).index("pupil_offset_mm")] = flat[:, i_d]
+    return dataclasses.replace(dr, flat=flat, f_px=dr.f_px * g, alpha=alpha, f_mm=dr.f_mm * g,
+                               samples=samples)
 
 
 def _medians(problem: EdgeLikelihood, dr: Draws) -> dict[str, Any]:
