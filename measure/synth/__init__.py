@@ -27,7 +27,7 @@ __getattr__, __dir__, __all__ = _lazy.attach(
         "common": ["DEG", "SynthError"],
         "lens": ["Lens", "PAPER_LENSES", "compression_square", "paper_lens"],
         "render": ["render_linear"],
-        "scene": ["Scene"],
+        "scene": ["Scene", "rig_errors"],
         "session": ["make_session"],
         "truths": ["edge_truth", "reach_deg", "truth"],
         "writers": ["write_dng", "write_jpeg", "write_tiff16"],

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from measure.synth.camera import CAPTURE_KINDS, D1_CAMERA, FILM_SCAN_CAMERA
 from measure.synth.lens import PAPER_LENSES, Lens, paper_lens
-from measure.synth.scene import Scene
+from measure.synth.scene import Scene, rig_errors
 from measure.synth.session import make_session
 
 __all__ = ["configure_parser", "run_from_args"]
@@ -48,6 +48,16 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     g = parser.add_argument_group("scene")
     g.add_argument("--pupil-offset-mm", type=float, default=0.0,
                    help="entrance pupil ahead (+) of the table centre, mm")
+    g.add_argument("--hide-pupil-offset", action="store_true",
+                   help="leave pupil_offset_mm out of the manifest (truth.json has it)")
+    g.add_argument("--pupil-walk-mm", type=float, default=0.0,
+                   help="the pupil's walk with field angle: d + walk·(1 − cos θ), mm")
+    g.add_argument("--tilt-deg", type=float, default=0.0,
+                   help="camera tilt off horizontal (+ up) for the tape, degrees")
+    g.add_argument("--table-error-mm", type=float, default=0.0,
+                   help="true table diameter minus the protocol's, mm (not in the manifest)")
+    g.add_argument("--tape-scale-error", type=float, default=0.0,
+                   help="tape print scale error, relative (0.005: 0.5 %% large)")
     g.add_argument("--phase-deg", type=float, default=0.37, help="table azimuth of edge 0")
     g.add_argument("--unevenness", type=float, default=0.2, help="wall light ±fraction")
     g.add_argument("--flicker", type=float, default=0.03, help="per-image gain ±fraction")
@@ -89,7 +99,11 @@ def run_from_args(args: argparse.Namespace) -> Path:
                      sensitivity_e=args.full_well_e * 0.8 * 60.0, **over)
     scene = Scene(pupil_offset_mm=args.pupil_offset_mm, phase_deg=args.phase_deg,
                   wall_unevenness=args.unevenness, flicker=args.flicker, specks=args.specks,
-                  glare=args.glare)
+                  glare=args.glare, pupil_walk_mm=args.pupil_walk_mm, tilt_deg=args.tilt_deg,
+                  pupil_in_manifest=not args.hide_pupil_offset)
+    if args.table_error_mm or args.tape_scale_error:
+        scene = rig_errors(scene, table_error_mm=args.table_error_mm,
+                           tape_scale_error=args.tape_scale_error)
     return make_session(args.out, lens=lens, camera=camera, scene=scene,
                         bracket=not args.no_bracket, mapping_pans_deg=args.mapping_pans,
                         illumination_pans_deg=args.illumination_pans, seed=args.seed,

@@ -5,7 +5,8 @@ world rays (docs/conventions.md: world x0 forward at pan 0, y0 left, z up).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -29,6 +30,16 @@ class Scene:
         φ₀: world table azimuth of edge k = 0 (edges at φ₀ + k·square).
     pupil_offset_mm : float
         Entrance pupil ahead (+) of the table centre along the optical axis, mm.
+    pupil_walk_mm : float
+        The pupil's walk with field angle (non-central fisheyes): rays at field angle θ
+        leave from d + pupil_walk_mm·(1 − cos θ) ahead of the centre, mm.
+    tilt_deg : float
+        The camera's tilt off horizontal (+ up) when it looks at the tape, degrees.
+    pupil_in_manifest : bool
+        False: ``make_session`` leaves ``pupil_offset_mm`` out of the manifest (the offset
+        is then unknown to the pipeline; truth.json has it).
+    (A table or a tape that differs from the protocol: give the true ``table_diameter_m``
+    and ``square_deg`` (:func:`rig_errors`); the manifest names the nominal protocol.)
     wall_unevenness : float
         Peak relative amplitude of the wall's smooth lighting field (0.2: ±20 %).
     flicker : float
@@ -62,6 +73,9 @@ class Scene:
     specks: int = 0
     glare: float = 0.0
     seed: int = 1
+    pupil_walk_mm: float = 0.0
+    tilt_deg: float = 0.0
+    pupil_in_manifest: bool = True
 
     def __post_init__(self):
         if not self.table_diameter_m > 0:
@@ -111,16 +125,41 @@ class WallField:
 _Z_MARGIN_MM = 12.0   # tape AA is computed within h + this (≫ a sub-sample's extent in z)
 
 
+def rig_errors(scene: Scene, *, table_error_mm: float = 0.0, tape_scale_error: float = 0.0,
+               nominal_table_m: float = 1.05, nominal_square_deg: float = 2.0) -> Scene:
+    """``scene`` on a table ``table_error_mm`` larger than the protocol's, with a tape printed
+    ``tape_scale_error`` too large for the nominal table: each square then spans
+    Δ·(1 + s)·D/(D + δD) of the true table's azimuth.
+
+    Examples
+    --------
+    >>> sc = rig_errors(Scene(), table_error_mm=2.0, tape_scale_error=0.005)
+    >>> round(sc.table_diameter_m, 3), round(sc.square_deg, 5)
+    (1.052, 2.00618)
+    """
+    d_true = nominal_table_m + table_error_mm / 1000.0
+    square = nominal_square_deg * (1 + tape_scale_error) * nominal_table_m / d_true
+    return replace(scene, table_diameter_m=d_true, square_deg=square)
+
+
 def rim_hit(scene, fwd, left, up, pan_rad):
     """World table azimuth ψ (rad) and height z (mm) where rays from the pupil at
     (d, 0, 0) (forward, left, up; metres) meet the rim cylinder of radius R."""
     R = scene.radius_m
     dd = scene.pupil_offset_mm / 1000.0
+    if scene.pupil_walk_mm:  # the pupil walks forward with the ray's field angle
+        cos_th = fwd / np.sqrt(fwd * fwd + left * left + up * up)
+        dd = dd + scene.pupil_walk_mm / 1000.0 * (1.0 - cos_th)
+    dz = 0.0
+    if scene.tilt_deg:      # the camera pitched up by τ: rays and pupil to the level frame
+        c, s = math.cos(scene.tilt_deg * DEG), math.sin(scene.tilt_deg * DEG)
+        fwd, up = fwd * c - up * s, fwd * s + up * c
+        dd, dz = dd * c, dd * s
     a = fwd * fwd + left * left
     with np.errstate(invalid="ignore", divide="ignore"):
         t = (-dd * fwd + np.sqrt(dd * dd * fwd * fwd - a * (dd * dd - R * R))) / a
     t = np.where(a > 1e-15, t, 1e6)
-    z_mm = t * up * 1000.0
+    z_mm = (dz + t * up) * 1000.0
     psi = np.arctan2(t * left, dd + t * fwd) + pan_rad
     return psi, z_mm
 

@@ -155,7 +155,10 @@ def _manifest_head(name: str, protocol: str, lens: Lens, camera: Camera, scene: 
              "", "[camera]", f"model = {_toml_value(camera.model)}",
              f"pixel_pitch_mm = {camera.pixel_pitch_mm!r}", f"kind = {_toml_value(camera.kind)}",
              "", "[lens]", f"model = {_toml_value(lens.name)}", f"f_number = {lens.f_number!r}",
-             "", "[setup]", f"pupil_offset_mm = {float(scene.pupil_offset_mm)!r}", ""]
+             "", "[setup]"]
+    if scene.pupil_in_manifest:   # (left out: the offset is unknown to the pipeline)
+        lines += [f"pupil_offset_mm = {float(scene.pupil_offset_mm)!r}"]
+    lines += [""]
     if reuse:
         lines += ["[reuse]"] + [f"{k} = {_toml_value(v)}" for k, v in reuse.items()] + [""]
     return "\n".join(lines)
