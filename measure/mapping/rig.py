@@ -128,9 +128,10 @@ def tilt_effect(theta_h, img, sigma_px, f_px: float, alpha: float, tilt_deg: flo
 
 
 def _explained_sd(y, x) -> float:
-    """The part of y's posterior sd that x explains (|cov(y, x)| / sd(x))."""
+    """The part of y's posterior sd that x explains, signed by their correlation
+    (cov(y, x) / sd(x))."""
     sx = float(np.std(x))
-    return float(abs(np.cov(y, x)[0, 1]) / sx) if sx > 0 else 0.0
+    return float(np.cov(y, x)[0, 1] / sx) if sx > 0 else 0.0
 
 
 def budget_rows(*, alpha, f_mm, pupil, scale, rig: RigPriors, table_radius_mm: float,
@@ -158,7 +159,7 @@ def budget_rows(*, alpha, f_mm, pupil, scale, rig: RigPriors, table_radius_mm: f
                                  alpha=a_s * share, f_rel=f_s * share))
     if rig.tilt_sd_deg > 0:
         rows.append(dict(source="tilt off horizontal", unit="deg", prior_sd=rig.tilt_sd_deg,
-                         posterior_sd=rig.tilt_sd_deg, alpha=abs(tilt[1]), f_rel=abs(tilt[0])))
+                         posterior_sd=rig.tilt_sd_deg, alpha=tilt[1], f_rel=tilt[0]))
     return rows
 
 #: The protocol advice (docs/method.md), from the model: the pictures that pin the
