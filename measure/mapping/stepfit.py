@@ -26,7 +26,8 @@ from typing import NamedTuple
 import numpy as np
 from scipy.special import erf
 
-__all__ = ["N_PARAMS", "StepFit", "fit_steps", "model_and_jacobian", "step_model", "step_terms"]
+__all__ = ["N_PARAMS", "StepFit", "fit_steps", "model_and_jacobian", "size_groups", "step_model",
+           "step_terms"]
 
 N_PARAMS = 7               # s0, λ, log w, a, b, g, κ
 _SQRT2 = np.sqrt(2.0)
@@ -121,61 +122,136 @@ def model_and_jacobian(p, s, t, sc, hw, foot, s_prev, s_next, mult):
     return model, np.stack(cols, axis=-1)
 
 
+def size_groups(n_pixels, max_groups: int = 3) -> list[np.ndarray]:
+    """Edges in up to ``max_groups`` groups of similar window size (indices, smallest first),
+    cut where the padding to each group's largest window costs least."""
+    n = np.asarray(n_pixels)
+    order = np.argsort(n, kind="stable")
+    ns = n[order].astype(float)
+    e = ns.size
+    if e < 8 or max_groups < 2:
+        return [order]
+    i = np.arange(1, e)                                  # group 1: order[:i]
+    best = (e * ns[-1], [])
+    two = i * ns[i - 1] + (e - i) * ns[-1]
+    k = int(np.argmin(two))
+    if two[k] < best[0]:
+        best = (two[k], [i[k]])
+    if max_groups >= 3:
+        ii, jj = np.meshgrid(i, i, indexing="ij")
+        ok = jj > ii
+        three = np.where(ok, ii * ns[ii - 1] + (jj - ii) * ns[jj - 1] + (e - jj) * ns[-1], np.inf)
+        a, b = np.unravel_index(int(np.argmin(three)), three.shape)
+        if three[a, b] < best[0]:
+            best = (three[a, b], [ii[a, b], jj[a, b]])
+    return np.split(order, best[1])
+
+
 def fit_steps(p0, s, t, z, wt, sc, hw, foot, s_prev, s_next, free, n_iter=30, mult=None):
     """Levenberg–Marquardt over a batch of edges, for the parameters ``free`` (indices into
     s0, λ, log w, a, b, g, κ; the others stay at ``p0``). Returns a :class:`StepFit`
-    (``cov`` over the free parameters)."""
-    p = p0.copy()
-    mult = np.ones(p.shape[0]) if mult is None else mult
+    (``cov`` over the free parameters).
+
+    The edges are fitted in a few groups of similar window size (:func:`size_groups`), each
+    padded only to its own largest window: on the bench frames a third of the padded pixels
+    of a single batch were padding. Within a group all edges step together for the first
+    three iterations; then an edge whose step has become tiny (|Δs0| < 1e-5 px,
+    |Δ log w| < 1e-4) is left where it is and only the others are evaluated. Positions
+    move by less than 1e-4 of their σ against one batch run to the end.
+    """
+    mult = np.ones(p0.shape[0]) if mult is None else np.asarray(mult)
     free = list(free)
-    n_par = len(free)
-    mu = np.full(p.shape[0], 1e-3)
+    n_obs = (wt > 0).sum(axis=1)
+    out = StepFit(np.array(p0, dtype=float), np.full((p0.shape[0], len(free), len(free)), np.nan),
+                  np.zeros(p0.shape[0]), np.zeros(p0.shape[0], dtype=n_obs.dtype),
+                  np.zeros(p0.shape[0], dtype=bool))
+    for g in size_groups(n_obs):
+        if g.size == 0:
+            continue
+        m = max(1, int(n_obs[g].max()))
+        part = _fit_group(p0[g], s[g, :m], t[g, :m], z[g, :m], wt[g, :m], sc[g], hw[g], foot,
+                          s_prev[g], s_next[g], free, n_iter, mult[g])
+        for whole, piece in zip(out, part, strict=True):
+            whole[g] = piece
+    return out
+
+
+def _fit_group(p0, s, t, z, wt, sc, hw, foot, s_prev, s_next, free, n_iter, mult):
+    """:func:`fit_steps` on one batch of edges (arrays (E, n), padding at the row ends)."""
+    p = p0.copy()
+    n_e = p.shape[0]
+    mu = np.full(n_e, 1e-3)
     model, jac = model_and_jacobian(p, s, t, sc, hw, foot, s_prev, s_next, mult)
     res = (z - model) * wt
     cost = np.einsum("en,en->e", res, res)
-    eye = np.eye(n_par)
-    done = np.zeros(p.shape[0], dtype=bool)
+    done = np.zeros(n_e, dtype=bool)
     for it in range(n_iter):
-        jw = jac[..., free] * wt[..., None]
-        jwt = jw.transpose(0, 2, 1)
-        jtj = jwt @ jw
-        jtr = (jwt @ res[..., None])[..., 0]
-        diag = np.einsum("epp->ep", jtj)
-        a_mat = jtj + mu[:, None, None] * (diag[:, :, None] * eye + 1e-12 * eye)
-        try:
-            dpf = np.linalg.solve(a_mat, jtr[..., None])[..., 0]
-        except np.linalg.LinAlgError:
-            dpf = np.zeros((p.shape[0], n_par))
-            for e in range(p.shape[0]):
-                dpf[e] = np.linalg.lstsq(a_mat[e], jtr[e], rcond=None)[0]
-        dp = np.zeros_like(p)
-        dp[:, free] = dpf
-        # keep the step sane: |Δs0| ≤ half the window, |Δ log w| ≤ 1
-        dp[:, 0] = np.clip(dp[:, 0], -0.5 * hw, 0.5 * hw)
-        dp[:, 2] = np.clip(dp[:, 2], -1.0, 1.0)
-        p_new = p + dp
-        m_new, j_new = model_and_jacobian(p_new, s, t, sc, hw, foot, s_prev, s_next, mult)
-        r_new = (z - m_new) * wt
+        act = np.arange(n_e) if it < 3 else np.flatnonzero(~done)
+        if act.size == 0:
+            break
+        full = act.size == n_e
+
+        def take(a, act=act, full=full):
+            return a if full else a[act]
+
+        dp = _lm_step(take(jac), take(wt), take(res), take(mu), free, take(hw))
+        p_new = take(p) + dp
+        m_new, j_new = model_and_jacobian(p_new, take(s), take(t), take(sc), take(hw), foot,
+                                          take(s_prev), take(s_next), take(mult))
+        r_new = (take(z) - m_new) * take(wt)
         c_new = np.einsum("en,en->e", r_new, r_new)
-        better = np.isfinite(c_new) & (c_new <= cost)
-        p[better] = p_new[better]
-        model[better], jac[better], res[better] = m_new[better], j_new[better], r_new[better]
-        rel = (cost - c_new) / np.maximum(cost, 1e-300)
-        cost[better] = c_new[better]
-        mu = np.where(better, mu * 0.3, mu * 10.0)
-        mu = np.clip(mu, 1e-7, 1e7)
+        c_old = take(cost)
+        better = np.isfinite(c_new) & (c_new <= c_old)
+        b_idx = act[better]
+        p[b_idx] = p_new[better]
+        model[b_idx], jac[b_idx], res[b_idx] = m_new[better], j_new[better], r_new[better]
+        rel = (c_old - c_new) / np.maximum(c_old, 1e-300)
+        cost[b_idx] = c_new[better]
+        mu[act] = np.clip(np.where(better, take(mu) * 0.3, take(mu) * 10.0), 1e-7, 1e7)
         tiny = (np.abs(dp[:, 0]) < 1e-5) & (np.abs(dp[:, 2]) < 1e-4)
-        done |= tiny & (better | (np.abs(rel) < 1e-9))
+        done[act] |= tiny & (better | (np.abs(rel) < 1e-9))
         if it > 1 and done.all():
             break
     jw = jac[..., free] * wt[..., None]
     jtj = jw.transpose(0, 2, 1) @ jw
     n_obs = (wt > 0).sum(axis=1)
-    dof = np.maximum(n_obs - n_par, 1)
-    cov = np.full_like(jtj, np.nan)
-    for e in range(p.shape[0]):
-        with contextlib.suppress(np.linalg.LinAlgError):
-            cov[e] = np.linalg.inv(jtj[e])
-    cov = cov * (cost / dof)[:, None, None]
+    dof = np.maximum(n_obs - len(free), 1)
+    cov = _inverses(jtj) * (cost / dof)[:, None, None]
     ok = np.isfinite(cost) & np.all(np.isfinite(p), axis=1)
     return StepFit(p, cov, cost, dof, ok)
+
+
+def _lm_step(jac, wt, res, mu, free, hw):
+    """One damped Gauss–Newton step per edge (Marquardt's diagonal scaling), shape (E, 7):
+    zero on the parameters that are not free, |Δs0| ≤ half the window, |Δ log w| ≤ 1."""
+    n_par = len(free)
+    eye = np.eye(n_par)
+    jw = jac[..., free] * wt[..., None]
+    jwt = jw.transpose(0, 2, 1)
+    jtj = jwt @ jw
+    jtr = (jwt @ res[..., None])[..., 0]
+    diag = np.einsum("epp->ep", jtj)
+    a_mat = jtj + mu[:, None, None] * (diag[:, :, None] * eye + 1e-12 * eye)
+    try:
+        dpf = np.linalg.solve(a_mat, jtr[..., None])[..., 0]
+    except np.linalg.LinAlgError:
+        dpf = np.zeros((jac.shape[0], n_par))
+        for e in range(jac.shape[0]):
+            dpf[e] = np.linalg.lstsq(a_mat[e], jtr[e], rcond=None)[0]
+    dp = np.zeros((jac.shape[0], N_PARAMS))
+    dp[:, free] = dpf
+    dp[:, 0] = np.clip(dp[:, 0], -0.5 * hw, 0.5 * hw)
+    dp[:, 2] = np.clip(dp[:, 2], -1.0, 1.0)
+    return dp
+
+
+def _inverses(jtj):
+    """The inverse of every matrix of a stack (NaN where one is singular)."""
+    try:
+        return np.linalg.inv(jtj)
+    except np.linalg.LinAlgError:
+        out = np.full_like(jtj, np.nan)
+        for e in range(jtj.shape[0]):
+            with contextlib.suppress(np.linalg.LinAlgError):
+                out[e] = np.linalg.inv(jtj[e])
+        return out
