@@ -284,7 +284,8 @@ def test_cli_export_and_run_export(measured_a, run_a, tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--image-size" in err[0]
     # measure run --export: the cached run, then the export into OUT/export/
-    assert main(["run", str(sess), "--out", str(out), "--quiet", "--export", "mrcal"]) == 0
+    code = main(["run", str(sess), "--out", str(out), "--quiet", "--export", "mrcal"])
+    assert code == 0, capsys.readouterr().err
     assert (out / "export" / "coastal-4.88-f5.2.cameramodel").is_file()
     # the API on what measure.run returns: session folder and curve come with it
     import measure
