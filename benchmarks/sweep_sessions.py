@@ -6,11 +6,15 @@ or cut by the frame where the case says so), runs :func:`measure.pipeline.run`
 (``use_cache=False``) and compares ``results.json`` with ``truth.json``:
 
 - α error, f error (%), compression_90.square error (points = ×100), relative
-  illumination error at 80/88/90/100° (points);
+  illumination error at 80/88/90/100° (points), each against the published targets
+  (``TARGETS``: α 0.002, f 0.1 %, square 1 point, RI 0.5 points);
 - null-vs-value agreement (a value where the truth is null, or null where the truth has a
   value, is a failure);
-- 95 % interval coverage of the truth (a miss is reported, counted, not failed unless the
-  error is also large);
+- every 95 % interval must hold the truth, and its half-width must stay under a ceiling
+  (``WIDTH_CEILINGS``), so that neither a wrong value nor an inflated interval passes;
+- a case that is harder says so: ``Case.limits`` widens one quantity's target or
+  ceiling *with the reason*, and ``Case.known_miss`` names a measured miss (the test
+  marks it ``xfail(strict=True)``, so a fix is noticed);
 - exit status and stage statuses; run time.
 
 Usage::
@@ -24,6 +28,7 @@ Prints one line per case and a summary of failures.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import math
 import re
@@ -42,11 +47,12 @@ W_PX, H_PX, PITCH_MM = 1000, 656, 0.0236
 ANGLES = ("80", "88", "90", "100")
 RAW = dict(width_px=1400, height_px=920, pitch_mm=PITCH_MM * 1000 / 1400)  # raw: larger frames
 
-# tolerances that make a case FAIL (beyond them the error is "large")
-TOL_ALPHA = 0.03
-TOL_F_PCT = 1.5
-TOL_SQUARE_PTS = 3.0
-TOL_RI_PTS = 4.0
+# the published targets: an error beyond them FAILS the case (README, issue 19)
+TARGETS = {"alpha": 0.002, "f_pct": 0.1, "square_pts": 1.0, "ri_pts": 0.5}
+# ceilings on the 95 % half-width (same units): an interval wider than this cannot support
+# the target it is published beside; twice the target leaves room for honest widths near
+# the rim while an interval inflated threefold at the centre of the field still fails
+WIDTH_CEILINGS = {"alpha": 0.004, "f_pct": 0.2, "square_pts": 2.0, "ri_pts": 1.0}
 
 
 @dataclass(frozen=True)
@@ -72,6 +78,30 @@ class Case:
     pitch_mm: float = PITCH_MM
     supersample: int = 2
     seed: int = 0
+    # documented exceptions: ((quantity, target, ceiling, reason), ...); quantity is
+    # "alpha", "f_pct", "square_pts" or "ri<angle>_pts" (e.g. "ri90_pts")
+    limits: tuple = ()
+    # measured misses that are known and not yet fixed: ((quantity, what was measured), ...)
+    known_miss: tuple = ()
+    # the manifest declares the rig exact (tape scale and table diameter tolerances 0): the
+    # targets guard the measurement itself; the rig's tolerances are the error budget's
+    exact_rig: bool = True
+
+    def target(self, q: str) -> float:
+        for name, tol, _ceil, _why in self.limits:
+            if name == q:
+                return tol
+        return TARGETS[_family(q)]
+
+    def ceiling(self, q: str) -> float:
+        for name, _tol, ceil, _why in self.limits:
+            if name == q:
+                return ceil
+        return WIDTH_CEILINGS[_family(q)]
+
+
+def _family(q: str) -> str:
+    return "ri_pts" if q.startswith("ri") else q
 
 
 def lens_for(case: Case) -> Lens:
@@ -102,6 +132,22 @@ def _drop_mapping_rotation(toml_path: Path) -> None:
     toml_path.write_text("".join(out))
 
 
+# at α = 0 the edges measure α·|α| (r = fθ(1 − α|α|θ²/6 + …)): α itself is known only to
+# ~√σ(α|α|), about ±0.015 on these frames (measured: error 0.013, 95 % half-width 0.0125)
+FTHETA = (("alpha", 0.02, 0.03, "α = 0: the edges measure α·|α|, so α is known to ~√σ"),)
+
+EXACT_RIG = "tape_scale_tolerance = 0.0\ntable_diameter_tolerance_mm = 0.0\n"
+
+
+def declare_exact_rig(toml_path: Path) -> None:
+    """State in ``[setup]`` that the tape's print scale and the table's diameter are exact
+    (the renderer's are), so that only the measurement's own uncertainty remains."""
+    text = toml_path.read_text()
+    if "\n[setup]\n" not in text:
+        raise ValueError(f"{toml_path}: no [setup] table")
+    toml_path.write_text(text.replace("\n[setup]\n", "\n[setup]\n" + EXACT_RIG, 1))
+
+
 def build(case: Case, root: Path) -> tuple[Path, Path]:
     """Render the case's session(s); returns (session folder, truth.json)."""
     from measure import pipeline
@@ -116,6 +162,8 @@ def build(case: Case, root: Path) -> tuple[Path, Path]:
         make_session(adir, lens=lens, camera=cam, scene=scene, bracket=bracket,
                      mapping_pans_deg=case.mapping_pans, illumination_pans_deg=(),
                      seed=case.seed + 100)
+        if case.exact_rig:
+            declare_exact_rig(adir / "session.toml")
         if case.reuse == "results":
             res = pipeline.run(adir, out=root / "out" / (case.name + "-A"), use_cache=False)
             if res.exit_code != 0:
@@ -138,6 +186,8 @@ def build(case: Case, root: Path) -> tuple[Path, Path]:
                      seed=case.seed)
     if case.drop_rotation:
         _drop_mapping_rotation(sdir / "session.toml")
+    if case.exact_rig:
+        declare_exact_rig(sdir / "session.toml")
     return sdir, sdir / "truth.json"
 
 
@@ -145,67 +195,76 @@ def _val(e):
     return None if e is None else e.get("value")
 
 
-def _covers(e, t) -> bool:
+def _grade(out: dict, case: Case, q: str, e: dict, truth: float, scale: float,
+           label: str) -> None:
+    """Error, coverage and width of one estimate against its truth (``scale`` to the
+    quantity's units: 1 for α, 100/truth for f in %, 100 for points)."""
+    err = (e["value"] - truth) * scale
     lo, hi = e["ci95"]
-    return lo <= t <= hi
+    half = (hi - lo) / 2 * abs(scale)
+    out["err"][q], out["w95"][q] = err, half
+    if abs(err) > case.target(q):
+        out["fail"].append(f"{label} error {err:+.4g} beyond the target {case.target(q):g}")
+    if not lo <= truth <= hi:
+        out["miss95"].append(q)
+        out["fail"].append(f"{label} 95 % interval [{lo:.6g}, {hi:.6g}] misses the truth "
+                           f"{truth:.6g}")
+    if half > case.ceiling(q):
+        out["fail"].append(f"{label} 95 % half-width {half:.4g} above the ceiling "
+                           f"{case.ceiling(q):g}")
+
+
+def _compare_mapping(out: dict, m: dict, tm: dict, case: Case) -> None:
+    _grade(out, case, "alpha", m["alpha"], tm["alpha"], 1.0, "alpha")
+    _grade(out, case, "f_pct", m["focal_length_mm"], tm["focal_length_mm"],
+           100.0 / tm["focal_length_mm"], "f (%)")
+    if (m.get("c_mm") is None) != (tm["c_mm"] is None):
+        out["fail"].append(f"c_mm null mismatch (got {_val(m.get('c_mm'))}, "
+                           f"truth {tm['c_mm']})")
+    sq, tsq = m["compression_90"]["square"], tm["compression_90"]["square"]
+    if (sq is None) != (tsq is None):
+        out["fail"].append(f"square null mismatch (got {_val(sq)}, truth {tsq})")
+    elif sq is not None:
+        _grade(out, case, "square_pts", sq, tsq, 100.0, "square (pts)")
+
+
+def _compare_illumination(out: dict, il: dict, ti: dict, case: Case) -> None:
+    for ang in ANGLES:
+        e, t = il["relative"].get(ang), ti["relative"].get(ang)
+        if (e is None) != (t is None):
+            msg = f"RI{ang} null mismatch (got {_val(e)}, truth {t}"
+            if e is not None:   # how right the value is all the same (the lens's F)
+                f_true = float(lens_for(case).relative_illumination(float(ang) * DEG))
+                msg += f"; F({ang}°) = {f_true:.3f}: {100 * (e['value'] - f_true):+.2f} pts"
+            out["fail"].append(msg + ")")
+        elif e is not None:
+            _grade(out, case, f"ri{ang}_pts", e, t, 100.0, f"RI{ang} (pts)")
+    vals = [(int(a), il["relative"][a]["value"]) for a in ANGLES
+            if il["relative"].get(a) is not None]
+    for (a0, v0), (a1, v1) in itertools.pairwise(vals):
+        if v1 > v0 + 1e-9:  # the lenses of the sweep fall off monotonically
+            out["fail"].append(f"RI{a1} = {v1:.4f} above RI{a0} = {v0:.4f}")
+    out["err"]["reach"] = (il.get("reach_deg", float("nan")), ti["reach_deg"])
 
 
 def compare(doc: dict, truth: dict, case: Case) -> dict:
-    """Errors, nulls and coverage of one results.json against its truth.json."""
-    out: dict = {"fail": [], "miss95": [], "err": {}}
+    """Errors, nulls, coverage and widths of one results.json against its truth.json."""
+    out: dict = {"fail": [], "miss95": [], "err": {}, "w95": {}}
     want_map = bool(case.mapping_pans) and not case.reuse
-    want_ill = bool(case.illum_pans)
-    m, tm = doc.get("mapping"), truth["mapping"]
+    m = doc.get("mapping")
     if want_map:
         if m is None:
             out["fail"].append("mapping block missing")
         else:
-            a, f = m["alpha"], m["focal_length_mm"]
-            out["err"]["dalpha"] = a["value"] - tm["alpha"]
-            out["err"]["df_pct"] = 100 * (f["value"] / tm["focal_length_mm"] - 1)
-            if abs(out["err"]["dalpha"]) > TOL_ALPHA:
-                out["fail"].append(f"alpha {a['value']:.3f} vs {tm['alpha']:.3f}")
-            if abs(out["err"]["df_pct"]) > TOL_F_PCT:
-                out["fail"].append(f"f {out['err']['df_pct']:+.1f}%")
-            for key, e, t in (("alpha", a, tm["alpha"]), ("f", f, tm["focal_length_mm"])):
-                if not _covers(e, t):
-                    out["miss95"].append(key)
-            c_ok = (m.get("c_mm") is None) == (tm["c_mm"] is None)
-            if not c_ok:
-                out["fail"].append(f"c_mm null mismatch (got {_val(m.get('c_mm'))}, "
-                                   f"truth {tm['c_mm']})")
-            sq, tsq = m["compression_90"]["square"], tm["compression_90"]["square"]
-            if (sq is None) != (tsq is None):
-                out["fail"].append(f"square null mismatch (got {_val(sq)}, truth {tsq})")
-            elif sq is not None:
-                out["err"]["dsq_pts"] = 100 * (sq["value"] - tsq)
-                if abs(out["err"]["dsq_pts"]) > TOL_SQUARE_PTS:
-                    out["fail"].append(f"square {out['err']['dsq_pts']:+.1f} pts")
-                if not _covers(sq, tsq):
-                    out["miss95"].append("square")
+            _compare_mapping(out, m, truth["mapping"], case)
     elif m is not None and not case.reuse:
         out["fail"].append("mapping block without mapping images")
-    il, ti = doc.get("illumination"), truth["illumination"]
-    if want_ill:
+    if case.illum_pans:
+        il = doc.get("illumination")
         if il is None:
             out["fail"].append("illumination block missing")
         else:
-            for ang in ANGLES:
-                e, t = il["relative"].get(ang), ti["relative"].get(ang)
-                if (e is None) != (t is None):
-                    msg = f"RI{ang} null mismatch (got {_val(e)}, truth {t}"
-                    if e is not None:   # how right the value is all the same (the lens's F)
-                        f_true = float(lens_for(case).relative_illumination(float(ang) * DEG))
-                        msg += f"; F({ang}°) = {f_true:.3f}: {100 * (e['value'] - f_true):+.2f} pts"
-                    out["fail"].append(msg + ")")
-                elif e is not None:
-                    d = 100 * (e["value"] - t)
-                    out["err"][f"dri{ang}_pts"] = d
-                    if abs(d) > TOL_RI_PTS:
-                        out["fail"].append(f"RI{ang} {d:+.1f} pts")
-                    if not _covers(e, t):
-                        out["miss95"].append(f"RI{ang}")
-            out["err"]["reach"] = (il.get("reach_deg", float("nan")), ti["reach_deg"])
+            _compare_illumination(out, il, truth["illumination"], case)
     return out
 
 
@@ -213,7 +272,7 @@ def run_case(case: Case, root: Path) -> dict:
     from measure import pipeline
 
     t0 = time.perf_counter()
-    rec: dict = {"case": case.name, "fail": [], "miss95": [], "err": {}}
+    rec: dict = {"case": case.name, "fail": [], "miss95": [], "err": {}, "w95": {}}
     try:
         sdir, tpath = build(case, root)
         t1 = time.perf_counter()
@@ -242,11 +301,11 @@ def _fmt(rec: dict) -> str:
 
     def g(k, fmt):
         return format(e[k], fmt) if k in e else "   -  "
-    ri = " ".join(g(f"dri{a}_pts", "+6.2f") for a in ANGLES)
+    ri = " ".join(g(f"ri{a}_pts", "+6.2f") for a in ANGLES)
     status = "FAIL" if rec["fail"] else "ok  "
     t = rec.get("t_render_s", 0.0), rec.get("t_run_s", 0.0)
-    line = (f"{status} {rec['case']:<28} dα={g('dalpha', '+.4f')} df%={g('df_pct', '+.2f')} "
-            f"dsq={g('dsq_pts', '+.2f')} dRI[80/88/90/100]={ri} "
+    line = (f"{status} {rec['case']:<28} dα={g('alpha', '+.5f')} df%={g('f_pct', '+.3f')} "
+            f"dsq={g('square_pts', '+.2f')} dRI[80/88/90/100]={ri} "
             f"t={t[0]:.0f}+{t[1]:.0f}s")
     if "reach" in e:
         line += f" reach={e['reach'][0]:.1f}/{e['reach'][1]:.1f}°"
@@ -261,7 +320,7 @@ def grid() -> list[Case]:
     """The sweep grid (names are stable; ``--only`` selects by substring)."""
     C = []
     for a in (-0.3, 0.0, 0.2, 0.46, 0.7):
-        C.append(Case(f"alpha{a:+g}", alpha=a))
+        C.append(Case(f"alpha{a:+g}", alpha=a, limits=FTHETA if a == 0 else ()))
     for stop in (90.0, 91.0, 92.0, 100.0, 110.0):
         C.append(Case(f"stop{stop:g}", stop_deg=stop))
     C.append(Case("stop110-alpha-0.3", stop_deg=110.0, alpha=-0.3))
@@ -329,14 +388,15 @@ def main(argv: list[str] | None = None,
         recs.append(rec)
         printer(_fmt(rec))
     bad = [r for r in recs if r["fail"]]
-    printer(f"\n{len(recs) - len(bad)}/{len(recs)} cases pass "
-            f"(tolerances: α {TOL_ALPHA}, f {TOL_F_PCT}%, square {TOL_SQUARE_PTS} pts, "
-            f"RI {TOL_RI_PTS} pts)")
-    for key in ("dalpha", "df_pct", "dsq_pts", "dri80_pts", "dri88_pts", "dri90_pts",
-                "dri100_pts"):
+    printer(f"\n{len(recs) - len(bad)}/{len(recs)} cases pass (targets {TARGETS}; "
+            f"95 % half-width ceilings {WIDTH_CEILINGS})")
+    for key in ("alpha", "f_pct", "square_pts", "ri80_pts", "ri88_pts", "ri90_pts",
+                "ri100_pts"):
         vals = sorted(abs(r["err"][key]) for r in recs if key in r["err"])
+        wid = sorted(r["w95"][key] for r in recs if key in r.get("w95", {}))
         if vals:
-            printer(f"  |{key}|: median {vals[len(vals) // 2]:.3g}, max {vals[-1]:.3g} "
+            printer(f"  |{key}|: median {vals[len(vals) // 2]:.3g}, max {vals[-1]:.3g}; "
+                    f"95 % half-width median {wid[len(wid) // 2]:.3g}, max {wid[-1]:.3g} "
                     f"(n={len(vals)})")
     n_miss = sum(len(r["miss95"]) for r in recs)
     printer(f"  truth outside ci95: {n_miss} quantities")

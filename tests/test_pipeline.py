@@ -17,6 +17,28 @@ from measure.synth import Camera, Lens, Scene, make_session
 
 SMALL = dict(width_px=640, height_px=420, pixel_pitch_mm=0.0118 * 3.1, supersample=3)
 
+# The published targets (README) and ceilings on the 95 % half-width, in the quantity's
+# units: α, f in %, RI in points. This run measures about 5e-5, 0.002 % and 0.4 points.
+TARGET = {"alpha": 0.002, "f_pct": 0.1, "ri_pts": 0.5}
+CEILING = {"alpha": 0.004, "f_pct": 0.2, "ri_pts": 1.0}
+# this lens's knee: F falls from 0.95 to 0.74 between 88° and 90°, where the fitted curve's
+# 95 % half-width is measured 1.6 points (88°) and 1.2 points (90°): the wider ceiling
+# there is the knee's, not a loosening of the check (80°: 0.33 points, under 1.0)
+KNEE_CEILING_PTS = {"88": 2.5, "90": 2.5}
+
+
+def assert_estimate(e: dict, truth: float, *, scale: float, kind: str, label: str,
+                    ceiling: float | None = None) -> None:
+    """The value within the target of the truth, the 95 % interval holding the truth, and
+    the interval no wider than its ceiling (so neither a wrong value nor an inflated
+    interval passes)."""
+    lo, hi = e["ci95"]
+    err, half = (e["value"] - truth) * scale, (hi - lo) / 2 * abs(scale)
+    assert abs(err) <= TARGET[kind], f"{label}: error {err:+.4g} beyond {TARGET[kind]}"
+    assert lo <= truth <= hi, f"{label}: 95 % interval [{lo:.6g}, {hi:.6g}] misses {truth:.6g}"
+    ceiling = CEILING[kind] if ceiling is None else ceiling
+    assert half <= ceiling, f"{label}: 95 % half-width {half:.4g} above {ceiling}"
+
 
 def _tree_hashes(root: Path) -> dict[str, str]:
     return {p.relative_to(root).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
@@ -29,6 +51,10 @@ def session_dir(tmp_path_factory) -> Path:
     make_session(root, lens=Lens(field_stop_deg=94.0), camera=Camera(capture="jpeg", **SMALL),
                  scene=Scene(),
                  mapping_pans_deg=(0.0,), illumination_pans_deg=(-40, -20, 0, 20, 40), seed=3)
+    # the rig as rendered: tape and table exact (the targets guard the measurement itself)
+    toml = root / "session.toml"
+    exact = "tape_scale_tolerance = 0.0\ntable_diameter_tolerance_mm = 0.0\n"
+    toml.write_text(toml.read_text().replace("\n[setup]\n", "\n[setup]\n" + exact, 1))
     return root
 
 
@@ -64,10 +90,21 @@ def test_run_follows_the_contract(first_run, session_dir):
     for name in ("report.html", "edges.csv", "illumination.csv", "response.csv"):
         assert (res.out_dir / name).is_file(), name
     truth = json.loads((session_dir / "truth.json").read_text())
-    assert abs(m["alpha"]["value"] - truth["mapping"]["alpha"]) < 0.02
-    assert abs(m["focal_length_mm"]["value"] / truth["mapping"]["focal_length_mm"] - 1) < 0.01
+    tm, ti = truth["mapping"], truth["illumination"]["relative"]
+    assert_estimate(m["alpha"], tm["alpha"], scale=1.0, kind="alpha", label="alpha")
+    assert_estimate(m["focal_length_mm"], tm["focal_length_mm"],
+                    scale=100 / tm["focal_length_mm"], kind="f_pct", label="f (%)")
     for a in ("80", "88", "90"):
-        assert abs(il["relative"][a]["value"] - truth["illumination"]["relative"][a]) < 0.03, a
+        assert_estimate(il["relative"][a], ti[a], scale=100.0, kind="ri_pts", label=f"RI{a}",
+                        ceiling=KNEE_CEILING_PTS.get(a))
+    # lateral colour (red − blue image radius) against the renderer's truth: each 95 %
+    # interval holds it (measured 0.0182 [0.0174, 0.0190] mm at 80° against 0.0181)
+    for a, t in tm["lateral_color_mm"].items():
+        e = m["lateral_color_mm"][a]
+        assert (e is None) == (t is None), a
+        if t is not None:
+            assert e["ci95"][0] <= t <= e["ci95"][1], (a, e, t)
+            assert abs(e["value"] - t) < 1e-3, (a, e["value"], t)
 
 
 def test_inputs_are_never_modified(first_run, session_dir):
