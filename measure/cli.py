@@ -48,6 +48,8 @@ def _run(args: argparse.Namespace) -> int:
                           quiet=args.quiet or not sys.stderr.isatty(),
                           allow_uncorrected=args.allow_uncorrected,
                           response_method=args.response_method, seed=args.seed)
+    for note in getattr(result.session, "notes", ()) or ():   # unknown keys of session.toml
+        print(f"measure: warning: {note}", file=sys.stderr)
     if not args.quiet:
         print(pipeline.summary(result))
     if result.error_line:

@@ -386,6 +386,8 @@ def _mapping_stage(ctx) -> tuple[str, MappingOutcome | None]:
             out = _fit_tape(ctx, s, ctx.response)
             ctx.cache.store("mapping", key, out)
         return ("cached" if hit else "ran"), out
+    if getattr(s, "board", ()):
+        return _board_stage(ctx)
     if getattr(s, "points", ()):
         return _points_stage(ctx)
     if s.reuse_mapping is not None:
@@ -416,6 +418,22 @@ def _points_stage(ctx) -> tuple[str, MappingOutcome]:
                           b["focal_length_mm"]["value"] / s.pixel_pitch_mm, b["alpha"]["value"])
         out = MappingOutcome(block=dict(b), cameras=(cam,), posterior=post, source="points")
         ctx.cache.store("points", key, out)
+    return ("cached" if hit else "ran"), out
+
+
+def _board_stage(ctx) -> tuple[str, MappingOutcome]:
+    """Planar-board pictures ([target] + [[board]], docs/boards.md)."""
+    from measure.mapping.board.stage import board_camera, measure_session_boards
+
+    s = ctx.session
+    key = ctx.cache.key("board", [ctx.images.sha256(sh.path) for sh in s.board], s.target,
+                        s.pixel_pitch_mm, ctx.options["seed"])
+    hit, out = ctx.cache.load("board", key)
+    if not hit:
+        bm = measure_session_boards(s, ctx.images, seed=ctx.options["seed"])
+        out = MappingOutcome(block=dict(bm.block), cameras=(board_camera(bm),), posterior=bm,
+                             source="board")
+        ctx.cache.store("board", key, out)
     return ("cached" if hit else "ran"), out
 
 
@@ -688,7 +706,7 @@ def _open(session, out) -> tuple[Any, Path]:
 def _ingest_step(ctx, ledger: _Ledger) -> None:
     """Hashes of every file now (cheap); decoding happens lazily inside each stage."""
     s = ctx.session
-    for sh in [*s.bracket, *s.mapping, *s.illumination]:
+    for sh in [*s.bracket, *s.mapping, *s.illumination, *getattr(s, "board", ())]:
         ctx.images.sha256(sh.path)
     ledger.stages["ingest"] = "ran"
 
@@ -812,6 +830,8 @@ def _write_tables(out_dir: Path, ctx, prof, results) -> None:
         atomic_write_csv(out_dir / "edges.csv", ctx.mapping.edges)
     if ctx.mapping is not None and ctx.mapping.source == "points":
         atomic_write_csv(out_dir / "points.csv", ctx.mapping.posterior.table)
+    if ctx.mapping is not None and ctx.mapping.source == "board":
+        atomic_write_csv(out_dir / "board.csv", ctx.mapping.posterior.table)
     if prof is not None:
         atomic_write_csv(out_dir / "illumination.csv", prof.table)
 
@@ -819,8 +839,10 @@ def _write_tables(out_dir: Path, ctx, prof, results) -> None:
 def _render_report(ctx, results, prof, stages, notes) -> str:
     from measure import report
 
+    # a board mapping has no tape figures: the page shows its numbers from results.json
+    mapping = None if getattr(ctx.mapping, "source", "") == "board" else ctx.mapping
     return report.render_report(results, report.inputs_from_run(
-        session=ctx.session, response=ctx.response, mapping=ctx.mapping, illumination=prof,
+        session=ctx.session, response=ctx.response, mapping=mapping, illumination=prof,
         images=ctx.images, notes=notes), executor=ctx.figure_pool or None,
         memo=ctx.figure_memo)
 

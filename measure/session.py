@@ -20,6 +20,7 @@ measured on.
 
 from __future__ import annotations
 
+import difflib
 import math
 import os
 import re
@@ -31,8 +32,8 @@ from typing import Any
 
 from measure.errors import ManifestError
 
-__all__ = ["CAMERA_KINDS", "MANIFEST", "SCHEMA", "PointsSpec", "Protocol", "Session", "Shot",
-           "bundled_protocols", "load_protocol", "load_session"]
+__all__ = ["CAMERA_KINDS", "MANIFEST", "SCHEMA", "TARGET_KINDS", "PointsSpec", "Protocol",
+           "Session", "Shot", "TargetSpec", "bundled_protocols", "load_protocol", "load_session"]
 
 MANIFEST = "session.toml"
 SCHEMA = 1
@@ -43,7 +44,8 @@ SHOT_KINDS = ("bracket", "mapping", "illumination")
 _PROTOCOL_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 
 _TOP_KEYS = {"schema", "name", "protocol", "camera", "lens", "setup", "reuse", *SHOT_KINDS,
-             "points"}
+             "points", "target", "board"}
+_PICTURE_TABLES = (*SHOT_KINDS, "points", "board")   # [[...]] tables that list pictures
 _SECTION_KEYS = {
     "camera": {"model", "pixel_pitch_mm", "kind"},
     "lens": {"model", "f_number", "serial"},
@@ -57,6 +59,9 @@ _SHOT_KEYS = {
     "illumination": {"file", "rotation_deg", "exposure_s"},
 }
 _POINTS_KEYS = {"file", "image"}
+_TARGET_KEYS = {"kind", "inner_corners", "square_mm", "dictionary", "marker_mm"}
+_BOARD_KEYS = {"file", "exposure_s"}
+TARGET_KINDS = ("chessboard", "charuco")
 _PROTOCOL_KEYS = {"schema", "name", "description", "table_diameter_m", "square_deg",
                   "tape_height_mm", "channel", "report_angles_deg", "compression_angle_deg",
                   "pupil_offset_prior_mm", "tape_scale_tolerance",
@@ -123,7 +128,7 @@ class Shot:
 
     Attributes
     ----------
-    kind : {"bracket", "mapping", "illumination"}
+    kind : {"bracket", "mapping", "illumination", "board"}
     index : int
         1-based position in its section (as messages count: ``[[mapping]] #2``).
     file : str
@@ -172,6 +177,21 @@ class PointsSpec:
 
 
 @dataclass(frozen=True)
+class TargetSpec:
+    """The ``[target]`` table: the planar board seen in every ``[[board]]`` picture.
+
+    ``inner_corners`` is (columns, rows) of inner corners; ``dictionary`` and ``marker_mm``
+    are given for a ChArUco board only (docs/boards.md).
+    """
+
+    kind: str
+    inner_corners: tuple[int, int]
+    square_mm: float
+    dictionary: str | None = None
+    marker_mm: float | None = None
+
+
+@dataclass(frozen=True)
 class Session:
     """A validated session (CONTRACT.md v1 plus ``[[points]]``).
 
@@ -198,6 +218,8 @@ class Session:
     illumination: tuple[Shot, ...]
     points: tuple[PointsSpec, ...] = ()
     notes: tuple[str, ...] = ()
+    target: TargetSpec | None = None
+    board: tuple[Shot, ...] = ()
     schema: int = SCHEMA
     lens_serial: str | None = None
     pupil_offset_given: bool = True
@@ -308,6 +330,13 @@ def _short(value: Any) -> str:
 
 def _note_unknown(notes: list[str], label: str, keys, allowed: set[str], where: str) -> None:
     extra = sorted(set(keys) - allowed)
+    near = [(k, difflib.get_close_matches(k, sorted(allowed), n=1, cutoff=0.75)) for k in extra]
+    near = [(k, m[0]) for k, m in near if m]
+    if near:
+        notes.append(f"{label}: unknown key{'s' if len(extra) > 1 else ''} "
+                     f"{', '.join(extra)} in {where} ignored (did you mean "
+                     + ", ".join(f"{m} for {k}" for k, m in near) + "?)")
+        return
     if extra:
         notes.append(f"{label}: unknown key{'s' if len(extra) > 1 else ''} "
                      f"{', '.join(extra)} in {where} ignored")
@@ -517,6 +546,7 @@ def load_session(folder: str | os.PathLike) -> Session:
     data = _read_toml(manifest, label)
     c = _Check(label)
     notes: list[str] = []
+    _unknown_picture_tables(c, data)
     _note_unknown(notes, label, data.keys(), _TOP_KEYS, "the top level")
 
     # schema, name, protocol
@@ -596,6 +626,13 @@ def load_session(folder: str | os.PathLike) -> Session:
     for i, entry in enumerate(entries, start=1):
         points.append(_points(c, notes, i, entry, root, seen))
 
+    # [target] and [[board]] (planar boards, issue 17)
+    target = _target(c, notes, data["target"]) if "target" in data else None
+    entries = c.array_of_tables(data["board"], "board") if "board" in data else []
+    if entries and target is None:
+        c.fail("[[board]] pictures need a [target] table (kind, inner_corners, square_mm)")
+    board = tuple(_board_shot(c, notes, i, e, root, seen) for i, e in enumerate(entries, 1))
+
     return Session(root=root, manifest_path=manifest, name=name, protocol=protocol,
                    camera_model=camera_model, pixel_pitch_mm=pitch, camera_kind=kind,
                    lens_model=lens_model, f_number=f_number, pupil_offset_mm=pupil,
@@ -603,7 +640,8 @@ def load_session(folder: str | os.PathLike) -> Session:
                    bracket=sections["bracket"], mapping=sections["mapping"],
                    illumination=sections["illumination"], points=tuple(points),
                    notes=tuple(notes), schema=schema, lens_serial=lens_serial,
-                   pupil_offset_given="pupil_offset_mm" in setup, rig_tolerances=rig_tol)
+                   pupil_offset_given="pupil_offset_mm" in setup, rig_tolerances=rig_tol,
+                   target=target, board=board)
 
 
 def _reuse_path(c: _Check, reuse: dict, key: str, root: Path, what: str,
@@ -690,3 +728,61 @@ def _points(c: _Check, notes: list[str], index: int, entry: dict, root: Path,
         image, image_path = _file_ref(c, entry["image"], f"{where} image", root, seen,
                                       unique=False)
     return PointsSpec(index=index, file=file, path=path, image=image, image_path=image_path)
+
+
+def _unknown_picture_tables(c: _Check, data: dict) -> None:
+    """An unknown ``[[...]]`` table named like a picture table is an error: its pictures
+    would be silently ignored (a typo such as ``[[boards]]``)."""
+    for key in sorted(set(data) - _TOP_KEYS):
+        value = data[key]
+        if not (isinstance(value, list) and value and all(isinstance(v, dict) for v in value)):
+            continue
+        match = difflib.get_close_matches(key, _PICTURE_TABLES, n=1, cutoff=0.6)
+        if match:
+            c.fail(f"unknown table [[{key}]] (did you mean [[{match[0]}]]?): its "
+                   f"{len(value)} entr{'y' if len(value) == 1 else 'ies'} would be ignored")
+
+
+def _target(c: _Check, notes: list[str], value: Any) -> TargetSpec:
+    t = c.table(value, "target")
+    _note_unknown(notes, c.label, t.keys(), _TARGET_KEYS, "[target]")
+    for key in ("kind", "inner_corners", "square_mm"):
+        if key not in t:
+            c.fail(f"target.{key} is missing")
+    kind = c.string(t["kind"], "target.kind", choices=TARGET_KINDS)
+    corners = t["inner_corners"]
+    if not (isinstance(corners, list) and len(corners) == 2
+            and all(isinstance(v, int) and not isinstance(v, bool) and v >= 2
+                    for v in corners)):
+        c.fail(f"target.inner_corners must be two integers >= 2, [columns, rows] (got "
+               f"{_short(corners)})")
+    square = c.number(t["square_mm"], "target.square_mm", positive=True)
+    dictionary = marker = None
+    if kind == "charuco":
+        for key in ("dictionary", "marker_mm"):
+            if key not in t:
+                c.fail(f"target.{key} is missing (a ChArUco board needs it)")
+        dictionary = c.string(t["dictionary"], "target.dictionary")
+        if not re.fullmatch(r"DICT_[A-Z0-9_]+", dictionary):
+            c.fail(f"target.dictionary must name an ArUco dictionary such as "
+                   f"\"DICT_5X5_100\" (got {dictionary!r})")
+        marker = c.number(t["marker_mm"], "target.marker_mm", positive=True)
+        if marker >= square:
+            c.fail(f"target.marker_mm must be smaller than target.square_mm ({marker:g} >= "
+                   f"{square:g})")
+    return TargetSpec(kind=kind, inner_corners=(int(corners[0]), int(corners[1])),
+                      square_mm=square, dictionary=dictionary, marker_mm=marker)
+
+
+def _board_shot(c: _Check, notes: list[str], index: int, entry: dict, root: Path,
+                seen: dict[Path, str]) -> Shot:
+    written = entry.get("file")
+    where = f"[[board]] #{index}" + (f" ({written})" if isinstance(written, str) else "")
+    _note_unknown(notes, c.label, entry.keys(), _BOARD_KEYS, where)
+    if "file" not in entry:
+        c.fail(f"{where} has no file")
+    file, path = _file_ref(c, entry["file"], where, root, seen)
+    exposure = None
+    if "exposure_s" in entry:
+        exposure = c.number(entry["exposure_s"], f"{where} exposure_s", positive=True)
+    return Shot(kind="board", index=index, file=file, path=path, exposure_s=exposure)

@@ -73,12 +73,27 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--gray", action="store_true", help="render the green channel only")
     g.add_argument("--seed", type=int, default=0, help="noise and flicker seed")
     g.add_argument("--name", default=None, help="session name (default: the folder's)")
+    g = parser.add_argument_group("planar board (a [target] + [[board]] session instead)")
+    g.add_argument("--board", choices=("chessboard", "charuco"), default=None,
+                   help="render board views at random poses through the α model (uses "
+                        "--alpha, --field-stop-deg, --width/--height (640×480), --pitch-mm "
+                        "(0.005), --blur-px, --supersample, --seed, --name)")
+    g.add_argument("--board-corners", type=int, nargs=2, default=(8, 6),
+                   metavar=("COLS", "ROWS"), help="inner corners of the board")
+    g.add_argument("--board-square-mm", type=float, default=30.0, help="square side, mm")
+    g.add_argument("--board-views", type=int, default=10, help="number of views")
+    g.add_argument("--board-f-px", type=float, default=None,
+                   help="f in px (default: the field stop's circle fills 95 %% of the height)")
+    g.add_argument("--board-beyond-90", action="store_true",
+                   help="half the views near the rim, past 90° where the stop allows")
 
 
 def run_from_args(args: argparse.Namespace) -> Path:
     """Build lens, camera and scene from parsed options and write the session.
 
     Returns the written ``session.toml``."""
+    if getattr(args, "board", None):
+        return _board_from_args(args)
     if args.paper_lens:
         rows = PAPER_LENSES[args.paper_lens]
         lens = paper_lens(args.paper_lens, args.f_number) if args.f_number else rows[-1]
@@ -109,3 +124,27 @@ def run_from_args(args: argparse.Namespace) -> Path:
                         illumination_pans_deg=args.illumination_pans, seed=args.seed,
                         name=args.name,
                         channels=("green",) if args.gray else ("red", "green", "blue"))
+
+
+def _board_from_args(args: argparse.Namespace) -> Path:
+    """``--board``: a rendered [target] + [[board]] session (measure.synth.boards)."""
+    import math
+
+    from measure.model import radius
+    from measure.synth.boards import BoardRig, make_board_session
+
+    w, h = args.width or 640, args.height or 480
+    pitch = args.pitch_mm or 0.005
+    f_px = args.board_f_px
+    if f_px is None:
+        f_px = 0.95 * (h / 2) / float(radius(math.radians(args.field_stop_deg), 1.0, args.alpha))
+    rig = BoardRig(f_px=f_px, alpha=args.alpha, stop_deg=args.field_stop_deg,
+                   centre_px=((w - 1) / 2 + args.centre_offset[0] + 0.3,
+                              (h - 1) / 2 + args.centre_offset[1] + 0.6),
+                   size_px=(w, h), inner_corners=tuple(args.board_corners),
+                   square_mm=args.board_square_mm, kind=args.board, blur_px=args.blur_px,
+                   noise=0.0 if args.no_noise else 0.01, supersample=args.supersample)
+    out = make_board_session(args.out, rig, n_views=args.board_views, seed=args.seed,
+                             pixel_pitch_mm=pitch, beyond_90=args.board_beyond_90,
+                             name=args.name)
+    return out / "session.toml"

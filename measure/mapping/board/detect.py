@@ -203,12 +203,26 @@ def probe_board_size(image, target: BoardTarget, *, max_extra: int = 3) -> tuple
         return None
     g = _gray8(image)
     nx, ny = target.inner_corners
-    sizes = sorted({(a, b) for a in range(max(2, nx - max_extra), nx + max_extra + 1)
-                    for b in range(max(2, ny - max_extra), ny + max_extra + 1)}
+    sizes = sorted({(a, b) for a in range(max(3, nx - max_extra), nx + max_extra + 1)
+                    for b in range(max(3, ny - max_extra), ny + max_extra + 1)}
                    - {(nx, ny), (ny, nx)}, key=lambda s: -s[0] * s[1])
-    flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
+    adaptive = cv2.CALIB_CB_ADAPTIVE_THRESH
+    found = None
     for s in sizes:
-        ok, _ = cv2.findChessboardCorners(g, s, flags=flags)
-        if ok:
+        for flags in (adaptive | cv2.CALIB_CB_NORMALIZE_IMAGE, adaptive):
+            if cv2.findChessboardCorners(g, s, flags=flags)[0]:
+                found = s
+                break
+        if found:
+            break
+    if found is None:
+        return None
+    # the classic detector may find part of a board: the SB detector tries the larger
+    # sizes next to it (largest first)
+    bigger = sorted({(found[0] + a, found[1] + b) for a in range(3) for b in range(3)}
+                    - {found, (nx, ny), (ny, nx)}, key=lambda s: -s[0] * s[1])
+    sb = cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY
+    for s in bigger:
+        if cv2.findChessboardCornersSB(g, s, flags=sb)[0]:
             return s
-    return None
+    return found

@@ -91,12 +91,16 @@ def _detect_all(images, target):
         (found if d is not None else skipped).append(d if d is not None else name)
     if len(found) >= MIN_VIEWS:
         return found, skipped
-    for name, img in [(n, i) for n, i in images if n in skipped][:3]:
-        size = probe_board_size(img, target)
-        if size is not None:
-            raise TargetMismatch(
-                f"target.inner_corners = {list(target.inner_corners)} contradicts the board "
-                f"in {name}, which has {size[0]} x {size[1]} inner corners")
+    probed = [(probe_board_size(img, target), name)
+              for name, img in [(n, i) for n, i in images if n in skipped][:3]]
+    probed = [(s, n) for s, n in probed if s is not None]
+    if probed:   # the largest board found (a detector may also find part of a board)
+        size, name = max(probed, key=lambda p: p[0][0] * p[0][1])
+        nx, ny = target.inner_corners
+        size = tuple(sorted(size, reverse=nx >= ny))     # the target's orientation
+        raise TargetMismatch(
+            f"target.inner_corners = {list(target.inner_corners)} contradicts the board "
+            f"in {name}, which has {size[0]} x {size[1]} inner corners")
     raise BoardError(f"too few board views: {len(found)} of {len(images)} pictures show the "
                      f"{target.inner_corners[0]} x {target.inner_corners[1]} board (need "
                      f"{MIN_VIEWS}); not found in " + ", ".join(skipped[:6]))
