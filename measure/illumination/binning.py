@@ -256,11 +256,13 @@ def _profile(imgs, r_z: float, r_frame: float, *, ring_px: float, sector_px: flo
     prof_sum, prof_n = np.zeros(n_bins), np.zeros(n_bins)
     for im in imgs:
         z = im.geo.zone(r_z, ring_px=ring_px, sector_px=sector_px)
-        rb = np.minimum((z["r"] / _PROFILE_BIN_PX).astype(np.int64), n_bins - 1)
+        if "profile_bin" not in z:
+            z["profile_bin"] = np.minimum((z["r"] / _PROFILE_BIN_PX).astype(np.int64),
+                                          n_bins - 1)
         g = im.z_good[z["sel"]]
-        v = im.z_value[z["sel"]].astype(np.float64)
-        prof_sum += np.bincount(rb[g], weights=v[g] / im.level, minlength=n_bins)
-        prof_n += np.bincount(rb[g], minlength=n_bins)
+        v = np.where(g, im.z_value[z["sel"]], np.float32(0)).astype(np.float64)
+        prof_sum += np.bincount(z["profile_bin"], weights=v / im.level, minlength=n_bins)
+        prof_n += np.bincount(z["profile_bin"], weights=g, minlength=n_bins)
     return prof_sum, prof_n
 
 

@@ -30,19 +30,13 @@ SANDWICH_INFLATION = 1.4
 _PLACE_PX = 0.1            # uncertainty of a sample's radius (sensor px): a systematic σ
 
 
-def _scores(fit: Fit, cluster: np.ndarray, n_c: int) -> np.ndarray:
-    """Dense (n_c, p) scores A_cᵀ (w r)_c of the clusters (np.bincount over the non-zeros)."""
-    r, p = fit.rows, fit.design.n_params
+def _scores(fit: Fit, cluster: np.ndarray, n_c: int):
+    """Sparse (n_c, p) scores A_cᵀ (w r)_c of the clusters: C·diag(w r)·A in one product."""
+    from scipy import sparse
+
     wr = fit.weights * fit.resid
-    base = cluster * p
-    parts = [((base[:, None] + r.f_col).ravel(), (r.f_val * wr[:, None]).ravel()),
-             (base + r.g_col, r.g_val * wr)]
-    if r.w_col is not None:
-        parts.append(((base[:, None] + r.w_col).ravel(), (r.w_val * wr[:, None]).ravel()))
-    out = np.zeros(n_c * p)
-    for idx, val in parts:
-        out += np.bincount(idx, val, minlength=n_c * p)
-    return out.reshape(n_c, p)
+    C = sparse.csr_array((wr, (cluster, np.arange(wr.size))), shape=(n_c, wr.size))
+    return C @ fit.normal.B
 
 
 def robust_variance(fit: Fit, s, M: np.ndarray, *, wall_cell_rad: float) -> np.ndarray:
@@ -57,7 +51,7 @@ def robust_variance(fit: Fit, s, M: np.ndarray, *, wall_cell_rad: float) -> np.n
     key = wall.astype(np.int64) * (int(s.cluster.max()) + 1) + s.cluster
     ukey, both = np.unique(key, return_inverse=True)
     n_both = ukey.size
-    T_both = _scores(fit, both, n_both) @ Z                     # shape (n_both, m)
+    T_both = np.asarray(_scores(fit, both, n_both) @ Z)         # shape (n_both, m)
     # every (wall, tile) cluster lies in one tile and one wall patch: their scores add up
     of_tile = ukey % (int(s.cluster.max()) + 1)
     of_wall = ukey // (int(s.cluster.max()) + 1)

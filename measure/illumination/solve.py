@@ -123,6 +123,7 @@ class Fit:
     resid: np.ndarray
     scale: float
     H: np.ndarray           # the normal matrix (dense, penalty included)
+    normal: Normal          # the rows as one sparse matrix (B), for the scores
 
     def solve(self, b: np.ndarray) -> np.ndarray:
         """H⁻¹·b (b shape (p,) or (p, m))."""
@@ -191,7 +192,7 @@ def irls(s, design: Design, *, lam_f: float, lam_w: float, n_iter: int = 3,
             w = w0 * np.minimum(1.0, _HUBER_C / np.maximum(u, 1e-12))
         else:
             w = w0 / (1.0 + (u / _CAUCHY_C) ** 2)
-    return Fit(design, rows, beta, chol, w, r, scale, H)
+    return Fit(design, rows, beta, chol, w, r, scale, H, normal)
 
 
 def gains(fit: Fit, used: np.ndarray, n_img: int) -> np.ndarray:
