@@ -65,13 +65,12 @@ def test_lensfun_loads_and_has_one_pa_line_per_aperture(lensfun_ab):
     assert "coastal-4.88-f5.2, coastal-4.88-f8" in lensfun_ab.text
 
 
-def test_lensfun_distortion_reproduces_measured_r_theta(files_a, measured_a):
-    """lensfun's poly5 (through lensfunpy) against r(θ), in lensfun's own normalisation."""
+def _lensfun_distortion_error_px(path, m) -> float:
+    """lensfun's poly5 (through lensfunpy) against r(θ), in lensfun's own normalisation,
+    over the pixels of the rendered frame inside the measured field; max |error| in px."""
     import lensfunpy
 
-    f = files_a["lensfun"]
-    m = load_measurement(measured_a[1], session=measured_a[0])
-    _, lens = _lensfun_lens(f.path)
+    _, lens = _lensfun_lens(path)
     cf = crop_factor_of(m)  # the rendered frame's (smaller than the D1's: lensfun rescales)
     mod = lensfunpy.Modifier(lens, cf, WIDTH, HEIGHT)
     mod.initialize(4.88, F_NUMBER, 1000.0, scale=1.0, flags=lensfunpy.ModifyFlags.DISTORTION)
@@ -81,15 +80,38 @@ def test_lensfun_distortion_reproduces_measured_r_theta(files_a, measured_a):
     # image's crop factor over the calibration's (modifier.cpp: size·k, NormScale 2/(size − 1))
     k = cf / float(lens.crop_factor)
     half = (min(WIDTH, HEIGHT) * k - 1) / (2 * k)
-    h_mm = m.pitch_mm * min(WIDTH, HEIGHT) / 2   # ... in mm on the calibration sensor
+    h_mm = m.pitch_mm * min(WIDTH, HEIGHT) / 2   # ... in mm on the rendered sensor
     n_u = np.hypot(xx - m.centre_x_px, yy - m.centre_y_px) / half
     n_d = np.hypot(src[..., 0] - m.centre_x_px, src[..., 1] - m.centre_y_px) / half
     theta = n_u * h_mm / m.f_mm
     inside = theta <= m.field_rad
-    want = m.radius_px(theta[inside]) * m.pitch_mm / h_mm
-    err_px = np.abs(n_d[inside] - want) * half
     assert inside.sum() > 1000
-    assert err_px.max() <= f.residual_max_px + FLOAT32_PX
+    want = m.radius_px(theta[inside]) * m.pitch_mm / h_mm
+    return float(np.abs(n_d[inside] - want).max() * half)
+
+
+def test_lensfun_distortion_reproduces_measured_r_theta(files_a, measured_a):
+    m = load_measurement(measured_a[1], session=measured_a[0])
+    f = files_a["lensfun"]
+    assert _lensfun_distortion_error_px(f.path, m) <= f.residual_max_px + FLOAT32_PX
+
+
+def test_lensfun_full_frame_calibration_rescales_to_the_frame(measured_a, tmp_path):
+    """--crop-factor 1 declares a full-frame calibration: lensfun rescales it to the small
+    rendered frame (crop factor 2.04) and still reproduces r(θ)."""
+    from measure.cli import main
+
+    sess, out = measured_a
+    assert main(["export", str(out), "--to", "lensfun", "--crop-factor", "1", "--out",
+                 str(tmp_path), "--session", str(sess)]) == 0
+    (path,) = tmp_path.glob("*-lensfun.xml")
+    assert "<cropfactor>1</cropfactor>" in path.read_text()
+    m = load_measurement(out, session=sess)
+    (f,) = prepare(out, "lensfun", session=sess, crop_factor=1.0).files
+    # lensfun's unit of (size·k − 1)/2 px leaves a scale of ~1/(N·k) on the distortion part
+    # that this check does not model: 0.035 px here (a calibration not rescaled to the
+    # frame would be off by tens of px)
+    assert _lensfun_distortion_error_px(path, m) <= f.residual_max_px + 0.05
 
 
 def test_lensfun_vignetting_flattens_a_rendered_wall(files_a, measured_a):
