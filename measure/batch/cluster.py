@@ -70,8 +70,11 @@ def open_client(*, workers: int | None = None, scheduler: str | None = None) -> 
     n = workers or default_workers()
     if n < 1:
         raise MeasureError(f"--workers must be ≥ 1 (got {n})")
+    # no dashboard; the scheduler's small HTTP server (health, metrics) on a free port, so
+    # that a second batch on the machine does not warn about port 8787
     cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                           dashboard_address=None, silence_logs=logging.ERROR)
+                           dashboard_address=None, scheduler_kwargs={"dashboard_address": ":0"},
+                           silence_logs=logging.ERROR)
     client = Client(cluster)
     try:
         yield client

@@ -133,6 +133,12 @@ def _chart(group: Group, q) -> str:
                          f'stroke="{colour}" stroke-width="1.5"/>')
         parts.append(f'<circle cx="{x:.1f}" cy="{y(vi):.1f}" r="3" fill="{colour}">'
                      f'<title>{_e(unit)}: {_num(q.quantity, vi)}</title></circle>')
+        if unit in flagged:  # name the unit beside its point
+            anchor = "end" if x > w / 2 else "start"
+            dx = -6 if x > w / 2 else 6
+            parts.append(f'<text x="{x + dx:.1f}" y="{y(vi) + 4:.1f}" font-size="11" '
+                         f'text-anchor="{anchor}" font-family="sans-serif" fill="#c00">'
+                         f'{_e(unit)}</text>')
     parts.append(f'<text x="{w - right}" y="{h - 3}" font-size="10" text-anchor="end" '
                  f'font-family="sans-serif" fill="#555">{_num(q.quantity, y0)} … '
                  f'{_num(q.quantity, y1)}</text></svg>')

@@ -13,6 +13,7 @@ import glob
 import math
 import os
 import re
+import shutil
 import sys
 import tomllib
 import uuid
@@ -112,8 +113,10 @@ class Progress:
         if enabled:
             from tqdm import tqdm
 
+            # a terminal that reports no width (some ptys) gets 80 columns, not an empty bar
+            width = shutil.get_terminal_size((80, 24)).columns or 80
             self.bar = tqdm(total=total, file=stream, unit="session", desc="batch",
-                            dynamic_ncols=True, leave=True)
+                            ncols=min(width, 120), leave=True)
 
     def update(self, *, done: int, failed: int, running: int) -> None:
         if self.bar is None:

@@ -93,3 +93,5 @@ def test_batch_page_in_headless_chromium(twelve):
         Path(keep).mkdir(parents=True, exist_ok=True)
         (Path(keep) / "batch-12-units-top.png").write_bytes(top)
         (Path(keep) / "batch-12-units-full.png").write_bytes(full)
+        for name in ("batch.html", "batch.parquet"):
+            (Path(keep) / f"batch-12-units-{name}").write_bytes((out / name).read_bytes())
