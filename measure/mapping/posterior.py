@@ -93,10 +93,13 @@ CENTRE_PRIOR_PX = 10.0             # s_c ~ N(0, 10²): the origin is near the im
 #: the posterior alone covered the truth in 95 % intervals for 82 % (f) and 84 % (α) of
 #: them; edge positions on real pixels carry PSF-, JPEG- and footprint-dependent biases of
 #: a few thousandths of a pixel that the per-edge noise does not describe.
-#: The third term: the pupil offset's (mm), where it is sampled: the rms error of d on the
-#: rendered tape pictures of benchmarks/bench_pupil.py (offsets −15…+15 mm, three pans);
-#: the stop's blur pulls the rim's last edges inward, which reads as a smaller offset.
-IMAGE_SYSTEMATIC = (4.9e-5, 2.3e-4, 0.5)
+#: The third term: the pupil offset's (mm), where it is sampled: on the rendered tape
+#: pictures of benchmarks/bench_pupil.py (35 fits: offsets −15…+15 mm, one picture or three
+#: pans) d's rms error was 0.29 mm (mean −0.2 mm) where the posterior alone gave ±0.14 mm:
+#: the rest, √(0.29² − 0.14²) = 0.25 mm, is this term. The stop's blur pulls the rim's
+#: last edges inward, which reads as a smaller offset. Like the others, set on the grid it
+#: is then checked on (not an independent check of itself).
+IMAGE_SYSTEMATIC = (4.9e-5, 2.3e-4, 0.25)
 
 
 # ----------------------------------------------------------------------------- public API

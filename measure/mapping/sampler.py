@@ -128,7 +128,9 @@ def _production(sampler, state, n_steps: int, max_steps: int):
         tau = float(np.max(taus)) if np.all(np.isfinite(taus)) else float("inf")
         if total >= MIN_TAU_MULTIPLE * tau or total >= max_steps:
             break
-        need = math.ceil(MIN_TAU_MULTIPLE * tau * 1.1) - total
+        # (τ is not finite while a parameter has not moved in the chain yet)
+        need = (math.ceil(MIN_TAU_MULTIPLE * tau * 1.1) - total if math.isfinite(tau)
+                else n_steps)
         chunk = int(min(max(need, n_steps // 2), max_steps - total))
     return tau, total
 
