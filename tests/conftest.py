@@ -26,7 +26,7 @@ def real_dir() -> Path:
 
 def pytest_collection_modifyitems(config, items):
     """Slow statistical runs (interval coverage over many seeds) run only with ``-m slow``."""
-    if "slow" in (config.getoption("-m") or ""):
+    if any(word in (config.getoption("-m") or "") for word in ("slow", "grid")):
         return
     skip = pytest.mark.skip(reason="slow statistical run: select it with -m slow")
     for item in items:

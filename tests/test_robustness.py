@@ -87,6 +87,7 @@ _SLOW = sweep.grid()
 
 
 @pytest.mark.slow
+@pytest.mark.grid
 @pytest.mark.parametrize("case", _params(_SLOW))
 def test_grid_case(case, tmp_path_factory):
     rec = sweep.run_case(case, tmp_path_factory.mktemp(case.name))
