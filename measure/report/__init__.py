@@ -8,14 +8,13 @@ import lazy_loader as _lazy
 
 __getattr__, __dir__, __all__ = _lazy.attach(
     __name__,
-    submodules=["figures", "page", "tables"],
+    submodules=["checks", "example", "figures", "inputs", "markup", "page", "pool", "sections",
+                "tables"],
     submod_attrs={
-        "page": [
-            "ASYMMETRY_LIMIT",
-            "BENIGN_SKIPS",
+        "page": ["prefetch_figures", "render_report"],
+        "inputs": [
             "FileRecord",
             "IlluminationInputs",
-            "MAX_CORNER_PARAMS",
             "MappingInputs",
             "PointsInputs",
             "ReportImage",
@@ -23,14 +22,13 @@ __getattr__, __dir__, __all__ = _lazy.attach(
             "ResponseInputs",
             "SessionInfo",
             "collect_versions",
-            "example_report",
-            "figure_pool",
             "inputs_from_run",
-            "prefetch_figures",
-            "render_report",
-            "report_warnings",
             "thumbnail",
         ],
+        "checks": ["ASYMMETRY_LIMIT", "BENIGN_SKIPS", "report_warnings"],
+        "sections": ["MAX_CORNER_PARAMS"],
+        "example": ["example_report"],
+        "pool": ["figure_pool", "warm_worker"],
         "figures": [
             "CHANNEL_COLORS",
             "corner_figure",

@@ -16,7 +16,6 @@ import io
 import itertools
 import re
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
 
 import matplotlib
 
@@ -24,8 +23,10 @@ matplotlib.use("Agg")  # never a window; must precede pyplot
 
 import matplotlib.pyplot as plt
 import numpy as np
+from matplotlib.collections import LineCollection
 
 from measure.model import radius
+from measure.report.inputs import ReportImage
 
 __all__ = [
     "CHANNEL_COLORS",
@@ -73,37 +74,6 @@ _STYLE = {
 _counter = itertools.count(1)
 
 
-@dataclass(frozen=True)
-class ReportImage:
-    """A small picture for the report and where its pixels sit on the sensor.
-
-    Thumbnail pixel (i, j) (row, col) sits at sensor point (x0 + step·j, y0 + step·i),
-    the convention of ``Plane`` (docs/conventions.md).
-
-    Attributes
-    ----------
-    data : ndarray
-        uint8 (or float in [0, 1]) gray (H, W) or RGB (H, W, 3).
-    x0_px, y0_px : float
-        Sensor position of thumbnail pixel (0, 0), sensor pixels.
-    step_px : float
-        Sensor pixels per thumbnail pixel (e.g. 8.0 for a 1/8 thumbnail).
-    caption : str
-        What the picture is (the file name, say).
-    """
-
-    data: np.ndarray
-    x0_px: float = 0.0
-    y0_px: float = 0.0
-    step_px: float = 1.0
-    caption: str = ""
-
-    def extent(self) -> tuple[float, float, float, float]:
-        """(left, right, bottom, top) in sensor pixels for ``imshow`` (y down)."""
-        h, w = self.data.shape[:2]
-        s = self.step_px
-        return (self.x0_px - s / 2, self.x0_px + s * (w - 0.5),
-                self.y0_px + s * (h - 0.5), self.y0_px - s / 2)
 
 
 # --------------------------------------------------------------------------- plumbing
@@ -169,6 +139,17 @@ def draw_numbered(number: int, make, args, kwargs) -> str:
     global _counter
     _counter = itertools.count(number * 1000 + 1)
     return make(*args, **kwargs)
+
+
+#: points per walker in a trace: about what a screen shows across the report's width
+_TRACE_POINTS = 700
+
+
+def _padded(values, pad: float = 0.04) -> tuple[float, float]:
+    """The finite range of ``values`` widened by ``pad`` of itself (axis limits)."""
+    lo, hi = float(np.nanmin(values)), float(np.nanmax(values))
+    d = (hi - lo) * pad or abs(lo) * 1e-9 or 1e-9
+    return lo - d, hi + d
 
 
 def _no_offset(ax) -> None:
@@ -391,7 +372,7 @@ def departure_figure(edges, *, f_mm: float, alpha: float, pixel_pitch_mm: float,
 
 @_styled
 def corner_figure(samples, param_names: Sequence[str], *, truths=None,
-                  max_samples: int = 20000) -> str:
+                  max_samples: int = 8000) -> str:
     """The posterior corner plot (``corner`` package): marginals and pairwise contours.
 
     Parameters
@@ -432,7 +413,10 @@ def corner_figure(samples, param_names: Sequence[str], *, truths=None,
         half = max((q84 - q16) / 2, 1e-300)
         d = int(max(0, min(10, 1 - np.floor(np.log10(half)))))  # 2 significant digits
         axes[j, j].set_title(f"{name}\n{q50:.{d}f} ± {half:.{d}f}", fontsize=7.5)
-    return to_svg(fig, tight=True)  # corner places labels outside its axes grid
+    # fixed margins that hold corner's labels and the two-line titles: one drawing pass
+    # instead of the two a tight crop costs
+    fig.subplots_adjust(left=0.13, bottom=0.13, right=0.98, top=0.93)
+    return to_svg(fig)
 
 
 @_styled
@@ -459,16 +443,17 @@ def trace_figure(param_names: Sequence[str], *, chain=None, samples=None,
         ax = axes[j, 0]
         if chain is not None:
             c = np.asarray(chain, dtype=float)
-            nw = c.shape[1]
-            step = max(1, c.shape[0] // 1500)  # ≤ 1500 points per walker in the SVG
-            keep = np.arange(0, c.shape[0], step)
-            for w in range(min(nw, 32)):
-                ax.plot(keep, c[keep, w, j], lw=0.4, alpha=0.45, color=_ACCENT,
-                        rasterized=True)  # thousands of segments: a PNG inside the SVG
+            keep = np.arange(0, c.shape[0], max(1, c.shape[0] // _TRACE_POINTS))
+            lines = np.stack([np.broadcast_to(keep, (min(c.shape[1], 32), keep.size)),
+                              c[keep, :32, j].T], axis=-1)
+            # one collection of every walker, rasterised: a PNG inside the SVG
+            ax.add_collection(LineCollection(lines, lw=0.4, alpha=0.45, color=_ACCENT,
+                                             rasterized=True))
             ax.set_xlim(0, c.shape[0])
+            ax.set_ylim(*_padded(c[keep, :32, j]))
         elif samples is not None:
             s = np.asarray(samples, dtype=float)[:, j]
-            step = max(1, len(s) // 4000)
+            step = max(1, len(s) // (4 * _TRACE_POINTS))
             ax.plot(np.arange(0, len(s), step), s[::step], lw=0.4, color=_ACCENT,
                     rasterized=True)
         if burn_in:
@@ -480,7 +465,7 @@ def trace_figure(param_names: Sequence[str], *, chain=None, samples=None,
         _no_offset(ax)
     axes[-1, 0].set_xlabel("step" if chain is not None else "sample (flattened chain)")
     fig.suptitle("Convergence: chain traces", x=0.02, ha="left", fontsize=9)
-    return to_svg(fig, dpi=160)
+    return to_svg(fig, dpi=120)
 
 
 @_styled

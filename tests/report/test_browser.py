@@ -1,4 +1,5 @@
-"""The report in real headless Chromium: loads offline, no failed request, no console error,
+"""The report in real headless Chromium (the one the pipeline made of the sample session,
+and the example report): loads offline, no failed request, no console error,
 a screenshot that is not blank, no sideways scrolling on a laptop, and it prints.
 
 Uses Debian's /usr/bin/chromium (``.ci/run`` installs it) through playwright; skips with a
@@ -25,6 +26,7 @@ ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-net
 LAPTOP = {"width": 1366, "height": 768}
 A4_CSS_PX = {"width": 700, "height": 990}  # 210 mm − 2 × 13 mm margins at 96 px/inch
 MIN_PIXEL_STD = 8.0  # gray levels: a blank or single-colour page is ~0
+FIGURES = 9  # every figure of a full table session (the example report has them all too)
 
 
 @pytest.fixture(scope="module")
@@ -82,8 +84,14 @@ def _keep(png: bytes, name: str) -> None:
         (Path(keep) / name).write_bytes(png)
 
 
-def test_report_loads_offline_without_errors(browser, report_file):
-    page, errors, failed, external = _open(browser, report_file)
+@pytest.fixture(scope="module", params=["pipeline", "example"])
+def any_report(request, report_file, pipeline_report):
+    """The report the pipeline made of the sample session, and the example report."""
+    return pipeline_report if request.param == "pipeline" else report_file
+
+
+def test_report_loads_offline_without_errors(browser, any_report):
+    page, errors, failed, external = _open(browser, any_report)
     try:
         assert errors == []
         assert failed == []
@@ -92,30 +100,32 @@ def test_report_loads_offline_without_errors(browser, report_file):
         # every figure rendered with a size
         sizes = page.eval_on_selector_all(
             "figure svg", "els => els.map(e => [e.clientWidth, e.clientHeight])")
-        assert len(sizes) == 9 and all(w > 200 and h > 80 for w, h in sizes), sizes
+        assert len(sizes) == FIGURES and all(w > 200 and h > 80 for w, h in sizes), sizes
+        text = page.inner_text("main")
+        assert "left out" not in text and "could not be drawn" not in text
         # embedded rasters (data: PNG inside the SVGs) decoded: nothing failed above
         # readable on a laptop: no sideways scrolling
         overflow = page.evaluate("document.documentElement.scrollWidth - window.innerWidth")
         assert overflow <= 0
         top = page.screenshot()
         full = page.screenshot(full_page=True)
-        _keep(top, "report-top.png")
-        _keep(full, "report-full.png")
+        _keep(top, f"{any_report.parent.name}-top.png")
+        _keep(full, f"{any_report.parent.name}-full.png")
         assert _pixel_std(top) > MIN_PIXEL_STD
         assert _pixel_std(full) > MIN_PIXEL_STD
     finally:
         page.context.close()
 
 
-def test_report_prints(browser, report_file, tmp_path):
-    page, errors, failed, _ = _open(browser, report_file)
+def test_report_prints(browser, any_report, tmp_path):
+    page, errors, failed, _ = _open(browser, any_report)
     try:
         page.emulate_media(media="print")
         assert page.evaluate("getComputedStyle(document.querySelector('nav')).display") == "none"
         page.set_viewport_size(A4_CSS_PX)  # the printable width of an A4 page
         assert page.evaluate("document.documentElement.scrollWidth - window.innerWidth") <= 0
         shot = page.screenshot()
-        _keep(shot, "report-print.png")
+        _keep(shot, f"{any_report.parent.name}-print.png")
         assert _pixel_std(shot) > MIN_PIXEL_STD
         pdf = page.pdf(format="A4", print_background=True)
         assert pdf.startswith(b"%PDF") and pdf.count(b"/Type /Page") > 4

@@ -245,11 +245,38 @@ def test_inputs_from_run_reads_duck_typed_stage_results():
     assert inputs.warnings == ("a run note",)
 
 
-def test_inputs_from_run_never_raises_on_odd_stage_results():
-    inputs = R.inputs_from_run(session=SimpleNamespace(), response=object(),
-                               illumination=SimpleNamespace(table=None), versions={"m": "0"})
-    text = " ".join(inputs.warnings)
-    assert "session details left out" in text and "response figure left out" in text
+def test_inputs_from_run_raises_on_a_renamed_field():
+    """A stage result without a field the report reads is a programming error: it raises
+    instead of silently dropping figures."""
+    session, mapping = _fake_run()
+    with pytest.raises(AttributeError):
+        R.inputs_from_run(session=SimpleNamespace(), versions={"m": "0"})
+    with pytest.raises(AttributeError):
+        R.inputs_from_run(response=object(), versions={"m": "0"})
+    renamed = SimpleNamespace(**{("tau_steps" if k == "tau" else k): v
+                                 for k, v in vars(mapping.posterior).items()})
+    with pytest.raises(AttributeError, match="tau"):
+        R.inputs_from_run(session=session, versions={"m": "0"},
+                          mapping=SimpleNamespace(posterior=renamed, cameras=mapping.cameras,
+                                                  source="tape"))
+
+
+def test_an_unreadable_mapping_image_is_a_stated_omission():
+    from measure.errors import ImageError
+
+    class Store:
+        def sha256(self, path):
+            return "0" * 64
+
+        def load(self, shots, channels, label=""):
+            raise ImageError(f"{shots[0].file}: cannot decode")
+
+    session, mapping = _fake_run()
+    inputs = R.inputs_from_run(session=session, mapping=mapping, images=Store(),
+                               versions={"m": "0"}, date="today")
+    assert inputs.mapping.image is None and inputs.mapping.edges is not None
+    assert inputs.warnings == ("report: mapping image left out (ImageError: m0.png: cannot "
+                               "decode)",)
     R.render_report({}, inputs)  # still renders
 
 
@@ -328,8 +355,25 @@ def test_prefetch_without_a_working_pool_draws_nothing(example, monkeypatch):
             raise BrokenProcessPool("gone")
 
     drawn = []
-    monkeypatch.setattr(R.F, "draw_numbered", lambda *a, **k: drawn.append(a) or "<svg/>")
+    monkeypatch.setattr(F, "draw_numbered", lambda *a, **k: drawn.append(a) or "<svg/>")
     results, inputs = example
     memo = R.prefetch_figures(results, inputs, Broken())
     assert memo == {} and drawn == []  # (the exception handler would hide a raise)
     assert R.prefetch_figures(results, inputs, None) == {}
+
+
+# --------------------------------------------------------------------------- a pipeline report
+#: response, r(θ), departure, corner, traces, mapping image, lateral colour, relative
+#: illumination, wall: every figure of a full table session
+FIGURES = 9
+
+
+def test_a_pipeline_report_has_every_figure_and_leaves_nothing_out(pipeline_report):
+    text = pipeline_report.read_text(encoding="utf-8")
+    figures = re.findall(r"<figure[^>]*><svg\b", text)
+    assert len(figures) == FIGURES, len(figures)
+    for bad in ("left out", "could not be drawn", "\x00", "No edge table", "No wall map"):
+        assert bad not in text, bad
+    for sid in ("summary", "warnings", "session", "response", "mapping", "lateral",
+                "illumination", "wall", "tables"):
+        assert f'<section id="{sid}">' in text, sid
