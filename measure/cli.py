@@ -47,7 +47,8 @@ def _run(args: argparse.Namespace) -> int:
     result = pipeline.run(args.session, out=args.out, use_cache=not args.no_cache,
                           quiet=args.quiet or not sys.stderr.isatty(),
                           allow_uncorrected=args.allow_uncorrected,
-                          response_method=args.response_method, seed=args.seed)
+                          response_method=args.response_method, seed=args.seed,
+                          replay=True)
     for note in getattr(result.session, "notes", ()) or ():   # unknown keys of session.toml
         print(f"measure: warning: {note}", file=sys.stderr)
     if not args.quiet:

@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from measure import __version__
-from measure.cache import CACHE_DIR, StageCache
+from measure.cache import CACHE_DIR, StageCache, run_key
 from measure.errors import MeasureError, StageError, TapeNotFound
 from measure.results import (
     SCHEMA,
@@ -574,11 +574,11 @@ class _Context:
         if pool is None:
             self.figure_pool = False
             return
-        from measure.report import figures
+        from measure.report.pool import warm_worker  # (this process never imports matplotlib)
 
         try:
             for _ in range(pool._max_workers):
-                pool.submit(figures.ready)  # starts the workers; they import matplotlib now
+                pool.submit(warm_worker)  # starts the workers; they import matplotlib now
         except (RuntimeError, AssertionError, OSError):  # cannot fork here: draw in turn
             pool.shutdown(wait=False, cancel_futures=True)
             self.figure_pool = False
@@ -600,7 +600,7 @@ def _progress_factory(quiet: bool):
 
 def run(session, out=None, *, use_cache: bool = True, quiet: bool = True,
         allow_uncorrected: bool = False, response_method: str | None = None,
-        seed: int = 0, stage_options: dict | None = None) -> RunResult:
+        seed: int = 0, stage_options: dict | None = None, replay: bool = False) -> RunResult:
     """Measure one session folder and write its outputs.
 
     Parameters
@@ -618,6 +618,11 @@ def run(session, out=None, *, use_cache: bool = True, quiet: bool = True,
         "fit": {...}, "illumination": {...}}`` (keyword arguments of ``find_edges``,
         ``fit_mapping`` and ``fit_illumination``; part of the cache keys). ``measure bench``
         sweeps them.
+    replay : bool
+        When the session, its images, the options and the code are all unchanged since
+        the last successful run into ``out``, rewrite that run's outputs from the cache
+        (:meth:`measure.cache.StageCache.replay`) and return a RunResult without stage
+        objects (``measure run`` does; the API default loads every stage result).
 
     Returns
     -------
@@ -640,6 +645,11 @@ def run(session, out=None, *, use_cache: bool = True, quiet: bool = True,
                    {"allow_uncorrected": allow_uncorrected, "response_method": response_method,
                     "seed": seed, "knobs": {k: dict(v) for k, v in (stage_options or {}).items()}},
                    progress)
+    key = run_key(ctx.cache, s, ctx.options, ctx.images.sha256) if replay else None
+    replayed = ctx.cache.replay(key, out_dir)
+    if replayed is not None:
+        return _replayed(s, out_dir, replayed, t_start)
+    since = time.time()
     ledger = _Ledger()
     ledger.attempt("ingest", lambda: _ingest_step(ctx, ledger))
     if ledger.stages.get("ingest", "ran") == "ran":
@@ -652,6 +662,8 @@ def run(session, out=None, *, use_cache: bool = True, quiet: bool = True,
     _write_tables(out_dir, ctx, prof, results)
     _report_step(ctx, ledger, out_dir, results, prof, notes)
     _write_results(out_dir, results, ledger, notes, t_start)
+    if not ledger.errors:
+        ctx.cache.remember_run(key, out_dir, results, _OUTPUT_FILES, since=since)
     return RunResult(session=s, out_dir=out_dir, results=results, stages=dict(ledger.stages),
                      response=ctx.response, mapping=ctx.mapping, illumination=prof,
                      points=getattr(ctx.mapping, "posterior", None)
@@ -662,6 +674,23 @@ def run(session, out=None, *, use_cache: bool = True, quiet: bool = True,
 
 
 # --------------------------------------------------------------------------- the run's steps
+
+#: the files a run writes beside results.json (what a replayed run rewrites)
+_OUTPUT_FILES = ("response.csv", "edges.csv", "points.csv", "board.csv", "illumination.csv",
+                 "report.html")
+
+
+def _replayed(s, out_dir: Path, results: dict, t_start: float) -> RunResult:
+    """An unchanged run: the last run's outputs, and results.json with this run's time."""
+    ledger = _Ledger(stages=dict(results["stages"]))
+    results["session"] = {**results["session"],
+                          "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")}
+    notes = tuple(results.get("notes") or ())
+    _write_results(out_dir, results, ledger, notes, t_start)
+    return RunResult(session=s, out_dir=out_dir, results=results, stages=dict(ledger.stages),
+                     timings_s=ledger.timings, notes=notes)
+
+
 
 
 @dataclass
