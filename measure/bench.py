@@ -54,6 +54,14 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
                    help="runs per sweep setting; the fastest is kept (the machine is noisy)")
     p.add_argument("--session", default=None,
                    help="bench this already rendered session (with truth.json) instead")
+    p.add_argument("--baseline", metavar="TREE", default=None,
+                   help="also measure the source tree TREE (a checkout holding measure/) the "
+                        "same way, alternating with this one: before and after side by side")
+    p.add_argument("--scale", action="store_true",
+                   help="time and peak memory of fresh `measure run` processes on the same "
+                        "session rendered at 2.7, 6, 12 and 24 MP (raw DNG, 2 mapping and 18 "
+                        "wall pictures; --quick: 0.5 to 4 MP and 6 walls), and the exponent "
+                        "of time against pixels")
 
 
 @dataclass(frozen=True)
@@ -175,6 +183,220 @@ def _pareto(points: list[Point], key: str) -> set[int]:
     return front
 
 
+# --------------------------------------------------------------------------- fresh processes
+#: a fresh interpreter that imports the decoders and reads every image of a session once
+#: (the same threaded reading the pipeline uses), then exits: the process decode floor
+_FLOOR_SCRIPT = """
+import sys
+from measure.session import load_session
+try:
+    from measure.store import ImageStore
+except ImportError:  # a tree from before the layout move
+    from measure.pipeline import ImageStore
+s = load_session(sys.argv[1])
+store = ImageStore()
+store.load(s.bracket, ("green", "red", "blue"), label="bracket")
+store.load(s.mapping, ("green", "red", "blue"), label="mapping")
+store.load(s.illumination, ("green",), label="illumination")
+"""
+
+#: in one process: the in-process decode floor, then a cold run (JSON on stdout)
+_IN_PROCESS_SCRIPT = """
+import json, sys, time
+from measure import pipeline
+from measure.session import load_session
+try:
+    from measure.store import ImageStore
+except ImportError:
+    from measure.pipeline import ImageStore
+s = load_session(sys.argv[1])
+floors = []
+for _ in range(2):
+    store = ImageStore()
+    t0 = time.perf_counter()
+    store.load(s.bracket, ("green", "red", "blue"), label="bracket")
+    store.load(s.mapping, ("green", "red", "blue"), label="mapping")
+    store.load(s.illumination, ("green",), label="illumination")
+    floors.append(time.perf_counter() - t0)
+del store
+t0 = time.perf_counter()
+r = pipeline.run(sys.argv[1], out=sys.argv[2], use_cache=False)
+cold = time.perf_counter() - t0
+print(json.dumps({"floor_s": min(floors), "cold_s": cold, "stages_s": r.timings_s,
+                  "results": r.results}))
+"""
+
+
+@dataclass(frozen=True)
+class ProcessRun:
+    """One child process: wall seconds (from this side), CPU seconds (user + system, with
+    its waited-for children), peak RSS (MB), exit code. On a shared machine the CPU time
+    is the steadier figure."""
+
+    wall_s: float
+    peak_rss_mb: float
+    returncode: int
+    stdout: str
+    cpu_s: float = math.nan
+
+
+def _child(argv: list[str], tree: Path | None = None) -> ProcessRun:
+    """Run ``argv`` as a child (with ``tree`` first on PYTHONPATH), timing it from here and
+    reading its own peak resident memory from ``wait4``."""
+    env = dict(os.environ)
+    if tree is not None:
+        env["PYTHONPATH"] = str(tree) + os.pathsep + env.get("PYTHONPATH", "")
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, env=env,
+                            cwd=tempfile.gettempdir(), text=True)
+    out = proc.stdout.read()
+    _, status, usage = os.wait4(proc.pid, 0)
+    wall = time.perf_counter() - t0
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    return ProcessRun(wall, usage.ru_maxrss / 1024.0, proc.returncode, out,
+                      usage.ru_utime + usage.ru_stime)
+
+
+def _measure_run(sdir: Path, out: Path, tree: Path | None, *, cache: bool) -> ProcessRun:
+    argv = [sys.executable, "-m", "measure.cli", "run", str(sdir), "--out", str(out), "-q"]
+    return _child(argv + ([] if cache else ["--no-cache"]), tree)
+
+
+def _stage_shares(out: Path) -> dict[str, float]:
+    """Each stage's seconds from the run's results.json (timings_s)."""
+    try:
+        doc = json.loads((out / "results.json").read_text())
+    except (OSError, ValueError):
+        return {}
+    return {k: float(v) for k, v in (doc.get("timings_s") or {}).items()}
+
+
+def process_figures(sdir: Path, work: Path, tree: Path | None, tag: str) -> dict:
+    """Fresh processes on one session: the decode floor, a cold ``measure run``, two
+    cached re-runs, and the in-process floor and cold run, for the tree ``tree``."""
+    floors = [_child([sys.executable, "-c", _FLOOR_SCRIPT, str(sdir)], tree) for _ in range(2)]
+    floor = min(f.wall_s for f in floors)
+    out = work / f"proc-{tag}"
+    shutil.rmtree(out, ignore_errors=True)
+    cold = _measure_run(sdir, out, tree, cache=True)
+    stages = _stage_shares(out)
+    cached = min((_measure_run(sdir, out, tree, cache=True) for _ in range(2)),
+                 key=lambda r: r.wall_s)
+    inproc = _child([sys.executable, "-c", _IN_PROCESS_SCRIPT, str(sdir),
+                     str(work / f"inproc-{tag}")], tree)
+    ip = json.loads(inproc.stdout.strip().splitlines()[-1]) if inproc.returncode == 0 else {}
+    return {"process_floor_s": floor, "process_cold_s": cold.wall_s,
+            "process_floor_cpu_s": min(f.cpu_s for f in floors), "process_cold_cpu_s": cold.cpu_s,
+            "process_cached_cpu_s": cached.cpu_s,
+            "process_cold_rc": cold.returncode, "process_peak_rss_mb": cold.peak_rss_mb,
+            "process_stages_s": stages, "process_cached_s": cached.wall_s,
+            "cached_stages": _stage_shares(out),
+            "in_process_floor_s": ip.get("floor_s", math.nan),
+            "in_process_cold_s": ip.get("cold_s", math.nan),
+            "in_process_stages_s": ip.get("stages_s", {}),
+            "results": ip.get("results")}
+
+
+def _shares(stages: dict) -> str:
+    total = stages.get("total") or sum(v for k, v in stages.items() if k != "total") or math.nan
+    return ", ".join(f"{k} {v:.2f} s ({100 * v / total:.0f} %)" for k, v in stages.items()
+                     if k != "total")
+
+
+def print_process_figures(figs: dict[str, dict]) -> None:
+    """The cold run against both decode floors, and the cached re-run, per tree."""
+    print("\n== cold run against its decode floor (fresh processes; wall seconds)")
+    names = list(figs)
+    print(f"  {'':<34}" + "".join(f"{n:>16}" for n in names))
+
+    def row(label, fn):
+        print(f"  {label:<34}" + "".join(f"{fn(figs[n]):>16}" for n in names))
+
+    row("process decode floor", lambda f: f"{f['process_floor_s']:.2f} s")
+    row("fresh `measure run` (cold)", lambda f: f"{f['process_cold_s']:.2f} s")
+    row("  = × process floor", lambda f: f"{f['process_cold_s'] / f['process_floor_s']:.2f} ×")
+    row("in-process decode floor", lambda f: f"{f['in_process_floor_s']:.2f} s")
+    row("in-process cold run", lambda f: f"{f['in_process_cold_s']:.2f} s")
+    row("  = × in-process floor",
+        lambda f: f"{f['in_process_cold_s'] / f['in_process_floor_s']:.2f} ×")
+    row("  CPU: floor / cold (user+sys)",
+        lambda f: f"{f['process_floor_cpu_s']:.2f} / {f['process_cold_cpu_s']:.1f} s")
+    row("cached re-run, fresh process", lambda f: f"{f['process_cached_s']:.2f} s")
+    row("  CPU of the cached re-run", lambda f: f"{f['process_cached_cpu_s']:.2f} s")
+    row("  = % of the cold process",
+        lambda f: f"{100 * f['process_cached_s'] / f['process_cold_s']:.1f} %")
+    row("peak memory, cold process", lambda f: f"{f['process_peak_rss_mb']:.0f} MB")
+    for n in names:
+        print(f"  stages [{n}], cold process: {_shares(figs[n]['process_stages_s'])}")
+        print(f"  stages [{n}], in-process:   {_shares(figs[n]['in_process_stages_s'])}")
+        print(f"  stages [{n}], cached:       {_shares(figs[n]['cached_stages'])}")
+
+
+# --------------------------------------------------------------------------- scale
+#: megapixels of the scale series (24 MP: 6048 × 4024) and, with --quick, a smaller one
+SCALE_MP = (2.7, 6.0, 12.0, 24.0)
+SCALE_MP_QUICK = (0.5, 1.0, 2.0, 4.0)
+
+
+def _scale_size(mp: float) -> tuple[int, int]:
+    """Width and height (even, 3:2 like 6048 × 4024) of an ``mp`` megapixel frame."""
+    if mp == 24.0:
+        return 6048, 4024
+    h = math.sqrt(mp * 1e6 / 1.503)
+    return int(round(1.503 * h / 2) * 2), int(round(h / 2) * 2)
+
+
+def scale_series(work: Path, *, quick: bool, seed: int = 0, pans: int | None = None,
+                 trees: dict[str, Path | None] | None = None) -> dict[str, list[dict]]:
+    """Render the same session at each size (raw DNG: 2 mapping, 18 wall pictures; no
+    bracket, raw is linear) and time a fresh cold ``measure run`` on it, with its peak
+    memory. The sensor keeps its size (the pitch shrinks with the pixel count)."""
+    from measure import synth
+
+    pans = pans or (6 if quick else 18)
+    rows: dict[str, list[dict]] = {}
+    for mp in (SCALE_MP_QUICK if quick else SCALE_MP):
+        w, h = _scale_size(mp)
+        sdir = work / f"scale-{w}x{h}"
+        t0 = time.perf_counter()
+        synth.make_session(sdir, lens=synth.Lens(),
+                           camera=synth.Camera(capture="dng", width_px=w, height_px=h,
+                                               pixel_pitch_mm=0.0118 * 2000 / w),
+                           scene=synth.Scene(), bracket=False, mapping_pans_deg=(0.0, 35.0),
+                           illumination_pans_deg=[round(-85 + 170 * i / (pans - 1), 3)
+                                                  for i in range(pans)], seed=seed)
+        t_render = time.perf_counter() - t0
+        for name, tree in (trees or {"this tree": None}).items():
+            out = work / f"scale-out-{w}x{h}-{len(rows)}"
+            floor = _child([sys.executable, "-c", _FLOOR_SCRIPT, str(sdir)], tree).wall_s
+            run = _measure_run(sdir, out, tree, cache=False)
+            row = {"mp": w * h / 1e6, "width_px": w, "height_px": h, "images": 2 + pans,
+                   "time_s": run.wall_s, "cpu_s": run.cpu_s, "returncode": run.returncode,
+                   "peak_rss_mb": run.peak_rss_mb, "floor_s": floor,
+                   "stages_s": _stage_shares(out), "render_s": t_render}
+            rows.setdefault(name, []).append(row)
+            print(f"  [{name}] {w}×{h} ({w * h / 1e6:5.1f} MP, {2 + pans} images): "
+                  f"{run.wall_s:7.2f} s, CPU {run.cpu_s:.1f} s (floor {floor:.2f} s), "
+                  f"peak {run.peak_rss_mb:6.0f} MB, "
+                  f"exit {run.returncode}; " + _shares(row["stages_s"]), flush=True)
+            shutil.rmtree(out, ignore_errors=True)
+        shutil.rmtree(sdir, ignore_errors=True)
+    return rows
+
+
+def time_exponent(rows: list[dict], key: str = "time_s") -> float:
+    """Least-squares slope of log(time) (``key``: wall "time_s" or "cpu_s") against
+    log(pixels)."""
+    import numpy as np
+
+    ok = [r for r in rows if r["returncode"] == 0 and r[key] > 0]
+    if len(ok) < 2:
+        return math.nan
+    x = np.log([r["mp"] for r in ok])
+    y = np.log([r[key] for r in ok])
+    return float(np.polyfit(x, y, 1)[0])
+
+
 SWEEPS = {
     # family: (stage timed, error key, [(setting label, stage_options, is_default)])
     "edge-model sampling": ("mapping", "alpha_abs", [
@@ -208,6 +430,11 @@ def run_from_args(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     work = Path(tempfile.mkdtemp(prefix="measure-bench-"))
     try:
+        trees = {"this tree": None}
+        if args.baseline:
+            trees = {"baseline": Path(args.baseline).resolve(), "this tree": None}
+        if args.scale:
+            return _run_scale(args, out, work, trees)
         if args.session:
             sdir = Path(args.session)
         else:
@@ -256,81 +483,119 @@ def run_from_args(args) -> int:
                    "peak_rss_figure_worker_mb": rss_child, "errors": err,
                    "stages_cold": cold.timings_s, "n_images": n_images, "sweeps": {}}
 
+        figs = {name: process_figures(sdir, work, tree, name.replace(" ", "-"))
+                for name, tree in trees.items()}
+        print_process_figures(figs)
+        for name, f in figs.items():
+            if f.get("results"):
+                print(f"  errors [{name}]: " + ", ".join(
+                    f"{k} {v:.4g}" for k, v in _errors(f["results"], truth).items()))
+        summary["process"] = {n: {k: v for k, v in f.items() if k != "results"}
+                              for n, f in figs.items()}
+
         if not args.no_sweeps:
-            fams = dict(SWEEPS)
-            n_ill = len(session.illumination)
-            pan_sets = sorted({max(3, n_ill // 4), max(3, n_ill // 2), n_ill})
-            # more pans buy precision: judged on the 95 % half-width (point error printed)
-            fams["number of pans"] = ("illumination", "illum_ci95_pp", [
-                (f"pans={k}" + (" (default)" if k == n_ill else ""), {"pans": k}, k == n_ill)
-                for k in pan_sets])
-            sessions = [(sdir, truth)]
-            for k in range(1, max(1, args.seeds) if not args.session else 1):
-                t0 = time.perf_counter()
-                d = _render(work / f"session-{k}", args, seed=args.seed + k)
-                sessions.append((d, json.loads((d / "truth.json").read_text())))
-                print(f"rendered {d} in {time.perf_counter() - t0:.1f} s")
-            print(f"\nsweeps on {len(sessions)} session(s): errors averaged, times median")
-            for fam, (stage, key, settings) in fams.items():
-                pts, per_setting = [], []
-                for label, opts0, is_def in settings:
-                    times, errs = [], []
-                    for si, (sd, tr) in enumerate(sessions):
-                        src, opts = sd, opts0
-                        if "pans" in opts0:
-                            k = opts0["pans"]
-                            keep = sorted({round(i * (n_ill - 1) / max(k - 1, 1))
-                                           for i in range(k)})
-                            src = _subset_session(sd, work / f"pans{k}-{si}", keep)
-                            opts = {}
-                        best = math.inf
-                        for _ in range(max(1, args.repeats)):
-                            res = pipeline.run(src, out=work / f"sweep-{len(pts)}-{fam[:4]}",
-                                               use_cache=False, stage_options=opts)
-                            best = min(best, res.timings_s.get(stage, math.nan))
-                        times.append(best)
-                        errs.append(_errors(res.results, tr))
-                    keys = sorted({k for e in errs for k in e})
-                    mean = {k: float(sum(e.get(k, math.nan) for e in errs) / len(errs))
-                            for k in keys}
-                    times.sort()
-                    pts.append(Point(fam, label, is_def, times[len(times) // 2], mean))
-                    per_setting.append(errs)
-                if key == "alpha_ci95_mc":
-                    pts = [dataclasses.replace(p, error={**p.error, "alpha_ci95_mc": v})
-                           for p, v in zip(pts, _interval_mc_error(per_setting), strict=True)]
-                front = _pareto(pts, key)
-                print(f"\n== {fam} (time of the {stage} stage against {key})")
-                for i, p in enumerate(pts):
-                    mark = "*" if i in front else " "
-                    other = "alpha_abs" if stage == "mapping" else "illum_max_pp"
-                    extra = (f"   ({other} {p.error.get(other, math.nan):.4g})"
-                             if other != key else "")
-                    print(f"  {mark} {p.setting:<28} {p.time_s:7.2f} s   {key} "
-                          f"{p.error.get(key, math.nan):.4g}{extra}")
-                on = any(pts[i].is_default for i in front)
-                slow = max(pts, key=lambda q: q.time_s)
-                dflt = next(q for q in pts if q.is_default)
-                gap = dflt.error.get(key, math.nan) - slow.error.get(key, math.nan)
-                close = gap <= TOLERANCE[key]
-                print(f"  default on the Pareto front: {'yes' if on else 'NO'}; default − "
-                      f"slowest ({slow.setting}) = {gap:+.3g} (tolerance {TOLERANCE[key]:g}: "
-                      f"{'within' if close else 'NOT within'})")
-                summary["sweeps"][fam] = {"stage": stage, "error": key, "default_on_front": on,
-                                          "default_minus_slowest": gap,
-                                          "within_tolerance": close,
-                                          "tolerance": TOLERANCE[key],
-                                          "n_sessions": len(sessions),
-                                          "points": [p.__dict__ for p in pts],
-                                          "front": sorted(front)}
-            _plot(summary, out / "pareto.png")
-            print(f"\nplot: {out / 'pareto.png'}")
+            _run_sweeps(args, sdir, truth, session, work, summary, out)
         from measure.results import atomic_write_json
 
         atomic_write_json(out / "bench.json", summary)
         print(f"figures: {out / 'bench.json'}")
     finally:
         shutil.rmtree(work, ignore_errors=True)
+    return 0
+
+
+def _run_sweeps(args, sdir: Path, truth: dict, session, work: Path, summary: dict,
+                out: Path) -> None:
+    """The accuracy knobs' sweeps: each setting's stage time and error, the Pareto front,
+    and whether the default lies on it (into ``summary["sweeps"]`` and pareto.png)."""
+    from measure import pipeline
+
+    fams = dict(SWEEPS)
+    n_ill = len(session.illumination)
+    pan_sets = sorted({max(3, n_ill // 4), max(3, n_ill // 2), n_ill})
+    # more pans buy precision: judged on the 95 % half-width (point error printed)
+    fams["number of pans"] = ("illumination", "illum_ci95_pp", [
+        (f"pans={k}" + (" (default)" if k == n_ill else ""), {"pans": k}, k == n_ill)
+        for k in pan_sets])
+    sessions = [(sdir, truth)]
+    for k in range(1, max(1, args.seeds) if not args.session else 1):
+        t0 = time.perf_counter()
+        d = _render(work / f"session-{k}", args, seed=args.seed + k)
+        sessions.append((d, json.loads((d / "truth.json").read_text())))
+        print(f"rendered {d} in {time.perf_counter() - t0:.1f} s")
+    print(f"\nsweeps on {len(sessions)} session(s): errors averaged, times median")
+    for fam, (stage, key, settings) in fams.items():
+        pts, per_setting = [], []
+        for label, opts0, is_def in settings:
+            times, errs = [], []
+            for si, (sd, tr) in enumerate(sessions):
+                src, opts = sd, opts0
+                if "pans" in opts0:
+                    k = opts0["pans"]
+                    keep = sorted({round(i * (n_ill - 1) / max(k - 1, 1))
+                                   for i in range(k)})
+                    src = _subset_session(sd, work / f"pans{k}-{si}", keep)
+                    opts = {}
+                best = math.inf
+                for _ in range(max(1, args.repeats)):
+                    res = pipeline.run(src, out=work / f"sweep-{len(pts)}-{fam[:4]}",
+                                       use_cache=False, stage_options=opts)
+                    best = min(best, res.timings_s.get(stage, math.nan))
+                times.append(best)
+                errs.append(_errors(res.results, tr))
+            keys = sorted({k for e in errs for k in e})
+            mean = {k: float(sum(e.get(k, math.nan) for e in errs) / len(errs))
+                    for k in keys}
+            times.sort()
+            pts.append(Point(fam, label, is_def, times[len(times) // 2], mean))
+            per_setting.append(errs)
+        if key == "alpha_ci95_mc":
+            pts = [dataclasses.replace(p, error={**p.error, "alpha_ci95_mc": v})
+                   for p, v in zip(pts, _interval_mc_error(per_setting), strict=True)]
+        front = _pareto(pts, key)
+        print(f"\n== {fam} (time of the {stage} stage against {key})")
+        for i, p in enumerate(pts):
+            mark = "*" if i in front else " "
+            other = "alpha_abs" if stage == "mapping" else "illum_max_pp"
+            extra = (f"   ({other} {p.error.get(other, math.nan):.4g})"
+                     if other != key else "")
+            print(f"  {mark} {p.setting:<28} {p.time_s:7.2f} s   {key} "
+                  f"{p.error.get(key, math.nan):.4g}{extra}")
+        on = any(pts[i].is_default for i in front)
+        slow = max(pts, key=lambda q: q.time_s)
+        dflt = next(q for q in pts if q.is_default)
+        gap = dflt.error.get(key, math.nan) - slow.error.get(key, math.nan)
+        close = gap <= TOLERANCE[key]
+        print(f"  default on the Pareto front: {'yes' if on else 'NO'}; default − "
+              f"slowest ({slow.setting}) = {gap:+.3g} (tolerance {TOLERANCE[key]:g}: "
+              f"{'within' if close else 'NOT within'})")
+        summary["sweeps"][fam] = {"stage": stage, "error": key, "default_on_front": on,
+                                  "default_minus_slowest": gap,
+                                  "within_tolerance": close,
+                                  "tolerance": TOLERANCE[key],
+                                  "n_sessions": len(sessions),
+                                  "points": [p.__dict__ for p in pts],
+                                  "front": sorted(front)}
+    _plot(summary, out / "pareto.png")
+    print(f"\nplot: {out / 'pareto.png'}")
+
+
+def _run_scale(args, out: Path, work: Path, trees: dict) -> int:
+    """``measure bench --scale``: the scale series, its exponent, bench-scale.json."""
+    from measure.results import atomic_write_json
+
+    print(f"machine: {platform.machine()}, {os.cpu_count()} cores, Python "
+          f"{platform.python_version()}; fresh `measure run` processes, raw DNG", flush=True)
+    rows = scale_series(work, quick=args.quick, seed=args.seed, trees=trees)
+    summary = {}
+    for name, rs in rows.items():
+        k, k_cpu = time_exponent(rs), time_exponent(rs, "cpu_s")
+        peak = max((r["peak_rss_mb"] for r in rs), default=math.nan)
+        print(f"  [{name}] wall time ∝ pixels^{k:.2f}, CPU time ∝ pixels^{k_cpu:.2f}, from "
+              f"{rs[0]['mp']:.1f} to {rs[-1]['mp']:.1f} MP; largest peak memory {peak:.0f} MB")
+        summary[name] = {"rows": rs, "exponent": k, "exponent_cpu": k_cpu, "peak_rss_mb": peak}
+    atomic_write_json(out / "bench-scale.json", summary)
+    print(f"figures: {out / 'bench-scale.json'}")
     return 0
 
 
