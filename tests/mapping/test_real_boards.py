@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from measure.mapping.board import BoardTarget, detect_board, measure_boards
+from measure.mapping.board.opencv_compare import ocamcalib_residuals, read_ocamcalib
 
 pytestmark = pytest.mark.real
 
@@ -56,3 +57,20 @@ def test_real_boards_beat_opencv_held_out(real_dir, name):
     a = bm.block["alpha"]
     assert a["ci95"][0] < a["value"] < a["ci95"][1]
     assert b["views_used"] == len(_views(real_dir, pattern))
+    calib = real_dir / "fisheye-ocamcalib" / "calib_results.txt"
+    if name == "Fisheye2" and calib.is_file():
+        # the OCamCalib file, its poses fitted on our corners (0.483 px on SB corners)
+        ocam = ocamcalib_residuals(read_ocamcalib(calib), _data(bm), bm.fit.poses)
+        assert b["heldout_rms_px"] < np.sqrt(np.mean(np.sum(ocam ** 2, axis=1)))
+
+
+def _data(bm):
+    from measure.mapping.board.fit import BoardData
+
+    t = bm.table
+    order = {v: i for i, v in enumerate(dict.fromkeys(t["view"]))}
+    view = t["view"].map(order).to_numpy()
+    j, i = np.divmod(t["corner"].to_numpy(), 8)
+    obj = np.c_[i * 30.0, j * 30.0, np.zeros(len(t))]
+    return BoardData(t[["x_px", "y_px"]].to_numpy(), t["sigma_px"].to_numpy(), obj, view,
+                     len(order), (748, 480))

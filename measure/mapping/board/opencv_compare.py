@@ -16,12 +16,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
 from measure.mapping.board.fit import BoardData, pose_from_rays, rotation_matrices
 
-__all__ = ["DIVERGED_RMS_PX", "OpenCVFisheye", "kb_project", "opencv_fisheye"]
+__all__ = ["DIVERGED_RMS_PX", "OpenCVFisheye", "kb_project", "ocam_project", "ocamcalib_residuals",
+           "opencv_fisheye", "read_ocamcalib"]
 
 DIVERGED_RMS_PX = 5.0        # a train rms above this is reported as a divergence
 _RIM_DEG = (90.0, 100.0, 80.0)
@@ -95,7 +97,7 @@ def _calibrate_from_circle(data, circle):
         try:
             k, d, poses, _ = _calibrate(data, circle, rim)
         except cv2.error as exc:
-            last = " ".join(str(exc).split())[-160:]
+            last = _cv2_reason(exc)
             continue
         res = kb_project(k, d, poses, data.obj_mm, data.view) - data.xy_px
         rms = float(np.sqrt(np.mean(np.sum(res ** 2, axis=1))))
@@ -103,6 +105,14 @@ def _calibrate_from_circle(data, circle):
             return k, d, poses, res, rms
         last = f"diverged (train rms {rms:.3g} px from f = R/{rim:g}°)"
     raise RuntimeError(last)
+
+
+def _cv2_reason(exc) -> str:
+    """The part of a cv2.error that says what went wrong, on one line."""
+    text = " ".join(str(exc).split())
+    i = text.find("error: (")
+    text = text[i + len("error: "):] if i >= 0 else text
+    return "cv2.error " + text[:200]
 
 
 def _heldout_pose(k, d, xy, obj):
@@ -160,3 +170,53 @@ def opencv_fisheye(data: BoardData, circle, *, names=None) -> OpenCVFisheye:
     status = "ok" if not failed else (f"held-out folds failed for {len(failed)} of "
                                       f"{data.n_views} views: " + "; ".join(failed[:3]))
     return OpenCVFisheye(status, rms, h_rms, k, d, res, held)
+
+
+def read_ocamcalib(path) -> dict:
+    """An OCamCalib ``calib_results.txt``: pol, invpol, centre (row, column; 0-based),
+    affine c, d, e and the image size (height, width)."""
+    rows = []
+    for line in Path(path).read_text(encoding="utf-8").splitlines():
+        line = line.strip()
+        if line and not line.startswith("#"):
+            rows.append([float(v) for v in line.split()])
+    if len(rows) < 5:
+        raise ValueError(f"{path}: not an OCamCalib calib_results.txt (5 value lines needed)")
+    pol, inv = rows[0][1:1 + int(rows[0][0])], rows[1][1:1 + int(rows[1][0])]
+    return {"pol": np.array(pol), "invpol": np.array(inv), "centre_row_col": tuple(rows[2][:2]),
+            "cde": tuple(rows[3][:3]), "size_hw": tuple(int(v) for v in rows[4][:2])}
+
+
+def ocam_project(model: dict, xc) -> np.ndarray:
+    """Pixels (x = column, y = row), shape (N, 2), of camera-frame points (x right, y down,
+    z forward), through OCamCalib's ``world2cam`` (its frame: x along rows, z backward)."""
+    xc = np.asarray(xc, np.float64)
+    p = np.stack([xc[:, 1], xc[:, 0], -xc[:, 2]], axis=1)
+    norm = np.hypot(p[:, 0], p[:, 1])
+    theta = np.arctan(p[:, 2] / np.where(norm > 0, norm, 1e-300))
+    rho = np.polyval(model["invpol"][::-1], theta)
+    x, y = p[:, 0] / norm * rho, p[:, 1] / norm * rho
+    c, d, e = model["cde"]
+    row0, col0 = model["centre_row_col"]
+    return np.stack([x * e + y + col0, x * c + y * d + row0], axis=1)
+
+
+def ocamcalib_residuals(model: dict, data: BoardData, poses0) -> np.ndarray:
+    """Residuals (N, 2) of a fixed OCamCalib calibration, each view's pose fitted (soft-L1
+    least squares from ``poses0``): its intrinsics were not fitted to these corners, so
+    this is comparable to a held-out rms."""
+    from scipy.optimize import least_squares
+
+    out = np.full_like(data.xy_px, np.nan)
+    for v in range(data.n_views):
+        m = data.view == v
+        obj, xy = data.obj_mm[m], data.xy_px[m]
+
+        def resid(p, obj=obj, xy=xy):
+            xc = obj @ rotation_matrices(p[:3]).T + p[3:]
+            return (ocam_project(model, xc) - xy).ravel()
+
+        p = least_squares(resid, np.asarray(poses0[v], np.float64), loss="soft_l1",
+                          f_scale=1.0).x
+        out[m] = resid(p).reshape(-1, 2)
+    return out

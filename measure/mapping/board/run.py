@@ -19,6 +19,7 @@ from measure.mapping.board.fit import (
     BoardPosterior,
     fit_intrinsics,
     heldout,
+    intrinsic_names,
     project_board,
     sample_posterior,
 )
@@ -61,7 +62,8 @@ class BoardMapping:
     posterior : BoardPosterior
     opencv : OpenCVFisheye
     models : dict
-        Per candidate model (``"alpha"``, ``"alpha+k1"``, …): train and held-out rms, px.
+        Per candidate model (``"alpha"``, ``"alpha+k1"``, …): train and held-out rms, px,
+        and its least-squares intrinsics.
     views_skipped : tuple of str
         Pictures where the board was not found.
     notes : tuple of str
@@ -176,7 +178,9 @@ def _choose_model(data, base: BoardFit, radial_terms, notes):
     best = min(c[2] for c in cands.values())
     chosen = min(n for n, c in cands.items() if c[2] <= best * (1 + MODEL_GAIN))
     names = {0: "alpha", 1: "alpha+k1", 2: "alpha+k1+k2"}
-    models = {names[n]: {"train_rms_px": c[0].rms_px, "heldout_rms_px": c[2]}
+    models = {names[n]: {"train_rms_px": c[0].rms_px, "heldout_rms_px": c[2],
+                         "intrinsics": dict(zip(intrinsic_names(n), c[0].intrinsics.tolist(),
+                                                strict=True))}
               for n, c in cands.items()}
     notes.append(f"radial terms chosen by held-out rms: {names[chosen]} ("
                  + ", ".join(f"{k} {v['heldout_rms_px']:.3f} px" for k, v in models.items())
