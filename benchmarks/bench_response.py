@@ -17,7 +17,13 @@ frames). The check's own floor is printed too: the same check with
 the exact curve and times on the synthetic brackets (it is not zero: choosing pixels by the
 codes compared selects on their noise), and the variant that chooses them by a third frame.
 
+``--sample-sweep`` shows what the stratified pixel sample costs and buys (issue 14: the
+curve does not need every pixel of every frame): the same brackets solved with 1 250 …
+80 000 sampled pixels (the default is 10 000 for 8-bit, 12 000 for 16-bit), the
+linearisation error and the CPU time of each.
+
 Run:  /work/venv/bin/python benchmarks/bench_response.py [--seeds 0 1] [--no-real]
+      [--sample-sweep]
 """
 
 from __future__ import annotations
@@ -114,6 +120,29 @@ def synthetic(seeds):
           f"; cpu {cpu:.3f} s (< 0.5 s: {'met' if cpu < 0.5 else 'NOT met'})")
 
 
+SWEEP_PIXELS = (1250, 2500, 5000, 10000, 20000, 40000, 80000)
+
+
+def sample_sweep(seeds):
+    """The curve against the number of sampled pixels (green, debevec1997)."""
+    print("\n== pixels sampled for the fit (stratified over brightness) against the curve")
+    print(f"{'bits':>4} {'seed':>4} {'pixels':>7} {'rms %':>7} {'worst %':>8} {'cpu s':>6}"
+          "  refined 1/t")
+    for bits in (8, 16):
+        for seed in seeds:
+            br = make_bracket(shape=(1312, 2000), bits=bits, seed=seed)
+            truth = br.true_exposure(np.arange(2 ** bits))
+            for n in SWEEP_PIXELS:
+                curve, _wall, cpu = _timed(lambda n=n, br=br, bits=bits: solve_response(
+                    br.frames, br.exposures_nominal_s, bits=bits, channels=["green"],
+                    n_pixels=n))
+                rms, worst = linearization_error(curve.exposure["green"], truth, curve.codes,
+                                                 bits=bits)
+                inv = " ".join(f"{1 / t:.4g}" for t in curve.exposures_refined_s)
+                print(f"{bits:>4} {seed:>4} {n:>7} {100 * rms:7.3f} {100 * worst:8.3f} "
+                      f"{cpu:6.3f}  {inv}", flush=True)
+
+
 def load_real():
     """(name, frames dict, times, names) of each real bracket found."""
     d = REAL / "brackets"
@@ -200,7 +229,12 @@ def main():
     ap.add_argument("--seeds", type=int, nargs="+", default=[0])
     ap.add_argument("--no-real", action="store_true")
     ap.add_argument("--no-synthetic", action="store_true")
+    ap.add_argument("--sample-sweep", action="store_true",
+                    help="the curve against the number of sampled pixels")
     a = ap.parse_args()
+    if a.sample_sweep:
+        sample_sweep(a.seeds)
+        return
     if not a.no_synthetic:
         synthetic(a.seeds)
     if not a.no_real and (REAL / "brackets").is_dir():

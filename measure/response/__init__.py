@@ -8,7 +8,8 @@ import lazy_loader as _lazy
 
 __getattr__, __dir__, __all__ = _lazy.attach(
     __name__,
-    submodules=["align", "debevec1997", "robertson2003", "solve", "synthetic"],
+    submodules=["align", "bracket", "debevec1997", "gauge", "robertson2003", "samples", "solve",
+                "synthetic", "timing"],
     submod_attrs={
         "solve": [
             "DEFAULT",
@@ -27,5 +28,9 @@ __getattr__, __dir__, __all__ = _lazy.attach(
             "write_response_csv",
         ],
         "align": ["align_frames", "frame_shifts"],
+        "bracket": ["check_inputs", "check_order", "usable_frames"],
+        "samples": ["candidate_codes", "fit_sample", "stratify", "timing_sample"],
+        "gauge": ["choose_series", "settle_times"],
+        "timing": ["time_from_neighbour", "time_the_rest"],
     },
 )
