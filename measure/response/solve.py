@@ -563,6 +563,26 @@ def _channel_curves(fit_fn, fit_ref, s_ref, ref, times: _Times, lt_final, others
 # --------------------------------------------------------------------------- raw linearity
 
 
+def _linear_samples(frames, valid, order, names) -> list[np.ndarray]:
+    """The same ≤ 400 000 random sites (fixed seed) of every frame, sorted by time; NaN where
+    a site is not finite or not valid."""
+    rng = np.random.default_rng(0)
+    shape = np.asarray(frames[0]).shape
+    n = int(min(np.prod(shape), 400000))
+    flat = rng.integers(0, int(np.prod(shape)), size=n)
+    data = []
+    for i in order:
+        f = np.asarray(frames[i], dtype=np.float64)
+        if f.shape != shape:
+            raise ResponseError(f"raw bracket: {names[i]} is {f.shape}, the first is {shape}")
+        v = f.ravel()[flat]
+        m = np.isfinite(v)
+        if valid[i] is not None:
+            m &= np.asarray(valid[i]).ravel()[flat]
+        data.append(np.where(m, v, np.nan))
+    return data
+
+
 def check_linearity(frames: Sequence[np.ndarray], exposures_s: Sequence[float],
                     valid: Sequence[np.ndarray | None] | None = None, *,
                     names: Sequence[str] | None = None, low: float = 0.02,
@@ -598,20 +618,7 @@ def check_linearity(frames: Sequence[np.ndarray], exposures_s: Sequence[float],
         raise ResponseError(f"raw bracket: exposure_s must be > 0 ({names[bad]} has {t[bad]})")
     valid = list(valid) if valid is not None else [None] * P
     order = np.argsort(t, kind="stable")
-    rng = np.random.default_rng(0)
-    shape = np.asarray(frames[0]).shape
-    n = int(min(np.prod(shape), 400000))
-    flat = rng.integers(0, int(np.prod(shape)), size=n)
-    data = []
-    for i in order:
-        f = np.asarray(frames[i], dtype=np.float64)
-        if f.shape != shape:
-            raise ResponseError(f"raw bracket: {names[i]} is {f.shape}, the first is {shape}")
-        v = f.ravel()[flat]
-        m = np.isfinite(v)
-        if valid[i] is not None:
-            m &= np.asarray(valid[i]).ravel()[flat]
-        data.append(np.where(m, v, np.nan))
+    data = _linear_samples(frames, valid, order, names)
     ratios, expected, level_dev, notes = [], [], [], []
     ts = t[order]
     std = standard_series_s(ts)
