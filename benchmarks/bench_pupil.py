@@ -43,7 +43,8 @@ def _sets(cache: Path, **kw):
     return out
 
 
-def run_cases(cases, cache: Path, title: str, *, known_pans: bool = True) -> list[dict]:
+def run_cases(cases, cache: Path, title: str, *, known_pans: bool = True,
+              rig=None) -> list[dict]:
     from pupil_support import errors, fit_unknown_offset
 
     print(f"\n== {title}: {len(cases)} cases")
@@ -54,7 +55,7 @@ def run_cases(cases, cache: Path, title: str, *, known_pans: bool = True) -> lis
         sets, ext, (lens, cam, scene) = _sets(cache, **kw)
         t0 = time.process_time()
         post = fit_unknown_offset(sets, ext, kw["pans_deg"], cam, seed=kw["seed"],
-                                  known_pans=known_pans)
+                                  known_pans=known_pans, rig=rig)
         dt = time.process_time() - t0
         e = errors(post, lens, scene)
         # the truth of d is the renderer's; the fit's d is in units of the nominal table
@@ -128,9 +129,13 @@ def main(argv=None) -> None:
     if a.panned:
         run_cases([dict(pupil_mm=d, pans_deg=PANS_3, seed=s) for d in a.offsets for s in seeds],
                   a.cache, "three panned pictures (−30°, 0°, +30°), offset not in the manifest")
-    if a.unpanned:
+    if a.unpanned:   # the tape and table declared exact: the offset alone is unknown
+        from measure.mapping.posterior import RigPriors
+
         run_cases([dict(pupil_mm=d, pans_deg=(0.0,), seed=s) for d in a.offsets for s in seeds],
-                  a.cache, "one unpanned picture, offset not in the manifest")
+                  a.cache, "one unpanned picture, offset not in the manifest (tape, table "
+                  "declared exact)", rig=RigPriors(pupil_offset_sd_mm=20.0, tilt_sd_deg=0.5,
+                                                   pupil_offset_given=False))
     if a.rig_errors:
         kw = dict(table_error_mm=2.0, tape_scale_error=0.005)
         run_cases([dict(pupil_mm=d, pans_deg=PANS_3, seed=s, **kw) for d in a.offsets[::2]
