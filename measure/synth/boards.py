@@ -11,6 +11,7 @@ view is its pose and the exact pixel of every inner corner.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 from dataclasses import dataclass
@@ -141,15 +142,22 @@ def _reflectance(rig: BoardRig, u, v):
     return np.where(margin, out, _SURROUND)
 
 
-def _charuco_black(rig: BoardRig, u, v):
+@functools.lru_cache(maxsize=4)
+def _charuco_texture(inner_corners, square_mm, marker_mm, dictionary, ppm):
     import cv2
 
-    nx, ny = rig.inner_corners
-    d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, rig.dictionary))
-    board = cv2.aruco.CharucoBoard((nx + 1, ny + 1), rig.square_mm, rig.marker_mm, d)
+    nx, ny = inner_corners
+    d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, dictionary))
+    board = cv2.aruco.CharucoBoard((nx + 1, ny + 1), square_mm, marker_mm, d)
+    return board.generateImage((int((nx + 1) * square_mm * ppm),
+                                int((ny + 1) * square_mm * ppm)), marginSize=0)
+
+
+def _charuco_black(rig: BoardRig, u, v):
     ppm = 12  # texture pixels per mm: markers' cells are resolved far below one image pixel
-    tex = board.generateImage((int((nx + 1) * rig.square_mm * ppm),
-                               int((ny + 1) * rig.square_mm * ppm)), marginSize=0)
+    tex = _charuco_texture(tuple(rig.inner_corners), float(rig.square_mm),
+                           float(rig.marker_mm), rig.dictionary, ppm)
+    u, v = np.nan_to_num(u, nan=-1e6), np.nan_to_num(v, nan=-1e6)  # rays that miss the plane
     col = np.clip(((u + rig.square_mm) * ppm).astype(int), 0, tex.shape[1] - 1)
     row = np.clip(((v + rig.square_mm) * ppm).astype(int), 0, tex.shape[0] - 1)
     return tex[row, col] < 128

@@ -108,3 +108,20 @@ def test_synth_board_session_loads(tmp_path):
     truth = json.loads((out / "truth.json").read_text())
     assert len(s.board) == 3 and s.target.inner_corners == (6, 4)
     assert truth["alpha"] == 0.5 and len(truth["views"][0]["corners_px"]) == 24
+
+
+def test_a_rendered_charuco_board_is_found_partially():
+    rig = BoardRig(f_px=150.0, alpha=0.5, kind="charuco", inner_corners=(6, 4),
+                   square_mm=40.0, marker_mm=30.0, dictionary="DICT_4X4_50", supersample=2,
+                   noise=0.0)
+    rng = np.random.default_rng(3)
+    pose = board_poses(rig, 1, rng=rng, theta_range_deg=(0.0, 40.0),
+                       distance_boards=(0.8, 1.2))[0]
+    target = BoardTarget("charuco", (6, 4), 40.0, dictionary="DICT_4X4_50", marker_mm=30.0)
+    det = detect_board(render_board_view(rig, pose), target, name="c")
+    assert det is not None and len(det.ids) >= 8
+    from measure.synth.boards import _corner_pixels
+
+    truth, _ = _corner_pixels(rig, pose)
+    err = np.hypot(*(det.corners_px - truth[det.ids]).T)
+    assert np.sqrt(np.mean(err ** 2)) < 0.5

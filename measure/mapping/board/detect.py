@@ -69,6 +69,16 @@ class BoardTarget:
                                     f"{self.square_mm:g} (got {self.marker_mm!r})")
 
     @property
+    def window_share(self) -> float:
+        """Share of the grid spacing the corner refinement may look at: a ChArUco board's
+        markers sit (square − marker)/2 inside its white squares."""
+        from measure.mapping.board.refine import WINDOW_SHARE
+
+        if self.kind != "charuco":
+            return WINDOW_SHARE
+        return min(WINDOW_SHARE, 0.9 * (self.square_mm - self.marker_mm) / (2 * self.square_mm))
+
+    @property
     def n_corners(self) -> int:
         return int(self.inner_corners[0] * self.inner_corners[1])
 

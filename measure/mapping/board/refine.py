@@ -201,7 +201,8 @@ def _lm(p, dx, dy, vals, wgt, n_iter):
 
 
 def refine_corners(image, corners_px, ids, inner_corners, *, start_sigma_px: float = 0.5,
-                   n_iter: int = 25, radius_px=None) -> RefinedCorners:
+                   n_iter: int = 25, radius_px=None,
+                   window_share: float = WINDOW_SHARE) -> RefinedCorners:
     """Measure every corner again by the junction fit (see the module docstring).
 
     Parameters
@@ -219,8 +220,11 @@ def refine_corners(image, corners_px, ids, inner_corners, *, start_sigma_px: flo
     n_iter : int
         Levenberg–Marquardt iterations.
     radius_px : ndarray, shape (N,), optional
-        Window radius per corner; default ``WINDOW_SHARE`` × the nearest-neighbour distance,
+        Window radius per corner; default ``window_share`` × the nearest-neighbour distance,
         clipped to [2.5, 9] px.
+    window_share : float
+        Disc radius over the grid spacing (smaller for a ChArUco board, whose markers sit
+        a margin inside the white squares).
 
     Returns
     -------
@@ -244,7 +248,7 @@ def refine_corners(image, corners_px, ids, inner_corners, *, start_sigma_px: flo
     a2 = np.where(np.isfinite(a2), a2, np.pi / 2)
     if radius_px is None:
         sp = np.where(np.isfinite(spacing), spacing, 2 * MAX_RADIUS_PX)
-        radius = np.clip(WINDOW_SHARE * sp, MIN_RADIUS_PX, MAX_RADIUS_PX)
+        radius = np.clip(window_share * sp, MIN_RADIUS_PX, MAX_RADIUS_PX)
     else:
         radius = np.broadcast_to(np.asarray(radius_px, np.float64), (n,)).copy()
     half = int(np.ceil(radius.max())) if n else 1

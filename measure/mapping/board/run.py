@@ -147,7 +147,8 @@ def _regrid(images_by_name, dets, refined, target, data, fit):
             out.append(r)
             continue
         img = np.asarray(images_by_name[d.name], np.float64)
-        again = refine_corners(img, pred[sl], d.ids, target.inner_corners)
+        again = refine_corners(img, pred[sl], d.ids, target.inner_corners,
+                               window_share=target.window_share)
         new_d = np.hypot(*(pred[sl] - again.corners_px).T)
         take = far & again.ok & (new_d < dist[sl])
         n_moved += int(take.sum())
@@ -275,7 +276,8 @@ def measure_boards(images, target: BoardTarget, *, pixel_pitch_mm: float, circle
     by_name = dict(images)
     h, w = dets[0].image_shape
     refined = [refine_corners(np.asarray(by_name[d.name], np.float64), d.corners_px, d.ids,
-                              target.inner_corners) for d in dets]
+                              target.inner_corners, window_share=target.window_share)
+               for d in dets]
     circ = _circle(images, circle)
     data = _pooled(dets, refined, target, (w, h))
     first = fit_intrinsics(data, n_radial=0, circle=circ)
