@@ -329,7 +329,10 @@ def print_process_figures(figs: dict[str, dict]) -> None:
     for n in names:
         print(f"  stages [{n}], cold process: {_shares(figs[n]['process_stages_s'])}")
         print(f"  stages [{n}], in-process:   {_shares(figs[n]['in_process_stages_s'])}")
-        print(f"  stages [{n}], cached:       {_shares(figs[n]['cached_stages'])}")
+        cached = figs[n]["cached_stages"]
+        print(f"  stages [{n}], cached:       " + (_shares(cached) if len(cached) > 1 else
+                                                 f"replayed, {cached.get('total', math.nan):.2f} s"
+                                                 " in the run itself"))
 
 
 # --------------------------------------------------------------------------- scale
