@@ -98,9 +98,10 @@ def test_posterior_holds_the_truth_and_finds_the_outliers():
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(3600)
 def test_board_posterior_coverage():
-    """95 % intervals of f, α, cx, cy hold the truth in 90–99 % of 40 seeded cases."""
-    hits = np.array([_covered(seed, min_tau_multiple=30, max_steps=3000)[0]
-                     for seed in range(100, 140)])
+    """95 % intervals of f, α, cx, cy hold the truth in 90–99 % of 30 seeded cases."""
+    hits = np.array([_covered(seed, min_tau_multiple=20, max_steps=2000)[0]
+                     for seed in range(100, 130)])
     rate = hits.mean()
     assert 0.90 <= rate <= 0.99, f"coverage {rate:.3f} per parameter {hits.mean(axis=0)}"

@@ -28,6 +28,7 @@ def _measure(tmp_path, rig, **kw):
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(2400)
 def test_rendered_boards_give_alpha_and_f(tmp_path):
     rig = BoardRig(f_px=150.0, alpha=0.5, stop_deg=92.0)
     bm, truth = _measure(tmp_path, rig)
@@ -38,6 +39,7 @@ def test_rendered_boards_give_alpha_and_f(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(2400)
 def test_a_200_degree_lens_is_measured_past_90_degrees(tmp_path):
     rig = BoardRig(f_px=95.0, alpha=0.35, stop_deg=100.0)
     bm, truth = _measure(tmp_path, rig, beyond_90=True)

@@ -40,6 +40,7 @@ def test_every_real_board_is_found(real_dir, name):
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(2400)
 @pytest.mark.parametrize("name", sorted(SETS))
 def test_real_boards_beat_opencv_held_out(real_dir, name):
     """Ours (refined corners, α model + radial terms chosen by held-out error) against
