@@ -3,7 +3,7 @@
 Raw (DNG) sessions of 500 × 328 px, one checker-tape image and three wall images, no
 bracket: a few seconds each to render and to measure. The lens has a field stop at 95°
 and a gentle falloff (RI 0.95 / 0.91 / 0.90 at 80 / 88 / 90°), so that the relative
-illumination at 88° is measured to about ±0.6 points (95 %) and α to about ±0.001.
+illumination at 88° is measured to about ±0.7 points (95 %) and α to about ±0.0035.
 """
 
 from __future__ import annotations
