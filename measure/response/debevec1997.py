@@ -21,6 +21,8 @@ What this implementation adds to the paper's recipe (each for a measured reason,
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from scipy.interpolate import BSpline
 from scipy.optimize import lsq_linear
@@ -85,6 +87,164 @@ def _binned_scale(v: np.ndarray, bins: np.ndarray, nb: int) -> np.ndarray:
     return out
 
 
+@dataclass(frozen=True)
+class _Design:
+    """The least-squares layout: observations (pixel, frame) dense, invalid ones weight 0.
+
+    ``X`` (M·P, nd + nf): the spline increments' columns, then −1 for each free time;
+    ``b`` the pinned log times; the second-difference penalty ``pen`` on c = T·[c0, d]."""
+
+    codes: np.ndarray       # (M, P)
+    valid: np.ndarray       # (M, P)
+    zc: np.ndarray          # codes clipped to lo … hi
+    s: np.ndarray           # warped codes (M, P)
+    X: np.ndarray
+    b: np.ndarray
+    knots: np.ndarray
+    T: np.ndarray
+    pen: np.ndarray
+    lb: np.ndarray
+    ub: np.ndarray
+    fidx: np.ndarray
+    nd: int
+    K: int
+    s_lo: float
+    s_hi: float
+
+
+def _design(samples: Samples, log_t, free, n_segments) -> _Design:
+    """Pixels seen in two frames or more, the warped spline basis and the columns."""
+    zmax, lo, hi = samples.zmax, samples.lo_code, samples.hi_code
+    valid = samples.valid & (samples.codes >= lo) & (samples.codes <= hi)
+    keep = valid.sum(axis=1) >= 2
+    codes, valid = samples.codes[keep], valid[keep]
+    M, P = codes.shape  # dense layout (pixel, frame); invalid entries get weight 0
+    free = np.asarray(free, dtype=bool)
+    fidx = np.flatnonzero(free)
+    nf = fidx.size
+    nseg = n_segments or (8 if zmax <= 255 else 10)
+    s_lo, s_hi = float(_warp(lo, zmax)), float(_warp(hi, zmax))
+    inner = np.linspace(s_lo, s_hi, nseg + 1)
+    knots = np.r_[[s_lo] * 3, inner, [s_hi] * 3]
+    K = nseg + 3
+    zc = np.clip(codes, lo, hi)
+    s = _warp(zc, zmax)  # shape (M, P)
+    B = BSpline.design_matrix(s.ravel(), knots, 3).toarray()  # shape (M·P, K)
+    A = np.cumsum(B[:, ::-1], axis=1)[:, ::-1][:, 1:]  # c_k = c0 + sum_{m<=k} d_m; drop c0
+    nd = K - 1
+    X = np.zeros((M * P, nd + nf))
+    X[:, :nd] = A
+    jj = np.tile(np.arange(P), M)
+    for k, j in enumerate(fidx):
+        X[jj == j, nd + k] = -1.0
+    b = np.where(free[jj], 0.0, log_t[jj])  # shape (M·P,)
+    # second-difference penalty on c = T [c0, d]  (c0 drops out of differences)
+    D2 = np.diff(np.eye(K), 2, axis=0)
+    T = np.tril(np.ones((K, K)))[:, 1:]
+    pen = np.hstack([D2 @ T, np.zeros((K - 2, nf))])
+    lb = np.r_[np.zeros(nd), np.full(nf, -np.inf)]
+    ub = np.full(nd + nf, np.inf)
+    return _Design(codes, valid, zc, s, X, b, knots, T, pen, lb, ub, fidx, nd, K, s_lo, s_hi)
+
+
+def _solve(d: _Design, w, b2, smoothing, zmax):
+    """One weighted solve with the pixels' ln E eliminated (per-pixel weighted centring).
+
+    Returns ``(sol, R, r, spl, dgf)``: the solution, the Cholesky factor of the normal
+    matrix, the residuals (M, P) about each pixel's mean, the spline g and its derivative
+    in codes."""
+    M, P = d.codes.shape
+    X3 = d.X.reshape(M, P, -1)
+    W = w.sum(axis=1)  # shape (M,)
+    S = np.einsum("mp,mpk->mk", w, X3)  # per-pixel weighted sums of the columns
+    sb = (w * b2).sum(axis=1)
+    wf = w.ravel()
+    G = (d.X * wf[:, None]).T @ d.X - (S / W[:, None]).T @ S
+    h = (d.X * wf[:, None]).T @ b2.ravel() - S.T @ (sb / W)
+    lam = smoothing * wf.sum() / d.K
+    G += lam * d.pen.T @ d.pen
+    G[np.diag_indices_from(G)] += 1e-12 * np.trace(G) / G.shape[0]
+    # ||M x − rhs||² = ||R x − y||² + const with G = RᵀR
+    R = np.linalg.cholesky(G).T
+    y = np.linalg.solve(R.T, h)
+    sol = lsq_linear(R, y, bounds=(d.lb, d.ub), method="bvls").x
+    pred = (d.X @ sol).reshape(M, P) - b2
+    r = pred - ((w * pred).sum(axis=1) / W)[:, None]  # minus the pixel's mean: ln E_i
+    c = d.T @ sol[:d.nd]
+    spl = BSpline(d.knots, c, 3)  # c0 = 0: the offset is free (absorbed by ln E_i)
+    dspl = spl.derivative()
+    s_lo, s_hi = d.s_lo, d.s_hi
+
+    def dgf(zz, dspl=dspl):
+        zz = np.asarray(zz, dtype=np.float64)
+        return dspl(np.clip(_warp(zz, zmax), s_lo, s_hi)) * _dwarp(zz, zmax)
+
+    return sol, R, r, spl, dgf
+
+
+def _noise_weights(d: _Design, w, r, dgf, bins, huber):
+    """New weights from the residuals: 1 / variance of g(Z) with the code noise measured per
+    warped-code bin (floored at the quantisation noise), a Huber cut, capped at 30× the
+    median. Returns ``(w, vz_s)`` (vz_s the code-noise variance per valid observation), or
+    None where fewer than two bins have 20 observations."""
+    bi, centres, nb = bins
+    valid = d.valid
+    W = w.sum(axis=1)
+    # noise in code units from residuals: var(r) = σ²(1 − w/W)
+    hlev = np.clip(w / W[:, None], 0, 0.95)[valid]
+    gp = np.maximum(dgf(d.zc[valid]), 1e-12)
+    rv = r[valid]
+    vz = rv ** 2 / (1.0 - hlev) / gp ** 2
+    med = _binned_scale(vz, bi, nb)
+    cnt = np.bincount(bi, minlength=nb)
+    ok = np.isfinite(med) & (cnt >= 20)
+    if ok.sum() < 2:
+        return None
+    vz_s = np.maximum(np.interp(d.s[valid], centres[ok], med[ok]), 1.0 / 12.0)
+    var = gp ** 2 * vz_s  # quantisation floor above
+    wv = 1.0 / var
+    zr = np.abs(rv) / np.sqrt(var)
+    wv = np.where(zr > huber, wv * huber / np.maximum(zr, 1e-12), wv)
+    wv = wv / np.median(wv)
+    w = np.zeros_like(w)
+    w[valid] = np.minimum(wv, 30.0)  # no observation may dominate (flat g', tiny σ)
+    return w, vz_s
+
+
+def _debiased_rhs(d: _Design, spl, vz_s, zmax, lo, hi):
+    """The pinned log times minus the second-order bias of averaging ln E·t over the pixels
+    seen at code Z, for code noise σ_Z: E[g(Z_true) | Z] ≈ g(Z) + g'σ²·d ln p/dZ (Tweedie)
+    + ½ g''σ² (Jensen)."""
+    M, P = d.codes.shape
+    valid = d.valid
+    dspl = spl.derivative()
+    zv = d.zc[valid]
+    sv = d.s[valid]
+    d1 = dspl(np.clip(sv, d.s_lo, d.s_hi))
+    d2 = dspl.derivative()(np.clip(sv, d.s_lo, d.s_hi))
+    g1 = d1 * _dwarp(zv, zmax)
+    g2 = d2 * _dwarp(zv, zmax) ** 2 + d1 * _d2warp(zv, zmax)
+    psi = _log_density_slope(zv, lo, hi, zv)
+    delta = np.clip(g1 * vz_s * psi + 0.5 * g2 * vz_s, -0.2, 0.2)
+    b2 = d.b.reshape(M, P).copy()
+    b2[valid] -= delta
+    return b2
+
+
+def _free_time_se(d: _Design, sol, R, wv, r, n_pixels) -> np.ndarray:
+    """Standard errors of the free log times (0 where pinned) from the factor's inverse."""
+    se = np.zeros(d.codes.shape[1])
+    if d.fidx.size:
+        dof = max(r.size - sol.size - n_pixels, 1)
+        s2 = float(np.sum(wv * r ** 2) / dof)
+        try:
+            cov = np.linalg.inv(R.T @ R) * s2
+            se[d.fidx] = np.sqrt(np.clip(np.diag(cov)[d.nd:], 0, None))
+        except np.linalg.LinAlgError:
+            se[d.fidx] = np.nan
+    return se
+
+
 def fit(samples: Samples, log_t: np.ndarray, free: np.ndarray, *, n_segments: int | None = None,
         smoothing: float = 1e-4, n_iter: int = 3, huber: float = 3.0,
         debias: bool = False) -> MethodFit:
@@ -117,125 +277,37 @@ def fit(samples: Samples, log_t: np.ndarray, free: np.ndarray, *, n_segments: in
     MethodFit
     """
     zmax, lo, hi = samples.zmax, samples.lo_code, samples.hi_code
-    valid = samples.valid & (samples.codes >= lo) & (samples.codes <= hi)
-    keep = valid.sum(axis=1) >= 2
-    codes, valid = samples.codes[keep], valid[keep]
-    M, P = codes.shape  # dense layout (pixel, frame); invalid entries get weight 0
-    free = np.asarray(free, dtype=bool)
-    fidx = np.flatnonzero(free)
-    nf = fidx.size
-
-    nseg = n_segments or (8 if zmax <= 255 else 10)
-    s_lo, s_hi = float(_warp(lo, zmax)), float(_warp(hi, zmax))
-    inner = np.linspace(s_lo, s_hi, nseg + 1)
-    knots = np.r_[[s_lo] * 3, inner, [s_hi] * 3]
-    K = nseg + 3
-    zc = np.clip(codes, lo, hi)
-    s = _warp(zc, zmax)  # shape (M, P)
-    B = BSpline.design_matrix(s.ravel(), knots, 3).toarray()  # shape (M·P, K)
-    A = np.cumsum(B[:, ::-1], axis=1)[:, ::-1][:, 1:]  # c_k = c0 + sum_{m<=k} d_m; drop c0
-    nd = K - 1
-    X = np.zeros((M * P, nd + nf))
-    X[:, :nd] = A
-    jj = np.tile(np.arange(P), M)
-    for k, j in enumerate(fidx):
-        X[jj == j, nd + k] = -1.0
-    b = np.where(free[jj], 0.0, log_t[jj])  # shape (M·P,)
-    X3 = X.reshape(M, P, -1)
-    b2 = b.reshape(M, P)
-    # second-difference penalty on c = T [c0, d]  (c0 drops out of differences)
-    D2 = np.diff(np.eye(K), 2, axis=0)
-    T = np.tril(np.ones((K, K)))[:, 1:]
-    pen = np.hstack([D2 @ T, np.zeros((K - 2, nf))])
-    lb = np.r_[np.zeros(nd), np.full(nf, -np.inf)]
-    ub = np.full(nd + nf, np.inf)
-
+    d = _design(samples, log_t, free, n_segments)
+    M, P = d.codes.shape
     # hat weights first (Debevec's), in code units
     mid = 0.5 * (lo + hi)
-    w = np.maximum(1.0 - np.abs(codes - mid) / (0.5 * (hi - lo) + 1.0), 0.02) * valid
+    w = np.maximum(1.0 - np.abs(d.codes - mid) / (0.5 * (hi - lo) + 1.0), 0.02) * d.valid
     nb = 40
-    edges = np.linspace(s_lo, s_hi, nb + 1)
-    bi = np.clip(np.searchsorted(edges, s[valid], side="right") - 1, 0, nb - 1)
-    centres = 0.5 * (edges[:-1] + edges[1:])
-    sol = R = None
+    edges = np.linspace(d.s_lo, d.s_hi, nb + 1)
+    bins = (np.clip(np.searchsorted(edges, d.s[d.valid], side="right") - 1, 0, nb - 1),
+            0.5 * (edges[:-1] + edges[1:]), nb)
+    b2 = d.b.reshape(M, P)
     it = 0
     for it in range(n_iter + 1):
-        W = w.sum(axis=1)  # shape (M,)
-        S = np.einsum("mp,mpk->mk", w, X3)  # per-pixel weighted sums of the columns
-        sb = (w * b2).sum(axis=1)
-        wf = w.ravel()
-        G = (X * wf[:, None]).T @ X - (S / W[:, None]).T @ S
-        h = (X * wf[:, None]).T @ b2.ravel() - S.T @ (sb / W)
-        lam = smoothing * wf.sum() / K
-        G += lam * pen.T @ pen
-        G[np.diag_indices_from(G)] += 1e-12 * np.trace(G) / G.shape[0]
-        # ||M x − rhs||² = ||R x − y||² + const with G = RᵀR
-        R = np.linalg.cholesky(G).T
-        y = np.linalg.solve(R.T, h)
-        sol = lsq_linear(R, y, bounds=(lb, ub), method="bvls").x
-        pred = (X @ sol).reshape(M, P) - b2
-        r = pred - ((w * pred).sum(axis=1) / W)[:, None]  # minus the pixel's mean: ln E_i
-        c = T @ sol[:nd]
-        spl = BSpline(knots, c, 3)  # c0 = 0: the offset is free (absorbed by ln E_i)
-        dspl = spl.derivative()
-
-        def dgf(zz, dspl=dspl):
-            zz = np.asarray(zz, dtype=np.float64)
-            return dspl(np.clip(_warp(zz, zmax), s_lo, s_hi)) * _dwarp(zz, zmax)
-
+        sol, R, r, spl, dgf = _solve(d, w, b2, smoothing, zmax)
         if it == n_iter:
             break
-        # noise in code units from residuals: var(r) = σ²(1 − w/W)
-        hlev = np.clip(w / W[:, None], 0, 0.95)[valid]
-        gp = np.maximum(dgf(zc[valid]), 1e-12)
-        rv = r[valid]
-        vz = rv ** 2 / (1.0 - hlev) / gp ** 2
-        med = _binned_scale(vz, bi, nb)
-        cnt = np.bincount(bi, minlength=nb)
-        ok = np.isfinite(med) & (cnt >= 20)
-        if ok.sum() < 2:
+        new = _noise_weights(d, w, r, dgf, bins, huber)
+        if new is None:
             break
-        vz_s = np.maximum(np.interp(s[valid], centres[ok], med[ok]), 1.0 / 12.0)
-        var = gp ** 2 * vz_s  # quantisation floor above
-        wv = 1.0 / var
-        zr = np.abs(rv) / np.sqrt(var)
-        wv = np.where(zr > huber, wv * huber / np.maximum(zr, 1e-12), wv)
-        wv = wv / np.median(wv)
-        w = np.zeros_like(w)
-        w[valid] = np.minimum(wv, 30.0)  # no observation may dominate (flat g', tiny σ)
+        w, vz_s = new
         if debias:
-            # second-order bias of averaging ln E·t over the pixels seen at code Z, for code
-            # noise σ_Z: E[g(Z_true) | Z] ≈ g(Z) + g'σ²·d ln p/dZ (Tweedie) + ½ g''σ² (Jensen)
-            zv = zc[valid]
-            sv = s[valid]
-            d1 = dspl(np.clip(sv, s_lo, s_hi))
-            d2 = dspl.derivative()(np.clip(sv, s_lo, s_hi))
-            g1 = d1 * _dwarp(zv, zmax)
-            g2 = d2 * _dwarp(zv, zmax) ** 2 + d1 * _d2warp(zv, zmax)
-            psi = _log_density_slope(zv, lo, hi, zv)
-            delta = np.clip(g1 * vz_s * psi + 0.5 * g2 * vz_s, -0.2, 0.2)
-            b2 = b.reshape(M, P).copy()
-            b2[valid] -= delta
+            b2 = _debiased_rhs(d, spl, vz_s, zmax, lo, hi)
 
-    z = codes[valid]
-    wv = w[valid]
-    r = r[valid]
-    n = z.size
-    # standard errors of the free times
-    se = np.zeros(P)
-    if fidx.size:
-        dof = max(n - sol.size - M, 1)
-        s2 = float(np.sum(wv * r ** 2) / dof)
-        try:
-            cov = np.linalg.inv(R.T @ R) * s2
-            se[fidx] = np.sqrt(np.clip(np.diag(cov)[nd:], 0, None))
-        except np.linalg.LinAlgError:
-            se[fidx] = np.nan
+    wv = w[d.valid]
+    r = r[d.valid]
+    se = _free_time_se(d, sol, R, wv, r, M)
     lt = log_t.astype(np.float64).copy()
-    lt[fidx] = sol[nd:]
+    lt[d.fidx] = sol[d.nd:]
+    s_lo, s_hi = d.s_lo, d.s_hi
 
     def g(zz, spl=spl):
         return spl(np.clip(_warp(zz, zmax), s_lo, s_hi))
 
-    return MethodFit(g=g, dg=dgf, log_t=lt, log_t_se=se, obs_codes=z, obs_residual=r,
-                     obs_weight=wv, iterations=it)
+    return MethodFit(g=g, dg=dgf, log_t=lt, log_t_se=se, obs_codes=d.codes[d.valid],
+                     obs_residual=r, obs_weight=wv, iterations=it)
