@@ -34,7 +34,7 @@ MUTATIONS = [
      ["tests/mapping/test_coverage.py", "tests/test_pipeline.py::test_run_follows_the_contract",
       "tests/illumination"]),
     ("RI extrapolated past the stop", "measure/illumination/profile.py",
-     r"^MAX_EXTRAPOLATION_DEG = [0-9.]+", "MAX_EXTRAPOLATION_DEG = 30.0",
+     r"^STOP_TOLERANCE_DEG = [0-9.]+$|^MAX_EXTRAPOLATION_DEG = [0-9.]+$", "{name} = 30.0",
      ["tests/test_pipeline.py::test_run_follows_the_contract", "tests/illumination",
       "tests/test_robustness.py::test_fast_case"]),
     ("response curve bent by 2 %", "measure/response/solve.py",
@@ -55,8 +55,10 @@ def _worktree(tmp: Path) -> Path:
 def _apply(wt: Path, file: str, pattern: str, repl: str) -> None:
     p = wt / file
     text = p.read_text()
-    new, n = re.subn(pattern, lambda _m: repl, text, count=1, flags=re.M)
-    if n != 1:
+    def sub(m):  # "{name}" stands for the name being assigned
+        return repl.replace("{name}", m.group(0).split(" = ")[0])
+    new, n = re.subn(pattern, sub, text, count=0 if "|" in pattern else 1, flags=re.M)
+    if n < 1:
         raise SystemExit(f"mutation pattern not found in {file}: {pattern}")
     p.write_text(new)
 
