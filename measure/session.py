@@ -530,7 +530,37 @@ def load_session(folder: str | os.PathLike) -> Session:
         Any problem with the manifest, its protocol, its files or its reuse paths, as one
         line naming ``session.toml`` and the key.
     """
-    folder = Path(folder)
+    root, manifest = _session_folder(Path(folder))
+    label = MANIFEST
+    data = _read_toml(manifest, label)
+    c = _Check(label)
+    notes: list[str] = []
+    _unknown_picture_tables(c, data)
+    _note_unknown(notes, label, data.keys(), _TOP_KEYS, "the top level")
+    schema, name = _header(c, data, root)
+    camera_model, pitch, kind = _camera_table(c, notes, data)
+    lens_model, lens_serial, f_number = _lens_table(c, notes, data)
+    # the protocol after [camera] and [lens]: the fields are checked in the contract's order
+    if "protocol" not in data:
+        c.fail("protocol is missing (e.g. protocol = \"kumler-bauer-2000\")")
+    proto_ref = c.string(data["protocol"], "protocol")
+    protocol = load_protocol(proto_ref, relative_to=root, key_label=f"{label}: protocol")
+    setup, pupil, rig_tol = _setup_table(c, notes, data, protocol)
+    reuse_response, reuse_mapping = _reuse_table(c, notes, data, root)
+    sections, points, target, board = _pictures(c, notes, data, root)
+    return Session(root=root, manifest_path=manifest, name=name, protocol=protocol,
+                   camera_model=camera_model, pixel_pitch_mm=pitch, camera_kind=kind,
+                   lens_model=lens_model, f_number=f_number, pupil_offset_mm=pupil,
+                   reuse_response=reuse_response, reuse_mapping=reuse_mapping,
+                   bracket=sections["bracket"], mapping=sections["mapping"],
+                   illumination=sections["illumination"], points=points,
+                   notes=tuple(notes), schema=schema, lens_serial=lens_serial,
+                   pupil_offset_given="pupil_offset_mm" in setup, rig_tolerances=rig_tol,
+                   target=target, board=board)
+
+
+def _session_folder(folder: Path) -> tuple[Path, Path]:
+    """The session's resolved root and its manifest (a folder, or its session.toml)."""
     if folder.name == MANIFEST and folder.is_file():
         folder = folder.parent
     if not folder.exists():
@@ -542,14 +572,11 @@ def load_session(folder: str | os.PathLike) -> Session:
     manifest = root / MANIFEST
     if not manifest.is_file():
         raise ManifestError(f"{folder}: no {MANIFEST} (not a session folder)")
-    label = MANIFEST
-    data = _read_toml(manifest, label)
-    c = _Check(label)
-    notes: list[str] = []
-    _unknown_picture_tables(c, data)
-    _note_unknown(notes, label, data.keys(), _TOP_KEYS, "the top level")
+    return root, manifest
 
-    # schema, name, protocol
+
+def _header(c: _Check, data: dict, root: Path) -> tuple[int, str]:
+    """schema and name."""
     if "schema" not in data:
         c.fail(f"schema is missing (write schema = {SCHEMA} at the top)")
     schema = data["schema"]
@@ -558,11 +585,15 @@ def load_session(folder: str | os.PathLike) -> Session:
     name = c.string(data["name"], "name") if "name" in data else root.name
     if any(ch in name for ch in "/\\\0") or name in (".", ".."):
         c.fail(f"name must not contain path separators (got {name!r})")
-    # [camera]
+    return schema, name
+
+
+def _camera_table(c: _Check, notes: list[str], data: dict):
+    """[camera]: model, pixel_pitch_mm (required), kind."""
     if "camera" not in data:
         c.fail("[camera] is missing (camera.pixel_pitch_mm is required)")
     camera = c.table(data["camera"], "camera")
-    _note_unknown(notes, label, camera.keys(), _SECTION_KEYS["camera"], "[camera]")
+    _note_unknown(notes, MANIFEST, camera.keys(), _SECTION_KEYS["camera"], "[camera]")
     camera_model = c.string(camera["model"], "camera.model") if "model" in camera else None
     if "pixel_pitch_mm" not in camera:
         c.fail("camera.pixel_pitch_mm is missing (the sensor pixel pitch, or 25.4/dpi "
@@ -571,10 +602,13 @@ def load_session(folder: str | os.PathLike) -> Session:
     if pitch > 1.0:
         c.fail(f"camera.pixel_pitch_mm must be ≤ 1 mm (got {pitch:g}; in mm, not µm)")
     kind = c.string(camera.get("kind", "digital"), "camera.kind", choices=CAMERA_KINDS)
+    return camera_model, pitch, kind
 
-    # [lens]
+
+def _lens_table(c: _Check, notes: list[str], data: dict):
+    """[lens]: model, serial, f_number."""
     lens = c.table(data.get("lens", {}), "lens")
-    _note_unknown(notes, label, lens.keys(), _SECTION_KEYS["lens"], "[lens]")
+    _note_unknown(notes, MANIFEST, lens.keys(), _SECTION_KEYS["lens"], "[lens]")
     lens_model = c.string(lens["model"], "lens.model") if "model" in lens else None
     lens_serial = c.string(lens["serial"], "lens.serial") if "serial" in lens else None
     f_number = None
@@ -582,16 +616,13 @@ def load_session(folder: str | os.PathLike) -> Session:
         f_number = c.number(lens["f_number"], "lens.f_number", positive=True)
         if not 0.5 <= f_number <= 256:
             c.fail(f"lens.f_number must be between 0.5 and 256 (got {f_number:g})")
+    return lens_model, lens_serial, f_number
 
-    # protocol (after [camera] and [lens]: the fields are checked in the contract's order)
-    if "protocol" not in data:
-        c.fail("protocol is missing (e.g. protocol = \"kumler-bauer-2000\")")
-    proto_ref = c.string(data["protocol"], "protocol")
-    protocol = load_protocol(proto_ref, relative_to=root, key_label=f"{label}: protocol")
 
-    # [setup]
+def _setup_table(c: _Check, notes: list[str], data: dict, protocol):
+    """[setup]: the pupil offset and the rig's tolerances."""
     setup = c.table(data.get("setup", {}), "setup")
-    _note_unknown(notes, label, setup.keys(), _SECTION_KEYS["setup"], "[setup]")
+    _note_unknown(notes, MANIFEST, setup.keys(), _SECTION_KEYS["setup"], "[setup]")
     pupil = 0.0
     if "pupil_offset_mm" in setup:
         pupil = c.number(setup["pupil_offset_mm"], "setup.pupil_offset_mm")
@@ -603,45 +634,35 @@ def load_session(folder: str | os.PathLike) -> Session:
     if "pupil_offset_tolerance_mm" in setup and "pupil_offset_mm" not in setup:
         c.fail("setup.pupil_offset_tolerance_mm needs setup.pupil_offset_mm (the centre of "
                "its prior)")
+    return setup, pupil, rig_tol
 
-    # [reuse]
+
+def _reuse_table(c: _Check, notes: list[str], data: dict, root: Path):
+    """[reuse]: another session's response and mapping."""
     reuse = c.table(data.get("reuse", {}), "reuse")
-    _note_unknown(notes, label, reuse.keys(), _SECTION_KEYS["reuse"], "[reuse]")
-    reuse_response = _reuse_path(c, reuse, "response", root, "response.csv", ".csv")
-    reuse_mapping = _reuse_path(c, reuse, "mapping", root, "results.json", ".json")
+    _note_unknown(notes, MANIFEST, reuse.keys(), _SECTION_KEYS["reuse"], "[reuse]")
+    return (_reuse_path(c, reuse, "response", root, "response.csv", ".csv"),
+            _reuse_path(c, reuse, "mapping", root, "results.json", ".json"))
 
-    # [[bracket]], [[mapping]], [[illumination]]
+
+def _pictures(c: _Check, notes: list[str], data: dict, root: Path):
+    """[[bracket]], [[mapping]], [[illumination]], [[points]] (issue 8), and [target] with
+    its [[board]] pictures (planar boards, issue 17); no file named twice."""
     seen: dict[Path, str] = {}
     sections: dict[str, tuple[Shot, ...]] = {}
     for section in SHOT_KINDS:
         entries = c.array_of_tables(data[section], section) if section in data else []
-        shots = []
-        for i, entry in enumerate(entries, start=1):
-            shots.append(_shot(c, notes, section, i, entry, root, seen))
-        sections[section] = tuple(shots)
-
-    # [[points]] (issue 8)
-    points = []
+        sections[section] = tuple(_shot(c, notes, section, i, entry, root, seen)
+                                  for i, entry in enumerate(entries, start=1))
     entries = c.array_of_tables(data["points"], "points") if "points" in data else []
-    for i, entry in enumerate(entries, start=1):
-        points.append(_points(c, notes, i, entry, root, seen))
-
-    # [target] and [[board]] (planar boards, issue 17)
+    points = tuple(_points(c, notes, i, entry, root, seen)
+                   for i, entry in enumerate(entries, start=1))
     target = _target(c, notes, data["target"]) if "target" in data else None
     entries = c.array_of_tables(data["board"], "board") if "board" in data else []
     if entries and target is None:
         c.fail("[[board]] pictures need a [target] table (kind, inner_corners, square_mm)")
     board = tuple(_board_shot(c, notes, i, e, root, seen) for i, e in enumerate(entries, 1))
-
-    return Session(root=root, manifest_path=manifest, name=name, protocol=protocol,
-                   camera_model=camera_model, pixel_pitch_mm=pitch, camera_kind=kind,
-                   lens_model=lens_model, f_number=f_number, pupil_offset_mm=pupil,
-                   reuse_response=reuse_response, reuse_mapping=reuse_mapping,
-                   bracket=sections["bracket"], mapping=sections["mapping"],
-                   illumination=sections["illumination"], points=tuple(points),
-                   notes=tuple(notes), schema=schema, lens_serial=lens_serial,
-                   pupil_offset_given="pupil_offset_mm" in setup, rig_tolerances=rig_tol,
-                   target=target, board=board)
+    return sections, points, target, board
 
 
 def _reuse_path(c: _Check, reuse: dict, key: str, root: Path, what: str,
