@@ -35,6 +35,7 @@ def test_local_cluster_matches_measure_run_and_a_rerun_reuses_every_cache(
     with open_client(workers=2) as client:
         assert len(client.scheduler_info()["workers"]) == 2
         first = measure.batch(paths, out=out, client=client)
+        first_a = _results(out, "unit-SN-A")
         t0 = time.perf_counter()
         again = measure.batch(paths, out=out, client=client)
         rerun_s = time.perf_counter() - t0
@@ -47,7 +48,7 @@ def test_local_cluster_matches_measure_run_and_a_rerun_reuses_every_cache(
     assert first["error"].iloc[3].endswith("no-such-session: session folder not found")
     # each session's folder is what `measure run` writes, and the numbers are identical
     assert {p.name for p in (out / "unit-SN-A").iterdir()} == RUN_FILES
-    assert comparable(_results(out, "unit-SN-A")) == comparable(plain_run(a))
+    assert comparable(first_a) == comparable(plain_run(a))
     # the batch's own outputs
     table = pd.read_parquet(out / "batch.parquet")
     pd.testing.assert_frame_equal(table, again)
