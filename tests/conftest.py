@@ -7,6 +7,10 @@ from pathlib import Path
 
 import pytest
 
+# conftest files are plugins, not test modules: --doctest-modules must not import them as
+# modules named "conftest" (several folders have one, and the names would collide)
+collect_ignore_glob = ["conftest.py", "*/conftest.py"]
+
 REPO = Path(__file__).resolve().parents[1]
 
 
