@@ -692,7 +692,6 @@ def _replayed(s, out_dir: Path, results: dict, t_start: float) -> RunResult:
 
 
 
-
 @dataclass
 class _Ledger:
     """What a run records as it goes: each stage's status and time, the errors in order,
