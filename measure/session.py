@@ -714,14 +714,23 @@ def _file_ref(c: _Check, value: Any, where: str, root: Path, seen: dict[Path, st
     return value, path
 
 
-def _shot(c: _Check, notes: list[str], section: str, index: int, entry: dict, root: Path,
-          seen: dict[Path, str]) -> Shot:
+def _entry_file(c: _Check, notes: list[str], table: str, keys, index: int, entry: dict,
+                root: Path, seen: dict[Path, str]) -> tuple[str, str, Path]:
+    """A picture table's label for messages, its unknown keys noted, and its ``file``
+    (required, inside the session, named once)."""
     written = entry.get("file")
-    where = f"[[{section}]] #{index}" + (f" ({written})" if isinstance(written, str) else "")
-    _note_unknown(notes, c.label, entry.keys(), _SHOT_KEYS[section], where)
+    where = f"[[{table}]] #{index}" + (f" ({written})" if isinstance(written, str) else "")
+    _note_unknown(notes, c.label, entry.keys(), keys, where)
     if "file" not in entry:
         c.fail(f"{where} has no file")
     file, path = _file_ref(c, entry["file"], where, root, seen)
+    return where, file, path
+
+
+def _shot(c: _Check, notes: list[str], section: str, index: int, entry: dict, root: Path,
+          seen: dict[Path, str]) -> Shot:
+    where, file, path = _entry_file(c, notes, section, _SHOT_KEYS[section], index, entry,
+                                    root, seen)
     exposure = None
     if "exposure_s" in entry:
         exposure = c.number(entry["exposure_s"], f"{where} exposure_s", positive=True)
@@ -738,12 +747,7 @@ def _shot(c: _Check, notes: list[str], section: str, index: int, entry: dict, ro
 
 def _points(c: _Check, notes: list[str], index: int, entry: dict, root: Path,
             seen: dict[Path, str]) -> PointsSpec:
-    written = entry.get("file")
-    where = f"[[points]] #{index}" + (f" ({written})" if isinstance(written, str) else "")
-    _note_unknown(notes, c.label, entry.keys(), _POINTS_KEYS, where)
-    if "file" not in entry:
-        c.fail(f"{where} has no file")
-    file, path = _file_ref(c, entry["file"], where, root, seen)
+    where, file, path = _entry_file(c, notes, "points", _POINTS_KEYS, index, entry, root, seen)
     image = image_path = None
     if "image" in entry:
         image, image_path = _file_ref(c, entry["image"], f"{where} image", root, seen,
@@ -797,12 +801,7 @@ def _target(c: _Check, notes: list[str], value: Any) -> TargetSpec:
 
 def _board_shot(c: _Check, notes: list[str], index: int, entry: dict, root: Path,
                 seen: dict[Path, str]) -> Shot:
-    written = entry.get("file")
-    where = f"[[board]] #{index}" + (f" ({written})" if isinstance(written, str) else "")
-    _note_unknown(notes, c.label, entry.keys(), _BOARD_KEYS, where)
-    if "file" not in entry:
-        c.fail(f"{where} has no file")
-    file, path = _file_ref(c, entry["file"], where, root, seen)
+    where, file, path = _entry_file(c, notes, "board", _BOARD_KEYS, index, entry, root, seen)
     exposure = None
     if "exposure_s" in entry:
         exposure = c.number(entry["exposure_s"], f"{where} exposure_s", positive=True)
