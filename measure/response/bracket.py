@@ -150,6 +150,14 @@ def check_order(codes, valid, uj, t_sorted, n_sorted, zmax) -> None:
                                 "exposure not applied")
 
 
+def _n_distinct(codes: np.ndarray) -> int:
+    """How many distinct values ``codes`` holds (a histogram for small non-negative ints)."""
+    z = np.asarray(codes)
+    if z.size and np.issubdtype(z.dtype, np.integer) and z.min() >= 0 and z.max() < 2 ** 20:
+        return int(np.count_nonzero(np.bincount(z.ravel())))
+    return int(np.unique(z).size)
+
+
 def check_codes_vary(codes, valid, lo, hi, zmax, *, P, ref) -> None:
     """Enough distinct codes, overall and among the usable ones, for a curve.
 
@@ -158,7 +166,7 @@ def check_codes_vary(codes, valid, lo, hi, zmax, *, P, ref) -> None:
     ResponseError
         Fewer than 8 distinct codes in all frames, or usable codes spanning too little.
     """
-    n_distinct = np.unique(codes).size
+    n_distinct = _n_distinct(codes)
     if n_distinct < 8:
         raise ResponseError(f"bracket: the codes never vary (only {n_distinct} distinct values "
                             f"in all {P} frames of {ref}); no curve can be recovered")
@@ -173,7 +181,7 @@ def check_usable_codes_vary(codes, valid, lo, hi, zmax) -> None:
         Fewer than max(8, (zmax + 1)/32) distinct usable codes, or lo … hi under 10 % of
         the range.
     """
-    distinct = np.unique(codes[valid]).size
+    distinct = _n_distinct(codes[valid])
     if distinct < max(8, (zmax + 1) // 32) or (hi - lo) < 0.1 * zmax:
         raise ResponseError(f"bracket: the usable codes never vary enough ({distinct} distinct "
                             f"values in {lo}…{hi}); no curve can be recovered")

@@ -89,16 +89,26 @@ def _binned_scale(v: np.ndarray, bins: np.ndarray, nb: int) -> np.ndarray:
 
 @dataclass(frozen=True)
 class _Design:
-    """The least-squares layout: observations (pixel, frame) dense, invalid ones weight 0.
+    """The least-squares layout, in code space: observations (pixel, frame) dense, invalid
+    ones weight 0.
 
-    ``X`` (M·P, nd + nf): the spline increments' columns, then −1 for each free time;
-    ``b`` the pinned log times; the second-difference penalty ``pen`` on c = T·[c0, d]."""
+    An observation's row of the design depends only on its code and its frame: the spline
+    increments' columns at the code, then −1 for the frame's time where free. So the rows
+    are held once per (distinct code, frame) *cell* (``Xc``, shape (U·P, nd + nf)) and each
+    observation names its cell (``cell``, shape (M, P)); the normal matrix is the cells'
+    weighted sum plus the per-pixel centring. ``b`` the pinned log times; the
+    second-difference penalty ``pen`` on c = T·[c0, d]."""
 
     codes: np.ndarray       # (M, P)
     valid: np.ndarray       # (M, P)
-    zc: np.ndarray          # codes clipped to lo … hi
+    zc: np.ndarray          # codes clipped to lo … hi, (M, P)
     s: np.ndarray           # warped codes (M, P)
-    X: np.ndarray
+    u: np.ndarray           # (U,) the distinct clipped codes
+    s_u: np.ndarray         # (U,) their warped codes
+    inv: np.ndarray         # (M, P) index of each observation's code in u
+    cell: np.ndarray        # (M, P) its cell: inv·P + frame
+    Xc: np.ndarray          # (U·P, nd + nf) the design row of each cell
+    A3: np.ndarray          # (M, P, nd) the spline columns of each observation
     b: np.ndarray
     knots: np.ndarray
     T: np.ndarray
@@ -110,6 +120,24 @@ class _Design:
     K: int
     s_lo: float
     s_hi: float
+
+    def per_obs(self, table: np.ndarray) -> np.ndarray:
+        """A per-code table (U,) at every valid observation."""
+        return table[self.inv[self.valid]]
+
+
+def _distinct(zc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(u, inv): the distinct values of ``zc`` and each entry's index in them (a table for
+    integer codes, np.unique otherwise)."""
+    lo = float(zc.min()) if zc.size else 0.0
+    if zc.size and np.all(zc == np.floor(zc)) and float(zc.max()) - lo < 2 ** 17:
+        zi = (zc - lo).astype(np.int64)
+        present = np.flatnonzero(np.bincount(zi.ravel()))
+        index = np.zeros(int(zi.max()) + 1, dtype=np.int64)
+        index[present] = np.arange(present.size)
+        return present + lo, index[zi]
+    u, inv = np.unique(zc, return_inverse=True)
+    return u, inv.reshape(zc.shape)
 
 
 def _design(samples: Samples, log_t, free, n_segments) -> _Design:
@@ -128,23 +156,42 @@ def _design(samples: Samples, log_t, free, n_segments) -> _Design:
     knots = np.r_[[s_lo] * 3, inner, [s_hi] * 3]
     K = nseg + 3
     zc = np.clip(codes, lo, hi)
-    s = _warp(zc, zmax)  # shape (M, P)
-    B = BSpline.design_matrix(s.ravel(), knots, 3).toarray()  # shape (M·P, K)
+    u, inv = _distinct(zc)
+    s_u = _warp(u, zmax)
+    B = BSpline.design_matrix(s_u, knots, 3).toarray()  # shape (U, K)
     A = np.cumsum(B[:, ::-1], axis=1)[:, ::-1][:, 1:]  # c_k = c0 + sum_{m<=k} d_m; drop c0
     nd = K - 1
-    X = np.zeros((M * P, nd + nf))
-    X[:, :nd] = A
-    jj = np.tile(np.arange(P), M)
+    Xc = np.zeros((u.size, P, nd + nf))
+    Xc[:, :, :nd] = A[:, None, :]
     for k, j in enumerate(fidx):
-        X[jj == j, nd + k] = -1.0
-    b = np.where(free[jj], 0.0, log_t[jj])  # shape (M·P,)
+        Xc[:, j, nd + k] = -1.0
+    jj = np.arange(P)
+    b = np.broadcast_to(np.where(free, 0.0, log_t), (M, P)).ravel().copy()  # shape (M·P,)
     # second-difference penalty on c = T [c0, d]  (c0 drops out of differences)
     D2 = np.diff(np.eye(K), 2, axis=0)
     T = np.tril(np.ones((K, K)))[:, 1:]
     pen = np.hstack([D2 @ T, np.zeros((K - 2, nf))])
     lb = np.r_[np.zeros(nd), np.full(nf, -np.inf)]
     ub = np.full(nd + nf, np.inf)
-    return _Design(codes, valid, zc, s, X, b, knots, T, pen, lb, ub, fidx, nd, K, s_lo, s_hi)
+    return _Design(codes, valid, zc, s_u[inv], u, s_u, inv, inv * P + jj, Xc.reshape(-1, nd + nf),
+                   A[inv], b, knots, T, pen, lb, ub, fidx, nd, K, s_lo, s_hi)
+
+
+def _normal_equations(d: _Design, w, b2) -> tuple[np.ndarray, np.ndarray]:
+    """(G, h) of the weighted problem with the pixels' ln E eliminated: the cells' weighted
+    sums of x xᵀ and x b, minus each pixel's S Sᵀ / W (S its weighted sum of rows)."""
+    ncell = d.Xc.shape[0]
+    cell = d.cell.ravel()
+    cw = np.bincount(cell, weights=w.ravel(), minlength=ncell)
+    cb = np.bincount(cell, weights=(w * b2).ravel(), minlength=ncell)
+    W = w.sum(axis=1)  # shape (M,)
+    S = np.empty((w.shape[0], d.Xc.shape[1]))
+    S[:, :d.nd] = np.einsum("mp,mpk->mk", w, d.A3)  # per-pixel weighted sums of the columns
+    S[:, d.nd:] = -w[:, d.fidx]
+    sb = (w * b2).sum(axis=1)
+    G = (d.Xc * cw[:, None]).T @ d.Xc - (S / W[:, None]).T @ S
+    h = d.Xc.T @ cb - S.T @ (sb / W)
+    return G, h
 
 
 def _solve(d: _Design, w, b2, smoothing, zmax):
@@ -153,22 +200,16 @@ def _solve(d: _Design, w, b2, smoothing, zmax):
     Returns ``(sol, R, r, spl, dgf)``: the solution, the Cholesky factor of the normal
     matrix, the residuals (M, P) about each pixel's mean, the spline g and its derivative
     in codes."""
-    M, P = d.codes.shape
-    X3 = d.X.reshape(M, P, -1)
-    W = w.sum(axis=1)  # shape (M,)
-    S = np.einsum("mp,mpk->mk", w, X3)  # per-pixel weighted sums of the columns
-    sb = (w * b2).sum(axis=1)
-    wf = w.ravel()
-    G = (d.X * wf[:, None]).T @ d.X - (S / W[:, None]).T @ S
-    h = (d.X * wf[:, None]).T @ b2.ravel() - S.T @ (sb / W)
-    lam = smoothing * wf.sum() / d.K
+    G, h = _normal_equations(d, w, b2)
+    lam = smoothing * w.sum() / d.K
     G += lam * d.pen.T @ d.pen
     G[np.diag_indices_from(G)] += 1e-12 * np.trace(G) / G.shape[0]
     # ||M x − rhs||² = ||R x − y||² + const with G = RᵀR
     R = np.linalg.cholesky(G).T
     y = np.linalg.solve(R.T, h)
     sol = lsq_linear(R, y, bounds=(d.lb, d.ub), method="bvls").x
-    pred = (d.X @ sol).reshape(M, P) - b2
+    pred = (d.Xc @ sol)[d.cell] - b2.reshape(d.cell.shape)
+    W = w.sum(axis=1)
     r = pred - ((w * pred).sum(axis=1) / W)[:, None]  # minus the pixel's mean: ln E_i
     c = d.T @ sol[:d.nd]
     spl = BSpline(d.knots, c, 3)  # c0 = 0: the offset is free (absorbed by ln E_i)
@@ -192,7 +233,7 @@ def _noise_weights(d: _Design, w, r, dgf, bins, huber):
     W = w.sum(axis=1)
     # noise in code units from residuals: var(r) = σ²(1 − w/W)
     hlev = np.clip(w / W[:, None], 0, 0.95)[valid]
-    gp = np.maximum(dgf(d.zc[valid]), 1e-12)
+    gp = d.per_obs(np.maximum(dgf(d.u), 1e-12))
     rv = r[valid]
     vz = rv ** 2 / (1.0 - hlev) / gp ** 2
     med = _binned_scale(vz, bi, nb)
@@ -200,7 +241,7 @@ def _noise_weights(d: _Design, w, r, dgf, bins, huber):
     ok = np.isfinite(med) & (cnt >= 20)
     if ok.sum() < 2:
         return None
-    vz_s = np.maximum(np.interp(d.s[valid], centres[ok], med[ok]), 1.0 / 12.0)
+    vz_s = d.per_obs(np.maximum(np.interp(d.s_u, centres[ok], med[ok]), 1.0 / 12.0))
     var = gp ** 2 * vz_s  # quantisation floor above
     wv = 1.0 / var
     zr = np.abs(rv) / np.sqrt(var)
@@ -218,13 +259,12 @@ def _debiased_rhs(d: _Design, spl, vz_s, zmax, lo, hi):
     M, P = d.codes.shape
     valid = d.valid
     dspl = spl.derivative()
-    zv = d.zc[valid]
-    sv = d.s[valid]
-    d1 = dspl(np.clip(sv, d.s_lo, d.s_hi))
-    d2 = dspl.derivative()(np.clip(sv, d.s_lo, d.s_hi))
-    g1 = d1 * _dwarp(zv, zmax)
-    g2 = d2 * _dwarp(zv, zmax) ** 2 + d1 * _d2warp(zv, zmax)
-    psi = _log_density_slope(zv, lo, hi, zv)
+    u, su = d.u, np.clip(d.s_u, d.s_lo, d.s_hi)  # per distinct code, then per observation
+    d1 = dspl(su)
+    d2 = dspl.derivative()(su)
+    g1 = d.per_obs(d1 * _dwarp(u, zmax))
+    g2 = d.per_obs(d2 * _dwarp(u, zmax) ** 2 + d1 * _d2warp(u, zmax))
+    psi = d.per_obs(_log_density_slope(d.zc[valid], lo, hi, u))
     delta = np.clip(g1 * vz_s * psi + 0.5 * g2 * vz_s, -0.2, 0.2)
     b2 = d.b.reshape(M, P).copy()
     b2[valid] -= delta

@@ -154,13 +154,19 @@ def candidate_codes(planes, chans, order, *, ref, zmax, n_fit, rng, notes):
     cand = {}
     r_idx = rng.integers(0, H, size=n_cand)
     c_idx = rng.integers(0, W, size=n_cand)
+    # flat indices of each candidate and of its four neighbours, in memory order (the
+    # gathers then walk each frame once; ``back`` restores the candidates' order)
+    by_pos = np.argsort(r_idx * W + c_idx, kind="stable")
+    back = np.empty_like(by_pos)
+    back[by_pos] = np.arange(by_pos.size)
+    r_s, c_s = r_idx[by_pos], c_idx[by_pos]
+    at = np.stack([r_s * W + c_s,
+                   np.clip(r_s - 1, 0, H - 1) * W + c_s, np.clip(r_s + 1, 0, H - 1) * W + c_s,
+                   r_s * W + np.clip(c_s - 1, 0, W - 1), r_s * W + np.clip(c_s + 1, 0, W - 1)])
     for c in chans:
-        ps = [planes[c][i] for i in order]
-        codes = np.stack([p[r_idx, c_idx] for p in ps], axis=1).astype(np.int64)  # (n, P)
-        nb = np.stack([np.maximum.reduce([
-            p[np.clip(r_idx - 1, 0, H - 1), c_idx], p[np.clip(r_idx + 1, 0, H - 1), c_idx],
-            p[r_idx, np.clip(c_idx - 1, 0, W - 1)], p[r_idx, np.clip(c_idx + 1, 0, W - 1)]])
-            for p in ps], axis=1).astype(np.int64)
+        got = [np.take(np.ravel(planes[c][i]), at) for i in order]  # each (5, n)
+        codes = np.stack([g[0] for g in got], axis=1)[back].astype(np.int64)  # (n, P)
+        nb = np.stack([g[1:].max(axis=0) for g in got], axis=1)[back].astype(np.int64)
         hist = np.bincount(codes.ravel(), minlength=zmax + 1)
         lo, hi = pileup_limits(hist, zmax)
         floor = black_floor(codes, zmax)

@@ -521,6 +521,17 @@ def _curve_of(fitres, lo_c, hi_c, shift, scale, zmax):
     return e
 
 
+def _binned_median(r: np.ndarray, bi: np.ndarray, cnt: np.ndarray) -> np.ndarray:
+    """The median of ``r`` in each bin (``bi`` the bin of each, ``cnt`` the counts; NaN
+    where empty), as np.median gives it: one sort by (bin, value), the middle of each run."""
+    rs = r[np.lexsort((r, bi))]
+    starts = np.cumsum(cnt) - cnt
+    top = max(rs.size - 1, 0)
+    a = rs[np.minimum(starts + (cnt - 1) // 2, top)] if rs.size else np.zeros(cnt.size)
+    b = rs[np.minimum(starts + cnt // 2, top)] if rs.size else np.zeros(cnt.size)
+    return np.where(cnt > 0, 0.5 * (a + b), np.nan)
+
+
 def _residual_profile(fitres, lo_c, hi_c, scale) -> ResidualProfile:
     """The fit's residuals in up to 64 code bins: median, rms and count per bin."""
     nb = min(64, hi_c - lo_c + 1)
@@ -529,7 +540,7 @@ def _residual_profile(fitres, lo_c, hi_c, scale) -> ResidualProfile:
     r = fitres.obs_residual / scale
     bi = np.clip(np.searchsorted(edges, zc, side="right") - 1, 0, nb - 1)
     cnt = np.bincount(bi, minlength=nb)
-    med = np.array([np.median(r[bi == k]) if cnt[k] else np.nan for k in range(nb)])
+    med = _binned_median(r, bi, cnt)
     rms_b = np.sqrt(np.bincount(bi, weights=r ** 2, minlength=nb) / np.maximum(cnt, 1))
     rms_b[cnt == 0] = np.nan
     return ResidualProfile(code=0.5 * (edges[:-1] + edges[1:]), median=med, rms=rms_b,
