@@ -630,29 +630,58 @@ def _green_full(visible: np.ndarray, green_sites, black, white) -> Plane:
 
     In a Bayer layout the four orthogonal neighbours of a red or blue site are green, so
     its green is their mean; a site is invalid where a green site it uses is saturated.
-    Borders reflect (the mirrored neighbour of a border site is green too).
+    Borders reflect (the mirrored neighbour of a border site is green too). Computed in
+    bands of rows (:data:`_GREEN_FULL_BAND_ROWS`), so that the float temporaries are a
+    band's, not the frame's (a 24 MP frame: 60 MB at most beside the plane, not 0.4 GB).
     """
-    (r1, c1, i1), (r2, c2, i2) = green_sites
     h, w = visible.shape
-    gmask = np.zeros((h, w), dtype=bool)
-    gmask[r1::2, c1::2] = True
-    gmask[r2::2, c2::2] = True
-    lin = np.zeros((h, w), dtype=np.float32)
-    sat = np.zeros((h, w), dtype=np.float32)
-    for r, c, i in ((r1, c1, i1), (r2, c2, i2)):
-        codes = visible[r::2, c::2]
-        lin[r::2, c::2] = (codes.astype(np.float32) - np.float32(black[i])) * np.float32(
-            1.0 / (white[i] - black[i]))
-        sat[r::2, c::2] = codes >= white[i]
-
-    def neighbour_sum(a):
-        p = np.pad(a, 1, mode="reflect")
-        return p[:-2, 1:-1] + p[2:, 1:-1] + p[1:-1, :-2] + p[1:-1, 2:]
-
-    full = np.where(gmask, lin, np.float32(0.25) * neighbour_sum(lin)).astype(np.float32)
-    bad = np.where(gmask, sat, neighbour_sum(sat)) > 0
+    full = np.empty((h, w), dtype=np.float32)
+    bad = np.zeros((h, w), dtype=bool)
+    cols = _reflected(np.arange(-1, w + 1), w)
+    for a in range(0, h, _GREEN_FULL_BAND_ROWS):
+        b = min(h, a + _GREEN_FULL_BAND_ROWS)
+        rows = _reflected(np.arange(a - 1, b + 1), h)
+        # (reflecting by one keeps each index's parity: the band's CFA phase is a − 1's)
+        full[a:b], bad[a:b] = _green_full_band(visible[np.ix_(rows, cols)], (a - 1, -1),
+                                               green_sites, black, white)
     return Plane(_readonly(full), _readonly(~bad) if bad.any() else None,
                  x0_px=0.0, y0_px=0.0, step_px=1.0)
+
+
+#: rows of the mosaic per band of :func:`_green_full`
+_GREEN_FULL_BAND_ROWS = 256
+
+
+def _reflected(idx: np.ndarray, n: int) -> np.ndarray:
+    """Indices −1 and n mirrored onto 1 and n − 2 (numpy's ``reflect`` padding by one)."""
+    idx = np.where(idx < 0, -idx, idx)
+    return np.where(idx >= n, 2 * (n - 1) - idx, idx)
+
+
+def _green_full_band(codes: np.ndarray, origin: tuple[int, int], green_sites, black,
+                     white) -> tuple[np.ndarray, np.ndarray]:
+    """One band of :func:`_green_full`: ``codes`` are its rows with a one-site border, its
+    first row and column at mosaic row and column ``origin`` (for the CFA phase); returns
+    the band's green and bad sites."""
+    (r1, c1, i1), (r2, c2, i2) = green_sites
+    lin = np.zeros(codes.shape, dtype=np.float32)
+    sat = np.zeros(codes.shape, dtype=np.float32)
+    gmask = np.zeros(codes.shape, dtype=bool)
+    for r, c, i in ((r1, c1, i1), (r2, c2, i2)):
+        at = np.s_[(r - origin[0]) % 2::2, (c - origin[1]) % 2::2]
+        gmask[at] = True
+        site = codes[at]
+        lin[at] = (site.astype(np.float32) - np.float32(black[i])) * np.float32(
+            1.0 / (white[i] - black[i]))
+        sat[at] = site >= white[i]
+
+    def neighbour_sum(p):
+        return p[:-2, 1:-1] + p[2:, 1:-1] + p[1:-1, :-2] + p[1:-1, 2:]
+
+    inner = gmask[1:-1, 1:-1]
+    full = np.where(inner, lin[1:-1, 1:-1], np.float32(0.25) * neighbour_sum(lin))
+    bad = np.where(inner, sat[1:-1, 1:-1], neighbour_sum(sat)) > 0
+    return full.astype(np.float32, copy=False), bad
 
 
 def _raw_metadata(raw) -> dict[str, Any]:
