@@ -62,6 +62,9 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
                         "session rendered at 2.7, 6, 12 and 24 MP (raw DNG, 2 mapping and 18 "
                         "wall pictures; --quick: 0.5 to 4 MP and 6 walls), and the exponent "
                         "of time against pixels")
+    p.add_argument("--scale-sessions", metavar="DIR", default=None,
+                   help="with --scale: keep the rendered sessions in DIR and reuse those "
+                        "already there (rendering 24 MP takes longer than measuring it)")
 
 
 @dataclass(frozen=True)
@@ -349,41 +352,155 @@ def _scale_size(mp: float) -> tuple[int, int]:
     return int(round(1.503 * h / 2) * 2), int(round(h / 2) * 2)
 
 
-def scale_series(work: Path, *, quick: bool, seed: int = 0, pans: int | None = None,
-                 trees: dict[str, Path | None] | None = None) -> dict[str, list[dict]]:
-    """Render the same session at each size (raw DNG: 2 mapping, 18 wall pictures; no
-    bracket, raw is linear) and time a fresh cold ``measure run`` on it, with its peak
-    memory. The sensor keeps its size (the pitch shrinks with the pixel count)."""
+def render_scale_session(sdir: Path, width_px: int, height_px: int, *, pans: int,
+                         seed: int = 0) -> Path:
+    """The scale series' session at one size, rendered into ``sdir`` unless ``sdir`` already
+    holds it complete (its truth.json, written last, with this size, seed and image count):
+    raw DNG, 2 mapping and ``pans`` wall pictures, no bracket (raw is linear). The sensor
+    keeps its size (the pitch shrinks with the pixel count). Rendered on one BLAS thread:
+    its (N, 3) @ (3, k) products cost 6-12× the CPU on two threads, for nothing."""
+    from threadpoolctl import threadpool_limits
+
+    if _rendered(sdir, width_px, height_px, images=2 + pans, seed=seed):
+        return sdir
+    shutil.rmtree(sdir, ignore_errors=True)
+    with threadpool_limits(1):
+        _make_scale_session(sdir, width_px, height_px, pans=pans, seed=seed)
+    return sdir
+
+
+def _make_scale_session(sdir: Path, width_px: int, height_px: int, *, pans: int,
+                        seed: int) -> None:
     from measure import synth
 
+    synth.make_session(sdir, lens=synth.Lens(),
+                       camera=synth.Camera(capture="dng", width_px=width_px,
+                                           height_px=height_px,
+                                           pixel_pitch_mm=0.0118 * 2000 / width_px),
+                       scene=synth.Scene(), bracket=False, mapping_pans_deg=(0.0, 35.0),
+                       illumination_pans_deg=[round(-85 + 170 * i / (pans - 1), 3)
+                                              for i in range(pans)], seed=seed)
+
+
+def _rendered(sdir: Path, width_px: int, height_px: int, *, images: int, seed: int) -> bool:
+    try:
+        doc = json.loads((sdir / "truth.json").read_text())
+        cam = doc["camera"]
+        return (doc.get("seed") == seed and len(doc["images"]) == images
+                and (cam["width_px"], cam["height_px"]) == (width_px, height_px))
+    except (OSError, ValueError, KeyError, TypeError):
+        return False
+
+
+class TreeMemory:
+    """Peak memory of this process's descendants (a ``measure run`` child and the figure
+    workers it forks), sampled from /proc every ``interval_s`` while in the ``with`` block.
+
+    ``peak_pss_mb``: the largest sum of the processes' proportional set sizes (a page
+    shared by k processes counts 1/k in each: what the tree holds); ``peak_rss_mb``: the
+    largest sum of their resident sets (shared pages counted in each: an upper bound);
+    ``processes``: the most processes seen at once. Linux only (NaN elsewhere).
+    """
+
+    def __init__(self, interval_s: float = 0.1):
+        import threading
+
+        self.interval_s = interval_s
+        self.peak_pss_mb = self.peak_rss_mb = math.nan
+        self.processes = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._sample, daemon=True)
+
+    def __enter__(self) -> TreeMemory:
+        if os.path.exists("/proc/self/smaps_rollup"):
+            self.peak_pss_mb = self.peak_rss_mb = 0.0
+            self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join()
+
+    def _sample(self) -> None:
+        me = os.getpid()
+        while not self._stop.wait(self.interval_s):
+            pids = _descendants(me)
+            sizes = [_rollup_kb(pid) for pid in pids]
+            self.processes = max(self.processes, len(pids))
+            self.peak_pss_mb = max(self.peak_pss_mb, sum(s[0] for s in sizes) / 1024.0)
+            self.peak_rss_mb = max(self.peak_rss_mb, sum(s[1] for s in sizes) / 1024.0)
+
+
+def _descendants(pid: int) -> list[int]:
+    """Every live descendant of ``pid`` (from /proc/*/stat's parent ids)."""
+    children: dict[int, list[int]] = {}
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                with open(f"/proc/{entry}/stat") as fh:
+                    ppid = int(fh.read().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+            children.setdefault(ppid, []).append(int(entry))
+    out, todo = [], list(children.get(pid, ()))
+    while todo:
+        p = todo.pop()
+        out.append(p)
+        todo.extend(children.get(p, ()))
+    return out
+
+
+def _rollup_kb(pid: int) -> tuple[int, int]:
+    """(Pss, Rss) of one process in kB from /proc/PID/smaps_rollup; (0, 0) once it is gone."""
+    pss = rss = 0
+    try:
+        with open(f"/proc/{pid}/smaps_rollup") as fh:
+            for line in fh:
+                if line.startswith("Pss:"):
+                    pss = int(line.split()[1])
+                elif line.startswith("Rss:"):
+                    rss = int(line.split()[1])
+    except (OSError, ValueError, IndexError):
+        pass
+    return pss, rss
+
+
+def scale_series(work: Path, *, quick: bool, seed: int = 0, pans: int | None = None,
+                 trees: dict[str, Path | None] | None = None,
+                 sessions: Path | None = None) -> dict[str, list[dict]]:
+    """Render the same session at each size (:func:`render_scale_session`) and time a fresh
+    cold ``measure run`` on it, with its peak memory: the run's own (``wait4``) and its
+    process tree's, figure workers included (:class:`TreeMemory`). ``sessions``: a folder
+    where the rendered sessions are kept and reused (rendering 24 MP takes far longer than
+    measuring it); default: rendered in ``work`` and removed."""
     pans = pans or (6 if quick else 18)
     rows: dict[str, list[dict]] = {}
     for mp in (SCALE_MP_QUICK if quick else SCALE_MP):
         w, h = _scale_size(mp)
-        sdir = work / f"scale-{w}x{h}"
+        sdir = (sessions or work) / f"scale-{w}x{h}-{pans}w-seed{seed}"
         t0 = time.perf_counter()
-        synth.make_session(sdir, lens=synth.Lens(),
-                           camera=synth.Camera(capture="dng", width_px=w, height_px=h,
-                                               pixel_pitch_mm=0.0118 * 2000 / w),
-                           scene=synth.Scene(), bracket=False, mapping_pans_deg=(0.0, 35.0),
-                           illumination_pans_deg=[round(-85 + 170 * i / (pans - 1), 3)
-                                                  for i in range(pans)], seed=seed)
+        render_scale_session(sdir, w, h, pans=pans, seed=seed)
         t_render = time.perf_counter() - t0
         for name, tree in (trees or {"this tree": None}).items():
             out = work / f"scale-out-{w}x{h}-{len(rows)}"
             floor = _child([sys.executable, "-c", _FLOOR_SCRIPT, str(sdir)], tree).wall_s
-            run = _measure_run(sdir, out, tree, cache=False)
+            with TreeMemory() as mem:
+                run = _measure_run(sdir, out, tree, cache=False)
             row = {"mp": w * h / 1e6, "width_px": w, "height_px": h, "images": 2 + pans,
                    "time_s": run.wall_s, "cpu_s": run.cpu_s, "returncode": run.returncode,
-                   "peak_rss_mb": run.peak_rss_mb, "floor_s": floor,
-                   "stages_s": _stage_shares(out), "render_s": t_render}
+                   "peak_rss_mb": run.peak_rss_mb, "tree_peak_pss_mb": mem.peak_pss_mb,
+                   "tree_peak_rss_mb": mem.peak_rss_mb, "tree_processes": mem.processes,
+                   "floor_s": floor, "stages_s": _stage_shares(out), "render_s": t_render}
             rows.setdefault(name, []).append(row)
             print(f"  [{name}] {w}×{h} ({w * h / 1e6:5.1f} MP, {2 + pans} images): "
                   f"{run.wall_s:7.2f} s, CPU {run.cpu_s:.1f} s (floor {floor:.2f} s), "
-                  f"peak {run.peak_rss_mb:6.0f} MB, "
+                  f"peak {run.peak_rss_mb:6.0f} MB (tree of {mem.processes}: PSS "
+                  f"{mem.peak_pss_mb:.0f} MB, RSS {mem.peak_rss_mb:.0f} MB), "
                   f"exit {run.returncode}; " + _shares(row["stages_s"]), flush=True)
             shutil.rmtree(out, ignore_errors=True)
-        shutil.rmtree(sdir, ignore_errors=True)
+        if sessions is None:
+            shutil.rmtree(sdir, ignore_errors=True)
     return rows
 
 
@@ -589,14 +706,18 @@ def _run_scale(args, out: Path, work: Path, trees: dict) -> int:
 
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, Python "
           f"{platform.python_version()}; fresh `measure run` processes, raw DNG", flush=True)
-    rows = scale_series(work, quick=args.quick, seed=args.seed, trees=trees)
+    rows = scale_series(work, quick=args.quick, seed=args.seed, trees=trees,
+                        sessions=Path(args.scale_sessions) if args.scale_sessions else None)
     summary = {}
     for name, rs in rows.items():
         k, k_cpu = time_exponent(rs), time_exponent(rs, "cpu_s")
         peak = max((r["peak_rss_mb"] for r in rs), default=math.nan)
+        tree = max((r["tree_peak_pss_mb"] for r in rs), default=math.nan)
         print(f"  [{name}] wall time ∝ pixels^{k:.2f}, CPU time ∝ pixels^{k_cpu:.2f}, from "
-              f"{rs[0]['mp']:.1f} to {rs[-1]['mp']:.1f} MP; largest peak memory {peak:.0f} MB")
-        summary[name] = {"rows": rs, "exponent": k, "exponent_cpu": k_cpu, "peak_rss_mb": peak}
+              f"{rs[0]['mp']:.1f} to {rs[-1]['mp']:.1f} MP; largest peak memory {peak:.0f} MB "
+              f"(the run), {tree:.0f} MB (its process tree, PSS)")
+        summary[name] = {"rows": rs, "exponent": k, "exponent_cpu": k_cpu, "peak_rss_mb": peak,
+                         "tree_peak_pss_mb": tree}
     atomic_write_json(out / "bench-scale.json", summary)
     print(f"figures: {out / 'bench-scale.json'}")
     return 0
