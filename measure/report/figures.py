@@ -18,12 +18,11 @@ import re
 from collections.abc import Mapping, Sequence
 
 import matplotlib
-
-matplotlib.use("Agg")  # never a window; must precede pyplot
-
-import matplotlib.pyplot as plt
 import numpy as np
+from matplotlib import ticker
 from matplotlib.collections import LineCollection
+from matplotlib.figure import Figure
+from matplotlib.patches import Rectangle
 
 from measure.model import radius
 from measure.report.inputs import ReportImage
@@ -57,6 +56,7 @@ _STYLE = {
     "svg.hashsalt": "measure-report",  # deterministic ids: identical input, identical page
     "font.size": 8.5,
     "axes.titlesize": 9,
+    "axes.titley": 1.0,  # titles where they are: no search for overlaps (a drawing pass)
     "axes.labelsize": 8.5,
     "legend.fontsize": 7.5,
     "xtick.labelsize": 7.5,
@@ -71,39 +71,32 @@ _STYLE = {
     "savefig.dpi": 96,
 }
 
+#: margins of a figure, inches: (left, right, bottom, top); fixed, so that a figure is
+#: laid out without the extra drawing passes a constrained or tight layout costs
+_MARGINS_IN = (0.62, 0.12, 0.42, 0.27)
+
 _counter = itertools.count(1)
 
 
-
-
 # --------------------------------------------------------------------------- plumbing
-_ID_RE = re.compile(r'id="([^"]+)"')
+_ID_RE = re.compile(r'(id="|url\(#|(?:xlink:)?href="#)([^")]+)')
 
 
 def to_svg(fig, *, dpi: float = 96, tight: bool = False) -> str:
-    """Serialise and close a matplotlib figure as an inline ``<svg>`` element.
+    """Serialise a matplotlib figure as an inline ``<svg>`` element.
 
-    Figures lay themselves out (``layout="constrained"``); ``tight=True`` crops to the
-    drawn area instead (a second drawing pass: slower). Ids are prefixed with a
+    Figures come laid out with fixed margins (:func:`_figure`); ``tight=True`` crops to
+    the drawn area instead (a second drawing pass: slower). Ids are prefixed with a
     page-unique tag (``f3-``) so that clip paths and glyph definitions of different
     figures never collide in one HTML document.
     """
     buf = io.StringIO()
     fig.savefig(buf, format="svg", bbox_inches="tight" if tight else None, pad_inches=0.04,
-                dpi=dpi,
-                metadata={"Date": None, "Creator": None})
-    plt.close(fig)
+                dpi=dpi, metadata={"Date": None, "Creator": None})
     text = buf.getvalue()
-    start = text.find("<svg")
-    text = text[start:]
+    text = text[text.find("<svg"):]
     tag = f"f{next(_counter)}-"
-    ids = set(_ID_RE.findall(text))
-    if ids:
-        def _fix(m):
-            return m.group(1) + tag + m.group(2)
-        text = re.sub(r'(id=")([^"]+)', lambda m: m.group(1) + tag + m.group(2), text)
-        text = re.sub(r'(url\(#)([^)]+)', _fix, text)
-        text = re.sub(r'((?:xlink:)?href="#)([^"]+)', _fix, text)
+    text = _ID_RE.sub(lambda m: m.group(1) + tag + m.group(2), text)
     # let CSS size the figure: keep the viewBox, drop the fixed width/height (pt units)
     text = re.sub(r'<svg([^>]*?) width="[^"]*" height="[^"]*"', r'<svg\1', text, count=1)
     text = text.replace("<svg", '<svg role="img" class="figure-svg"', 1)
@@ -111,10 +104,21 @@ def to_svg(fig, *, dpi: float = 96, tight: bool = False) -> str:
 
 
 def _figure(height_in: float, *, ncols: int = 1, nrows: int = 1, width_in: float = _WIDTH_IN,
-            **kwargs):
-    with plt.rc_context(_STYLE):
-        fig, axes = plt.subplots(nrows, ncols, figsize=(width_in, height_in),
-                                 layout="constrained", **kwargs)
+            margins_in: tuple[float, float, float, float] = _MARGINS_IN,
+            gap_in: tuple[float, float] = (0.14, 0.55), **kwargs):
+    """A figure (no pyplot: nothing global) and its axes, with fixed margins.
+
+    ``margins_in`` (left, right, bottom, top) and ``gap_in`` (between rows, between
+    columns) are inches, turned into the fractions ``subplots_adjust`` takes.
+    """
+    fig = Figure(figsize=(width_in, height_in), dpi=96)
+    axes = fig.subplots(nrows, ncols, **kwargs)
+    left, right, bottom, top = margins_in
+    h_ax = (height_in - bottom - top - (nrows - 1) * gap_in[0]) / nrows
+    w_ax = (width_in - left - right - (ncols - 1) * gap_in[1]) / ncols
+    fig.subplots_adjust(left=left / width_in, right=1 - right / width_in,
+                        bottom=bottom / height_in, top=1 - top / height_in,
+                        hspace=gap_in[0] / h_ax, wspace=gap_in[1] / w_ax)
     return fig, axes
 
 
@@ -123,7 +127,7 @@ def _styled(func):
     draws its figures in worker processes)."""
     @functools.wraps(func)
     def wrapper(*args, **kwargs):
-        with plt.rc_context(_STYLE):
+        with matplotlib.rc_context(_STYLE):
             return func(*args, **kwargs)
     return wrapper
 
@@ -139,6 +143,24 @@ def draw_numbered(number: int, make, args, kwargs) -> str:
     global _counter
     _counter = itertools.count(number * 1000 + 1)
     return make(*args, **kwargs)
+
+
+_SUPERSCRIPT = str.maketrans("-0123456789", "⁻⁰¹²³⁴⁵⁶⁷⁸⁹")
+
+
+def _decade_label(value: float, _pos=None) -> str:
+    """"10⁻³" at a decade, nothing between (plain text: no mathtext parser to load)."""
+    if not value > 0:
+        return ""
+    e = float(np.log10(value))
+    return "10" + str(round(e)).translate(_SUPERSCRIPT) if abs(e - round(e)) < 1e-6 else ""
+
+
+def _log_y(ax) -> None:
+    """A logarithmic y axis labelled at its decades."""
+    ax.set_yscale("log")
+    ax.yaxis.set_major_formatter(ticker.FuncFormatter(_decade_label))
+    ax.yaxis.set_minor_locator(ticker.NullLocator())  # the decades' grid is enough
 
 
 #: points per walker in a trace: about what a screen shows across the report's width
@@ -199,8 +221,9 @@ def response_figure(codes, curves: Mapping[str, np.ndarray], *, residual_codes=N
         y = np.asarray(curve, dtype=float)
         ok = np.isfinite(y) & (y > 0)
         if ok.any():
-            ax.semilogy(codes[ok], y[ok] / np.nanmax(y[ok]), color=CHANNEL_COLORS.get(ch),
-                        label=ch)
+            ax.plot(codes[ok], y[ok] / np.nanmax(y[ok]), color=CHANNEL_COLORS.get(ch),
+                    label=ch)
+    _log_y(ax)
     ax.set_ylabel("relative exposure (max = 1)")
     ax.legend(loc="lower right", frameon=False)
     ax.set_title("Camera response: exposure that gives each code")
@@ -370,10 +393,94 @@ def departure_figure(edges, *, f_mm: float, alpha: float, pixel_pitch_mm: float,
     return to_svg(fig)
 
 
+#: the corner plot's contour levels: probability mass inside the 1σ and 2σ contours of a
+#: 2-D Gaussian (the ``corner`` package's convention), and its histograms' bins
+_CORNER_LEVELS = (0.393, 0.865)
+_CORNER_BINS = 20
+
+
+def _density_levels(h, levels=_CORNER_LEVELS):
+    """Histogram heights enclosing ``levels`` of the mass (ascending, distinct)."""
+    flat = np.sort(h.ravel())[::-1]
+    cum = np.cumsum(flat) / flat.sum()
+    v = np.array([flat[cum <= q][-1] if (cum <= q).any() else flat[0] for q in levels])
+    v.sort()
+    while np.any(np.diff(v) == 0):  # too few samples: nudge ties apart
+        i = int(np.flatnonzero(np.diff(v) == 0)[0])
+        v[i] *= 1.0 - 1e-4
+        v.sort()
+    return v
+
+
+def _padded_hist2d(x, y, rng_x, rng_y, bins: int = _CORNER_BINS):
+    """The 2-D histogram on bin centres, padded by two bins of its edge values (so the
+    contours close at the plot's edges); returns (xc, yc, H.T) and the raw H."""
+    h, ex, ey = np.histogram2d(x, y, bins=[np.linspace(*rng_x, bins + 1),
+                                           np.linspace(*rng_y, bins + 1)])
+    h2 = np.pad(h, 1, mode="edge")
+    h2 = np.pad(h2, 1, mode="constant", constant_values=h.min())
+
+    def centres(e):
+        c = 0.5 * (e[1:] + e[:-1])
+        d = c[1] - c[0]
+        return np.concatenate([c[0] - d * np.array([2, 1]), c, c[-1] + d * np.array([1, 2])])
+
+    return centres(ex), centres(ey), h2.T, h
+
+
+def _corner_pair(ax, x, y, rng_x, rng_y) -> None:
+    """Filled 1σ/2σ contours of the samples' density, and their outlines (one panel)."""
+    xc, yc, ht, h = _padded_hist2d(x, y, rng_x, rng_y)
+    v = _density_levels(h)
+    rgb = matplotlib.colors.to_rgb(_ACCENT)
+    ax.contourf(xc, yc, ht, np.concatenate([[0], v, [h.max() * (1 + 1e-4)]]),
+                colors=[(*rgb, 0.0), (*rgb, 1 / 3), (*rgb, 1.0)], antialiased=False)
+    ax.contour(xc, yc, ht, v, colors=_ACCENT, linewidths=1.0)
+    ax.set_xlim(*rng_x)
+    ax.set_ylim(*rng_y)
+
+
+def _corner_marginal(ax, x, rng, name: str) -> None:
+    """The histogram of one parameter, its 16/50/84 % quantiles, and "median ± half"."""
+    n, edges = np.histogram(x, bins=np.linspace(*rng, _CORNER_BINS + 1))
+    ax.stairs(n, edges, color=_ACCENT, lw=1.0)
+    q16, q50, q84 = np.quantile(x, [0.16, 0.5, 0.84])
+    ax.vlines([q16, q50, q84], 0, 1, transform=ax.get_xaxis_transform(), colors=_ACCENT,
+              linestyles="--", lw=1.0)
+    ax.set_xlim(*rng)
+    ax.set_ylim(0, 1.1 * max(n.max(), 1))
+    ax.yaxis.set_major_locator(ticker.NullLocator())
+    half = max((q84 - q16) / 2, 1e-300)
+    d = int(max(0, min(10, 1 - np.floor(np.log10(half)))))  # 2 significant digits
+    ax.set_title(f"{name}\n{q50:.{d}f} ± {half:.{d}f}", fontsize=7.5)
+
+
+def _corner_ticks(ax, i: int, j: int, p: int, names) -> None:
+    """Two ticks per axis; labels on the outer panels only (rotated, as corner does)."""
+    ax.grid(False)
+    ax.tick_params(labelsize=7, labelbottom=i == p - 1, labelleft=j == 0 and i > 0)
+    ax.xaxis.set_major_locator(ticker.MaxNLocator(2, prune="lower"))
+    if i != j:
+        ax.yaxis.set_major_locator(ticker.MaxNLocator(2, prune="lower"))
+    _no_offset(ax)
+    if i == p - 1:
+        ax.tick_params(axis="x", labelrotation=45)
+        ax.set_xlabel(names[j], fontsize=9)
+        ax.xaxis.set_label_coords(0.5, -0.48)
+    if j == 0 and i > 0:
+        ax.tick_params(axis="y", labelrotation=45)
+        ax.set_ylabel(names[i], fontsize=9)
+        ax.yaxis.set_label_coords(-0.48, 0.5)
+
+
 @_styled
 def corner_figure(samples, param_names: Sequence[str], *, truths=None,
                   max_samples: int = 8000) -> str:
-    """The posterior corner plot (``corner`` package): marginals and pairwise contours.
+    """The posterior corner plot: marginals and pairwise 1σ/2σ contours.
+
+    Drawn here as the ``corner`` package draws it (20-bin histograms, the 16/50/84 %
+    quantiles dashed, filled contours holding 39.3 % and 86.5 % of the samples), with
+    only the lower triangle's panels made and their numbers on the outer ones.
 
     Parameters
     ----------
@@ -383,8 +490,6 @@ def corner_figure(samples, param_names: Sequence[str], *, truths=None,
     truths : sequence of float or None, length p, optional
         Known true values (synthetic sessions), drawn as lines.
     """
-    import corner
-
     s = np.asarray(samples, dtype=float)
     if s.ndim != 2 or s.shape[1] != len(param_names):
         raise ValueError(f"samples shape {s.shape} does not match {len(param_names)} names")
@@ -393,30 +498,34 @@ def corner_figure(samples, param_names: Sequence[str], *, truths=None,
         s = s[np.random.default_rng(3).choice(len(s), max_samples, replace=False)]
     p = s.shape[1]
     # a constant column breaks the histograms: give it a tiny spread for drawing only
-    spread = np.ptp(s, axis=0)
-    for j in np.flatnonzero(spread == 0):
+    for j in np.flatnonzero(np.ptp(s, axis=0) == 0):
         s[:, j] = s[:, j] + np.linspace(-1e-9, 1e-9, len(s)) * max(1.0, abs(s[0, j]))
+    ranges = [(float(s[:, j].min()), float(s[:, j].max())) for j in range(p)]
     size = min(_WIDTH_IN, 1.25 * p + 1.2)
-    fig = plt.figure(figsize=(size, size))
-    corner.corner(s, fig=fig, labels=list(param_names), truths=truths,
-                  quantiles=[0.16, 0.5, 0.84], show_titles=False,
-                  plot_datapoints=False, fill_contours=True, levels=(0.393, 0.865),
-                  color=_ACCENT, truth_color="#c0392b", max_n_ticks=2,
-                  label_kwargs={"fontsize": 9}, labelpad=0.18)
-    axes = np.asarray(fig.axes).reshape(p, p)
-    for a in fig.axes:
-        a.grid(False)
-        a.tick_params(labelsize=7)
-        _no_offset(a)
-    for j, name in enumerate(param_names):
-        q16, q50, q84 = np.quantile(s[:, j], [0.16, 0.5, 0.84])
-        half = max((q84 - q16) / 2, 1e-300)
-        d = int(max(0, min(10, 1 - np.floor(np.log10(half)))))  # 2 significant digits
-        axes[j, j].set_title(f"{name}\n{q50:.{d}f} ± {half:.{d}f}", fontsize=7.5)
-    # fixed margins that hold corner's labels and the two-line titles: one drawing pass
-    # instead of the two a tight crop costs
-    fig.subplots_adjust(left=0.13, bottom=0.13, right=0.98, top=0.93)
+    fig = Figure(figsize=(size, size), dpi=96)
+    gs = fig.add_gridspec(p, p, left=0.13, bottom=0.13, right=0.98, top=0.93,
+                          wspace=0.05, hspace=0.05)
+    for i in range(p):
+        for j in range(i + 1):
+            ax = fig.add_subplot(gs[i, j])
+            if i == j:
+                _corner_marginal(ax, s[:, j], ranges[j], param_names[j])
+            else:
+                _corner_pair(ax, s[:, j], s[:, i], ranges[j], ranges[i])
+            _corner_truths(ax, truths, i, j)
+            _corner_ticks(ax, i, j, p, param_names)
     return to_svg(fig)
+
+
+def _corner_truths(ax, truths, i: int, j: int) -> None:
+    """The known true values (synthetic sessions) as lines on one panel."""
+    if truths is None:
+        return
+    tx, ty = truths[j], truths[i]
+    if tx is not None and np.isfinite(tx):
+        ax.axvline(tx, color="#c0392b", lw=1.0)
+    if i != j and ty is not None and np.isfinite(ty):
+        ax.axhline(ty, color="#c0392b", lw=1.0)
 
 
 @_styled
@@ -437,7 +546,8 @@ def trace_figure(param_names: Sequence[str], *, chain=None, samples=None,
         Steps discarded before the samples were kept (a dashed line).
     """
     p = len(param_names)
-    fig, axes = _figure(1.05 * p + 0.6, nrows=p, sharex=True, squeeze=False)
+    fig, axes = _figure(1.05 * p + 0.6, nrows=p, sharex=True, squeeze=False,
+                        margins_in=(0.75, 0.12, 0.42, 0.42), gap_in=(0.3, 0.0))
     taus = np.broadcast_to(np.asarray(tau, dtype=float), (p,)) if tau is not None else None
     for j in range(p):
         ax = axes[j, 0]
@@ -492,7 +602,8 @@ def edges_image_figure(image: ReportImage, *, x_px, y_px, used=None, centre_xy_p
     y = np.asarray(y_px, dtype=float)
     used = np.ones(x.shape, bool) if used is None else np.asarray(used, bool)
     gray = image.data.ndim == 2
-    fig, (ax, az) = _figure(3.6, ncols=2, gridspec_kw={"width_ratios": [1.6, 1]})
+    fig, (ax, az) = _figure(3.6, ncols=2, gridspec_kw={"width_ratios": [1.6, 1]},
+                            margins_in=(0.55, 0.1, 0.42, 0.25), gap_in=(0.0, 0.5))
     ext = image.extent()
     ax.imshow(image.data, cmap="gray" if gray else None, extent=ext, interpolation="antialiased")
     ax.plot(x[used], y[used], "o", ms=2.2, mfc="none", mec="#ff9f1c", mew=0.8)
@@ -530,7 +641,7 @@ def edges_image_figure(image: ReportImage, *, x_px, y_px, used=None, centre_xy_p
     az.set_title("zoom on the rim" + (" (full resolution)" if zoom is not None else ""),
                  fontsize=8)
     az.grid(False)
-    ax.add_patch(plt.Rectangle((zx - half, zy - half), 2 * half, 2 * half, fill=False,
+    ax.add_patch(Rectangle((zx - half, zy - half), 2 * half, 2 * half, fill=False,
                                ec="#4cc9f0", lw=0.9))
     for a in (ax, az):
         a.set_xlabel("x (sensor px)")
@@ -582,7 +693,8 @@ def illumination_figure(table, *, angles_deg: Sequence[float] = ()) -> str:
     has_lr = {"left", "right"} <= set(table.columns) and np.isfinite(
         table["left"].to_numpy(float) - table["right"].to_numpy(float)).any()
     fig, axes = _figure(5.0 if has_lr else 4.0, nrows=2 if has_lr else 1, sharex=True,
-                        gridspec_kw={"height_ratios": [3, 1]} if has_lr else None)
+                        gridspec_kw={"height_ratios": [3, 1]} if has_lr else None,
+                        margins_in=(0.72, 0.12, 0.42, 0.27))
     ax = axes[0] if has_lr else axes
     if {"ci95_lo", "ci95_hi"} <= set(table.columns):
         ax.fill_between(t, 100 * table["ci95_lo"], 100 * table["ci95_hi"], color=_ACCENT,
@@ -635,13 +747,16 @@ def wall_figure(wall, *, extent_deg: tuple[float, float, float, float],
     """
     w = np.asarray(wall, dtype=float)
     w = 100 * w / np.nanmean(w)
-    fig, ax = _figure(2.9)
+    fig, ax = _figure(2.9, margins_in=(0.55, 0.9, 0.42, 0.27))
     lo, hi = np.nanpercentile(w, [1, 99])
     cmap = matplotlib.colormaps["cividis"].with_extremes(bad="#e4e7eb")  # NaN: not seen
     im = ax.imshow(w, extent=extent_deg, aspect="auto", cmap=cmap, vmin=lo, vmax=hi,
                    interpolation="nearest")
     ax.grid(False)
-    cb = fig.colorbar(im, ax=ax, fraction=0.04, pad=0.02)
+    box = ax.get_position()
+    cax = fig.add_axes((box.x1 + 0.1 / _WIDTH_IN, box.y0, 0.14 / _WIDTH_IN, box.height))
+    cax.grid(False)
+    cb = fig.colorbar(im, cax=cax)
     cb.set_label("% of the mean")
     ax.set_xlabel(x_label)
     ax.set_ylabel(y_label)

@@ -31,8 +31,20 @@ def draw(number: int, make, args, kwargs) -> str:
 
 def warm_worker() -> bool:
     """Import matplotlib and the figures module in a pool worker (submit it once per
-    worker as soon as the pool exists)."""
-    from measure.report import figures
+    worker as soon as the pool exists).
+
+    The worker draws no 3-D axes, so matplotlib's optional 3-D toolkit (a sixth of its
+    import) is not imported here; a process that is not a pool worker keeps it.
+    """
+    import multiprocessing
+    import sys
+    import warnings
+
+    if multiprocessing.parent_process() is not None and "matplotlib" not in sys.modules:
+        sys.modules.setdefault("mpl_toolkits.mplot3d", None)  # → ImportError, caught there
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # ("Unable to import Axes3D")
+        from measure.report import figures
 
     return figures.ready()
 
@@ -134,16 +146,20 @@ def _call_key(number: int, make, args, kwargs) -> tuple | None:
 def figure_pool(workers: int | None = None):
     """A process pool for :func:`render_report`'s figures, or None on one core.
 
-    Workers are forked (not spawned: a spawned worker re-imports the caller's main
-    script, which breaks a script that calls :func:`measure.run` without a
-    ``__main__`` guard). The pipeline forks them before its stages' thread pools run.
+    One worker by default: it imports matplotlib once, and the figures are drawn on the
+    core the stages leave (on two cores a second worker only took CPU from the fits and
+    paid the import twice). Workers are forked (not spawned: a spawned worker re-imports
+    the caller's main script, which breaks a script that calls :func:`measure.run`
+    without a ``__main__`` guard). The pipeline forks them before its stages' thread pools run.
     """
     import concurrent.futures
     import multiprocessing
     import os
 
-    n = workers or min(2, os.cpu_count() or 1)
-    if n < 2 or multiprocessing.current_process().daemon:
+    if (os.cpu_count() or 1) < 2 and not workers:
+        return None  # one core: nothing runs beside the stages
+    n = workers or 1
+    if multiprocessing.current_process().daemon:
         return None  # (a daemonic process, e.g. a multiprocessing.Pool worker, may not fork)
     if "fork" not in multiprocessing.get_all_start_methods():
         return None
