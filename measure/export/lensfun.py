@@ -22,6 +22,7 @@ version 2 in the ``real-focal`` attribute of ``<distortion>``.
 
 from __future__ import annotations
 
+import functools
 import math
 import re
 from collections.abc import Sequence
@@ -104,11 +105,32 @@ def _lens_aperture(m: Measurement, numbers: Sequence[float]) -> tuple[float, flo
 
 def _known_camera(m: Measurement):
     """lensfun's own entry for the session's camera (None: unknown to lensfun)."""
+    return known_camera(m.camera)
+
+
+@functools.lru_cache(maxsize=1)
+def _database():
+    import lensfunpy
+
+    return lensfunpy.Database()
+
+
+@functools.lru_cache(maxsize=64)
+def known_camera(model: str):
+    """lensfun's entry for the camera ``model`` (None: unknown to lensfun), looked up once
+    a process in a database loaded once a process.
+
+    Loading lensfun's database (4 MB of XML) takes 0.23 s, and every export asked twice
+    (mount, crop factor). A part of the database is not a shortcut: lensfun's search
+    without a maker gives different answers over a part of its cameras (measured: 511 of
+    its 933 models differ), so the whole is loaded, once. ``measure.run`` looks the
+    session's camera up in the background while the images decode.
+    """
     try:
-        import lensfunpy
+        db = _database()
     except ImportError:  # pragma: no cover - a dependency; without it declare the camera
         return None
-    cams = lensfunpy.Database().find_cameras(None, m.camera)
+    cams = db.find_cameras(None, model)
     return cams[0] if cams else None
 
 
