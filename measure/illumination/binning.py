@@ -152,11 +152,27 @@ class _Geometry:
                 sec = np.minimum(((beta + np.pi) / (2 * np.pi) * n_sec).astype(np.int64),
                                  n_sec - 1)
                 ring = ((r - r0) / ring_px).astype(np.int64)
-                order = np.lexsort((r, sec))        # by sector, then radius
+                order = np.argsort(sec * (2.0 * float(r.max()) + 1.0) + r)  # sector, radius
                 z.update(n_sec=n_sec, sec=sec, ring=ring, n_ring=int(ring.max()) + 1,
                          order=order, sec_starts=np.searchsorted(sec[order], np.arange(n_sec)))
+                z.update(_sorted_bins(z))
             self.polar[key] = z
         return self.polar[key]
+
+
+def _sorted_bins(z: dict) -> dict:
+    """The zone pixels in (sector, radius) order: each polar bin is a run of them, so the
+    sums over a sector's pixels up to a radius are differences of running sums."""
+    order, n_ring = z["order"], z["n_ring"]
+    r_s, sec_s = z["r"][order], z["sec"][order]
+    bin_s = sec_s * n_ring + z["ring"][order]
+    start = np.flatnonzero(np.r_[True, bin_s[1:] != bin_s[:-1]])
+    span = 2.0 * float(r_s.max()) + 1.0            # sector·span + r grows along the order
+    return {"s_sel": z["sel"][order], "s_r": r_s, "s_key": sec_s * span + r_s,
+            "key_span": span, "bin_id": bin_s[start], "bin_start": start,
+            "bin_end": np.r_[start[1:], r_s.size], "bin_sec": sec_s[start],
+            "cum_r": np.r_[0.0, np.cumsum(r_s)],
+            "cum_beta": np.r_[0.0, np.cumsum(z["beta"][order])]}
 
 
 @dataclass
@@ -168,7 +184,7 @@ class _Binned:
     mean: np.ndarray        # shape (hb, wb)
     n: np.ndarray           # good pixels per block
     nbad: np.ndarray
-    z_value: np.ndarray     # the zone pixels' values, float32 (as the plane)
+    z_value: np.ndarray     # the zone pixels' values, float32 (as the plane; 0 where not good)
     z_good: np.ndarray      # bool: finite, valid, > 0
     z_bad: np.ndarray       # bool: not good, or dark
 
@@ -190,13 +206,14 @@ def _bin_one(item, k: int, camera, geos: dict, *, r_keep: float | None, bin_px: 
     b = geo.b
     hb, wb = geo.rmax.shape
     d = data[:hb * b, :wb * b].astype(np.float32, copy=False)
-    good = np.isfinite(d)
+    good = d > 0                                    # NaN compares false
+    good &= d < np.inf
     if valid is not None:
         good &= valid[:hb * b, :wb * b]
-    good &= d > 0
-    dz = np.where(good, d, np.float32(0))
-    nb = good.reshape(hb, b, wb, b).sum(axis=(1, 3))
-    mean = dz.reshape(hb, b, wb, b).sum(axis=(1, 3), dtype=np.float64) / np.maximum(nb, 1)
+    dz = np.where(good, d, np.float32(0))           # good ⇔ dz > 0
+    del d
+    nb = _block_counts(good, b)
+    mean = _block_sums(dz, b) / np.maximum(nb, 1)
     full = nb >= 0.9 * b * b
     central = full & np.isfinite(geo.theta) & (geo.theta < np.radians(40.0))
     if not central.any():
@@ -205,16 +222,46 @@ def _bin_one(item, k: int, camera, geos: dict, *, r_keep: float | None, bin_px: 
         raise IlluminationError(f"illumination image {k + 1}: no usable pixels "
                                 "(all dark, saturated or outside the mapped field)")
     level = float(np.median(mean[central]))
-    bad = ~good | (dz < np.float32(dark_fraction * level))
-    nbad = bad.reshape(hb, b, wb, b).sum(axis=(1, 3))
+    threshold = np.float32(dark_fraction * level)
+    bad = dz < threshold if threshold > 0 else ~good       # not good, or dark
+    del good
+    nbad = _block_counts(bad, b)
     nbad = np.where(np.isfinite(geo.theta), nbad, b * b)
     if geo.r_keep is None:  # the first picture: its own zone's start, two blocks inside
         r0 = zone_radius([(geo.rmax, nbad, b)], camera, zone_deg)[0] - 2 * b * step
         geo.keep_zone(r0 if r_keep is None else r_keep, camera)
         geos.setdefault(key, geo)
     zi = geo.z_index
-    return _Binned(geo, level, mean, nb, nbad, d.ravel()[zi], good.ravel()[zi],
-                   bad.ravel()[zi])
+    z_value = dz.ravel()[zi]
+    return _Binned(geo, level, mean, nb, nbad, z_value, z_value > 0, bad.ravel()[zi])
+
+
+def _block_sums(x: np.ndarray, b: int) -> np.ndarray:
+    """Sums over b×b blocks of a float32 (hb·b, wb·b) array, float64 (hb, wb): each block
+    row of b pixels by one BLAS product (float32), the b rows in float64."""
+    hb, wb = x.shape[0] // b, x.shape[1] // b
+    rows = (x.reshape(-1, wb, b) @ np.ones(b, dtype=x.dtype)).astype(np.float64)
+    return rows.reshape(hb, b, wb).sum(axis=1)
+
+
+_BYTE_SUM = np.uint64(0x0101010101010101)
+
+
+def _block_counts(m: np.ndarray, b: int) -> np.ndarray:
+    """True pixels per b×b block of a C-contiguous bool (hb·b, wb·b) mask, int64 (hb, wb).
+
+    Where b is a multiple of 8, eight pixels are one 64-bit word, and a block row's count
+    is the sum of its words' bytes (one multiply by 0x0101… and a shift).
+    """
+    hb, wb = m.shape[0] // b, m.shape[1] // b
+    if b % 8 or b > 255 or not m.flags.c_contiguous:
+        return m.reshape(hb, b, wb, b).sum(axis=(1, 3))
+    u = m.view(np.uint64).reshape(-1, wb, b // 8)
+    words = u[..., 0].copy()
+    for j in range(1, b // 8):
+        words += u[..., j]
+    per_row = (words * _BYTE_SUM) >> np.uint64(56)
+    return per_row.reshape(hb, b, wb).sum(axis=1, dtype=np.int64)
 
 
 def _map(fn, items: list) -> list:
@@ -255,14 +302,14 @@ def _profile(imgs, r_z: float, r_frame: float, *, ring_px: float, sector_px: flo
     n_bins = int(r_frame / _PROFILE_BIN_PX) + 4
     prof_sum, prof_n = np.zeros(n_bins), np.zeros(n_bins)
     for im in imgs:
-        z = im.geo.zone(r_z, ring_px=ring_px, sector_px=sector_px)
-        if "profile_bin" not in z:
-            z["profile_bin"] = np.minimum((z["r"] / _PROFILE_BIN_PX).astype(np.int64),
-                                          n_bins - 1)
-        g = im.z_good[z["sel"]]
-        v = np.where(g, im.z_value[z["sel"]], np.float32(0)).astype(np.float64)
-        prof_sum += np.bincount(z["profile_bin"], weights=v / im.level, minlength=n_bins)
-        prof_n += np.bincount(z["profile_bin"], weights=g, minlength=n_bins)
+        geo = im.geo
+        key = ("profile_bin", r_z, n_bins)
+        if key not in geo.polar:    # every kept pixel's bin; those inside r_z in the last
+            pb = np.minimum((geo.z_r / _PROFILE_BIN_PX).astype(np.int64), n_bins - 1)
+            geo.polar[key] = np.where(geo.z_r >= r_z, pb, n_bins)
+        pb = geo.polar[key]
+        prof_sum += np.bincount(pb, weights=im.z_value, minlength=n_bins + 1)[:n_bins] / im.level
+        prof_n += np.bincount(pb, weights=im.z_good, minlength=n_bins + 1)[:n_bins]
     return prof_sum, prof_n
 
 
@@ -335,37 +382,82 @@ def zone_rows(im: _Binned, camera, *, r_z: float, margin_px: float, ring_px: flo
     z = im.geo.zone(r_z, ring_px=ring_px, sector_px=sector_px)
     if z["r"].size == 0:
         return empty
-    r, beta, sec, n_sec = z["r"], z["beta"], z["sec"], z["n_sec"]
-    v, good, bad = im.z_value[z["sel"]], im.z_good[z["sel"]], im.z_bad[z["sel"]]
-    # each sector's first bad pixel: the least radius of its bad pixels
-    rb = np.where(bad[z["order"]], r[z["order"]], np.inf)
-    r_bad = np.full(n_sec, np.inf)
-    nonempty = np.diff(np.r_[z["sec_starts"], r.size]) > 0
-    r_bad[nonempty] = np.minimum.reduceat(rb, z["sec_starts"][nonempty])
-    if r_stop is not None:             # the stop may meet the frame's edge inside a sector
-        np.minimum(r_bad, r_stop, out=r_bad)
-    ok = good & ~bad & (r <= r_bad[sec] - margin_px)
-    idx = (sec * z["n_ring"] + z["ring"])[ok]
-    n_bins = n_sec * z["n_ring"]
-    cnt = np.bincount(idx, minlength=n_bins)
-    sv = np.bincount(idx, weights=v[ok].astype(np.float64), minlength=n_bins)
-    # the bin's place: its mean radius and mean azimuth (not the Cartesian centroid, which
-    # lies inside the arc by r·Δβ²/24: 0.1 px, or 0.1 % of a steep falloff)
-    sr = np.bincount(idx, weights=r[ok], minlength=n_bins)
-    sb = np.bincount(idx, weights=beta[ok], minlength=n_bins)
+    if margin_px > 0:
+        cnt, sv, sr, sb = _prefix_bins(im, z, margin_px, r_stop)
+    else:
+        cnt, sv, sr, sb = _masked_bins(im, z, margin_px, r_stop)
     use = cnt >= max(4, int(0.25 * ring_px * sector_px / im.geo.step ** 2))
     if not use.any():
         return empty
     c = cnt[use].astype(np.float64)
     rm, bm = sr[use] / c, sb[use] / c
+    sv = sv[use]
     ux, uy = rm * np.cos(bm), rm * np.sin(bm)
     cr, sn = math.cos(camera.roll_rad), math.sin(camera.roll_rad)
     x = camera.centre_x_px + cr * ux - sn * uy
     y = camera.centre_y_px + sn * ux + cr * uy
     d = camera.directions(x, y)
     band = np.abs(np.arcsin(np.clip(-d[:, 1], -1, 1))) <= band_rad
-    return {"mean": (sv[use] / c)[band], "x": x[band], "y": y[band], "n": c[band],
+    return {"mean": (sv / c)[band], "x": x[band], "y": y[band], "n": c[band],
             "dirs": d[band]}
+
+
+def _first_bad(z: dict, rb_sorted: np.ndarray, r_stop: float | None) -> np.ndarray:
+    """Each sector's first bad radius (inf: none), from the radii of its bad pixels in
+    (sector, radius) order (inf for the others); at most the stop's."""
+    n_sec, starts = z["n_sec"], z["sec_starts"]
+    r_bad = np.full(n_sec, np.inf)
+    nonempty = np.diff(np.r_[starts, rb_sorted.size]) > 0
+    r_bad[nonempty] = np.minimum.reduceat(rb_sorted, starts[nonempty])
+    if r_stop is not None:             # the stop may meet the frame's edge inside a sector
+        np.minimum(r_bad, r_stop, out=r_bad)
+    return r_bad
+
+
+def _prefix_bins(im: _Binned, z: dict, margin_px: float, r_stop: float | None):
+    """Counts and sums (value, radius, azimuth) of the polar bins over the pixels kept.
+
+    With a margin > 0 every pixel up to a sector's cut (margin short of its first bad
+    pixel) is good, so the kept pixels of a sector are a run of its (sector, radius)
+    order and a bin's sums are differences of running sums (geometry's for the radius and
+    azimuth, the picture's for the value).
+    """
+    v = np.take(im.z_value, z["s_sel"]).astype(np.float64)
+    bad = np.take(im.z_bad, z["s_sel"])
+    r_bad = _first_bad(z, np.where(bad, z["s_r"], np.inf), r_stop)
+    cut = np.searchsorted(z["s_key"], np.arange(z["n_sec"]) * z["key_span"]
+                          + (r_bad - margin_px), side="right")
+    cut = np.clip(cut, z["sec_starts"], np.r_[z["sec_starts"][1:], v.size])
+    s, e = z["bin_start"], np.minimum(z["bin_end"], cut[z["bin_sec"]])
+    e = np.maximum(e, s)
+    cum_v = np.r_[0.0, np.cumsum(v)]             # (the values are 0 where not good)
+    n_bins = z["n_sec"] * z["n_ring"]
+
+    def per_bin(cum):
+        out = np.zeros(n_bins)
+        out[z["bin_id"]] = cum[e] - cum[s]
+        return out
+
+    cnt = np.zeros(n_bins, dtype=np.int64)
+    cnt[z["bin_id"]] = e - s
+    return cnt, per_bin(cum_v), per_bin(z["cum_r"]), per_bin(z["cum_beta"])
+
+
+def _masked_bins(im: _Binned, z: dict, margin_px: float, r_stop: float | None):
+    """As :func:`_prefix_bins`, pixel by pixel (a margin of 0 keeps good pixels at the first
+    bad radius itself)."""
+    r, beta, sec = z["r"], z["beta"], z["sec"]
+    v, good, bad = im.z_value[z["sel"]], im.z_good[z["sel"]], im.z_bad[z["sel"]]
+    order = z["order"]
+    r_bad = _first_bad(z, np.where(bad[order], r[order], np.inf), r_stop)
+    ok = good & ~bad & (r <= r_bad[sec] - margin_px)
+    idx = (sec * z["n_ring"] + z["ring"])[ok]
+    n_bins = z["n_sec"] * z["n_ring"]
+    cnt = np.bincount(idx, minlength=n_bins)
+    sv = np.bincount(idx, weights=v[ok].astype(np.float64), minlength=n_bins)
+    sr = np.bincount(idx, weights=r[ok], minlength=n_bins)
+    sb = np.bincount(idx, weights=beta[ok], minlength=n_bins)
+    return cnt, sv, sr, sb
 
 
 def _image_rows(k: int, im: _Binned, zr: dict, pan: float, *, r_z: float, band_rad: float,
@@ -436,6 +528,8 @@ def bin_pictures(planes, rotations_rad, camera, *, bin_px: float, band_rad: floa
     if margin_px is None:
         margin_px = 0.0 if stop["margin"] is None else stop["margin"] + EXTRA_MARGIN_PX
     rot = np.asarray(rotations_rad, dtype=np.float64)
+    for geo in {id(im.geo): im.geo for im in imgs}.values():    # once, before the threads
+        geo.zone(r_z, **polar)
 
     def rows_of(k):
         zr = zone_rows(imgs[k], camera, r_z=r_z, margin_px=margin_px, band_rad=band_rad,

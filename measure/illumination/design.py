@@ -21,9 +21,11 @@ __all__ = ["Design", "Rows", "bspline_rows", "make_design"]
 def bspline_rows(x: np.ndarray, t: np.ndarray):
     """Cubic B-spline basis at x: column indices and values, each shape (N, 4).
 
-    The non-zero basis functions of the clamped knot vector ``t`` (Cox–de Boor, as in
-    Piegl & Tiller's algorithm A2.2), x clipped to [t[3], t[-4]]; the same numbers as
-    ``scipy.interpolate.BSpline.design_matrix`` without building a sparse matrix.
+    The non-zero basis functions of the clamped knot vector ``t``, x clipped to
+    [t[3], t[-4]]; the same numbers as ``scipy.interpolate.BSpline.design_matrix`` without
+    building a sparse matrix. Each knot span's four functions are cubics in the span's
+    local coordinate, their coefficients made once per call by Cox–de Boor's recursion on
+    polynomials (Piegl & Tiller's algorithm A2.2), so a point costs a Horner evaluation.
 
     Examples
     --------
@@ -32,23 +34,80 @@ def bspline_rows(x: np.ndarray, t: np.ndarray):
     >>> idx.tolist(), round(float(val.sum()), 12)
     ([[1, 2, 3, 4]], 1.0)
     """
+    j, val = _basis_by_row(x, t)
+    return j[:, None] + np.arange(4)[None, :], np.ascontiguousarray(val.T)
+
+
+def _basis_by_row(x: np.ndarray, t: np.ndarray):
+    """The first column (shape (N,)) and the values, shape (4, N), of :func:`bspline_rows`."""
     k = 3
+    t = np.asarray(t, dtype=np.float64)
     x = np.clip(np.asarray(x, dtype=np.float64).ravel(), t[k], t[-k - 1])
-    i = np.clip(np.searchsorted(t, x, side="right") - 1, k, len(t) - k - 2)
-    n = np.zeros((x.size, k + 1))
-    n[:, 0] = 1.0
-    left = np.empty((x.size, k + 1))
-    right = np.empty((x.size, k + 1))
+    j = _span_index(x, t) - k
+    coef, h = _span_polynomials(t)                    # (4 powers, 4 functions, n_spans)
+    s = (x - np.take(t, j + k)) / np.take(h, j)
+    val = np.take(coef[3], j, axis=1)                 # shape (4, N): Horner along N
+    for m in (2, 1, 0):
+        val *= s
+        val += np.take(coef[m], j, axis=1)
+    return j, val
+
+
+def _span_index(x: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """The span i (t_i ≤ x < t_i+1, clipped to 3 … len(t) − 5) of each clipped x.
+
+    ``np.searchsorted`` over unsorted points costs ~60 ns a point; a uniform table finer than
+    the shortest span gives each point's span up to one knot, and two comparisons settle it.
+    """
+    k = 3
+    inner = t[k:len(t) - k]
+    d = np.diff(inner)
+    n_cells = math.ceil((inner[-1] - inner[0]) / d.min()) + 1 if np.all(d > 0) else 0
+    if not 0 < n_cells <= 1 << 16:
+        return np.clip(np.searchsorted(t, x, side="right") - 1, k, len(t) - k - 2)
+    step = (inner[-1] - inner[0]) / n_cells
+    edges = inner[0] + step * np.arange(n_cells + 1)
+    table = np.clip(np.searchsorted(t, edges, side="right") - 1, k, len(t) - k - 2)
+    c = np.clip(((x - inner[0]) / step).astype(np.int64), 0, n_cells)
+    i = np.take(table, c)
+    i -= x < np.take(t, i)
+    i += x >= np.take(t, i + 1)
+    return np.clip(i, k, len(t) - k - 2)
+
+
+def _span_polynomials(t: np.ndarray):
+    """The cubic pieces of the four non-zero basis functions of every span [t_i, t_i+1),
+    i = 3 … len(t) − 5, as polynomials in s = (x − t_i)/h_i: coefficients shape
+    (4 powers, 4 functions, n_spans), and the spans' widths h (1 for an empty span)."""
+    k = 3
+    i = np.arange(k, len(t) - k - 1)
+    h = t[i + 1] - t[i]
+    h = np.where(h > 0, h, 1.0)
+
+    def lin(c0):                                      # c0 + (±h)·s as (n_spans, 2)
+        return c0[:, None], h[:, None]
+
+    n = [np.zeros((i.size, k + 1)) for _ in range(k + 1)]   # n[r][:, power]
+    n[0][:, 0] = 1.0
     for j in range(1, k + 1):
-        left[:, j] = x - t[i + 1 - j]
-        right[:, j] = t[i + j] - x
-        saved = np.zeros(x.size)
+        saved = np.zeros((i.size, k + 1))
         for r in range(j):
-            temp = n[:, r] / (right[:, r + 1] + left[:, j - r])
-            n[:, r] = saved + right[:, r + 1] * temp
-            saved = left[:, j - r] * temp
-        n[:, j] = saved
-    return (i - k)[:, None] + np.arange(k + 1)[None, :], n
+            den = (t[i + r + 1] - t[i + 1 - j + r])[:, None]
+            temp = n[r] / den
+            a_right, b_right = lin(t[i + r + 1] - t[i])       # right_{r+1} = a − h·s
+            a_left, b_left = lin(t[i] - t[i + 1 - j + r])     # left_{j−r} = a + h·s
+            n[r] = saved + a_right * temp - b_right * _shift(temp)
+            saved = a_left * temp + b_left * _shift(temp)
+        n[j] = saved
+    coef = np.stack([np.stack([n[r][:, m] for r in range(k + 1)]) for m in range(k + 1)])
+    return coef, h
+
+
+def _shift(p: np.ndarray) -> np.ndarray:
+    """s·p(s) for polynomial coefficients p, shape (n, 4) (the cubic term is never set)."""
+    out = np.zeros_like(p)
+    out[:, 1:] = p[:, :-1]
+    return out
 
 
 def _knots(lo: float, hi: float, spacing: float) -> np.ndarray:
@@ -151,13 +210,13 @@ class Design:
 
     def wall_rows(self, psi: np.ndarray, elev: np.ndarray):
         """Columns (within the w block), values and cell of the wall part, (N, 16)."""
-        n = psi.size
-        ip, vp = bspline_rows(psi, self.t_psi)
-        ie, ve = bspline_rows(elev, self.t_e)
+        jp, vp = _basis_by_row(psi, self.t_psi)
+        je, ve = _basis_by_row(elev, self.t_e)
         n_e = len(self.t_e) - 4
-        cw = (ip[:, :, None] * n_e + ie[:, None, :]).reshape(n, 16)
-        vw = (vp[:, :, None] * ve[:, None, :]).reshape(n, 16)
-        return cw, vw, ip[:, 0] * n_e + ie[:, 0]
+        cell = jp * n_e + je
+        offsets = (np.arange(4)[:, None] * n_e + np.arange(4)[None, :]).ravel()
+        vw = (vp[:, None, :] * ve[None, :, :]).reshape(16, -1).T
+        return cell[:, None] + offsets[None, :], np.ascontiguousarray(vw), cell
 
     def rows(self, s, wall: tuple | None = None) -> Rows:
         """The rows of the samples ``s`` (``wall``: :meth:`wall_rows` already computed for

@@ -2,16 +2,21 @@
 
 With ~600 unknowns and ~200k samples the normal matrix H = AᵀWA + λP is small and dense.
 It is assembled block by block from the rows' few non-zeros (:class:`Normal`), never
-from a sparse-times-sparse product:
+from a sparse-times-sparse product. The rows are put in wall-cell order once; then
 
 - wall × wall: the rows of one wall cell share their 16 wall columns, so each cell adds
-  one 16×16 BLAS product (the rows sorted by cell once);
-- falloff × wall: one sparse-times-sparse product with 4 × 16 non-zeros a row;
-- falloff × falloff, × gains and wall × gains, gains × gains: ``np.bincount`` over the
-  index pairs.
+  one 16×16 BLAS product;
+- every other block (falloff × falloff, × wall, × gains; wall × gains): the rows are
+  grouped so that a group's rows share their columns (a falloff span, a wall cell, an
+  image), and one sparse (groups × rows) times dense (rows × 16) product gives every
+  group's block (:class:`_Grouped`), scattered into H by ``np.bincount``;
+- gains × gains: ``np.bincount``.
 
-H is factorised densely (Cholesky, one BLAS thread), and the same factor gives the
-covariance for the intervals (:mod:`.intervals`).
+On the 28-image bench session (207k rows, 630 unknowns) one H takes 85 ms of CPU
+against 250 ms for the earlier sparse-times-sparse falloff rows (same loaded box). The left/right fit reuses the wall and
+gain blocks of the symmetric fit's last H (same rows, same weights). H is factorised
+densely (Cholesky, one BLAS thread), and the same factor gives the covariance for the
+intervals (:mod:`.intervals`).
 """
 
 from __future__ import annotations
@@ -31,6 +36,44 @@ _HUBER_C = 1.345
 _MAD_TO_SIGMA = 1.4826
 
 
+def _dense_ids(key: np.ndarray) -> tuple[np.ndarray, int]:
+    """Non-negative integer keys renumbered 0 … n − 1 in key order, and n."""
+    present = np.bincount(key) > 0
+    rank = np.cumsum(present) - 1
+    return rank[key], int(present.sum())
+
+
+class _Grouped:
+    """Σ over each group's rows of x_rowᵀ·y_row, for rows whose columns are the group's.
+
+    ``X`` (N, a) holds the rows' values in the columns ``x_cols`` (N, a); the rows with one
+    ``key`` share those columns (and the columns of any ``y`` multiplied later). The
+    values sit once in a sparse (N × groups·a) matrix G, so each product with a dense
+    ``y`` (N, b) is one sparse-times-dense call, Gᵀ·y.
+    """
+
+    def __init__(self, key: np.ndarray, X: np.ndarray, x_cols: np.ndarray):
+        from scipy import sparse
+
+        n, a = X.shape
+        gid, n_g = _dense_ids(key)
+        cols = (gid[:, None] * a + np.arange(a, dtype=np.int64)[None, :]).astype(np.int32)
+        self.G = sparse.csr_array((np.ascontiguousarray(X, dtype=np.float64).ravel(),
+                                   cols.ravel(), np.arange(n + 1, dtype=np.int32) * a),
+                                  shape=(n, n_g * a))
+        self.first = np.empty(n_g, dtype=np.int64)     # one row of each group
+        self.first[gid] = np.arange(n)
+        self.x_cols = x_cols[self.first]                # shape (n_groups, a)
+
+    def scatter(self, y: np.ndarray, y_cols: np.ndarray, n_cols: int, size: int):
+        """The groups' blocks Σ xᵀy added up at (x_col, y_col) of a flat (size,) array whose
+        rows are ``n_cols`` long; ``y`` (N, b), ``y_cols`` (N, b) the columns of y."""
+        blocks = self.G.T @ y                   # shape (n_groups·a, b)
+        yc = y_cols[self.first]                 # shape (n_groups, b)
+        idx = self.x_cols[:, :, None] * n_cols + yc[:, None, :]
+        return np.bincount(idx.ravel(), blocks.ravel(), minlength=size)
+
+
 class Normal:
     """Assembles AᵀWA for any row weights W from the fixed rows of a design.
 
@@ -39,76 +82,108 @@ class Normal:
     rows : Rows
         The design's rows (their non-zeros).
     design : Design
+    reuse : Normal, optional
+        A Normal of the same samples with the same wall and gain columns (another
+        falloff: the left/right fit): its cell order, wall groups and last wall × gain
+        block are reused.
     """
 
-    def __init__(self, rows: Rows, design: Design):
+    def __init__(self, rows: Rows, design: Design, reuse: Normal | None = None):
         from scipy import sparse
 
         self.rows, self.p = rows, design.n_params
         n = rows.f_col.shape[0]
         self.n_f, self.off_w, self.off_g = design.n_f, design.n_f, design.n_f + design.n_wcols
-        self.g_local = rows.g_col - self.off_g
         self.n_g = design.n_g
-        # falloff rows of H: Afᵀ W [Af | Aw | G], one sparse product with 4 × 21 a row
-        cols = [rows.f_col] + ([rows.w_col] if rows.w_col is not None else []) \
-            + [rows.g_col[:, None]]
-        vals = [rows.f_val] + ([rows.w_val] if rows.w_val is not None else []) \
-            + [rows.g_val[:, None]]
-        col, val = np.concatenate(cols, axis=1), np.concatenate(vals, axis=1)
-        self.B = sparse.csr_array((val.ravel(), col.ravel(), np.arange(n + 1) * col.shape[1]),
-                                  shape=(n, self.p))
-        self.AfT = sparse.csr_array((rows.f_val.ravel(), rows.f_col.ravel(),
-                                     np.arange(n + 1) * 4), shape=(n, self.n_f)).T.tocsr()
-        self.AfT_data = self.AfT.data.copy()
         self.has_wall = rows.w_col is not None
+        # the rows as one sparse matrix (for A·β, Aᵀ·v and the scores of the intervals)
+        m = 5 + (16 if self.has_wall else 0)
+        col, val = np.empty((n, m), dtype=np.int32), np.empty((n, m))
+        col[:, :4], val[:, :4] = rows.f_col, rows.f_val
         if self.has_wall:
-            n_w = self.n_w = design.n_w
-            wl = rows.w_col - self.off_w
-            # sorted by wall cell, then image: the rows of a cell share their 16 columns
-            self.order = np.lexsort((self.g_local, rows.cell))
-            c, g = rows.cell[self.order], self.g_local[self.order]
-            self.starts = np.r_[0, np.flatnonzero(np.diff(c)) + 1, n]
-            cc = wl[self.order[self.starts[:-1]]]                  # (n_cells, 16)
-            self.cell_idx = (cc[:, :, None] * n_w + cc[:, None, :]).ravel()
-            seg = np.r_[0, np.flatnonzero((np.diff(c) != 0) | (np.diff(g) != 0)) + 1]
-            self.seg = seg
-            self.seg_idx = (g[seg][:, None] * n_w + wl[self.order[seg]]).ravel()
-            self.w_sorted = rows.w_val[self.order]
+            col[:, 4:20], val[:, 4:20] = rows.w_col, rows.w_val
+        col[:, -1], val[:, -1] = rows.g_col, rows.g_val
+        self.B = sparse.csr_array((val.ravel(), col.ravel(),
+                                   np.arange(n + 1, dtype=np.int32) * m), shape=(n, self.p))
+        self._lower = None
+        if reuse is not None and self.has_wall == reuse.has_wall and reuse.n_g == self.n_g:
+            self.order, self._wall = reuse.order, reuse._wall
+            self._lower = reuse._lower
+        else:
+            self.order = (np.argsort(rows.cell, kind="stable") if self.has_wall
+                          else np.arange(n))
+            self._wall = self._wall_groups(design) if self.has_wall else None
+        self._falloff = self._falloff_groups(design)
+
+    def _sorted(self, a: np.ndarray) -> np.ndarray:
+        return np.ascontiguousarray(a[self.order])
+
+    def _wall_groups(self, design: Design) -> dict:
+        """Cells (their row ranges in cell order) and the wall × gain groups."""
+        r, n = self.rows, self.rows.f_col.shape[0]
+        cell = r.cell[self.order]
+        starts = np.r_[0, np.flatnonzero(np.diff(cell)) + 1, n]
+        wl = r.w_col - self.off_w                                 # (N, 16), block columns
+        cc = wl[self.order[starts[:-1]]]                          # (n_cells, 16)
+        n_w = design.n_w
+        g = r.g_col - self.off_w                                  # gains after the wall
+        return {"starts": starts, "w_val": self._sorted(r.w_val), "g_col": g,
+                "cell_idx": (cc[:, :, None] * n_w + cc[:, None, :]).ravel(),
+                "wg": _Grouped(r.cell * self.n_g + (g - n_w), r.w_val, wl)}
+
+    def _falloff_groups(self, design: Design) -> dict:
+        """Groups of rows sharing their falloff span (and wall cell, image)."""
+        r = self.rows
+        fc, fv = r.f_col, r.f_val
+        span = fc[:, 3]                       # the last column: one per span (and half)
+        g = r.g_col - self.off_g
+        out = {"ff": _Grouped(span, fv, fc), "fg": _Grouped(span * max(self.n_g, 1) + g, fv, fc),
+               "g_local": g}
+        if self.has_wall:
+            out["fw"] = _Grouped(r.cell * (int(span.max()) + 1) + span, fv, fc)
+        return out
 
     def matrix(self, w: np.ndarray) -> np.ndarray:
         """AᵀWA, dense (p, p), for row weights ``w`` (N,)."""
-        r, p, nf, og = self.rows, self.p, self.n_f, self.off_g
-        H = np.zeros((p, p))
-        self.AfT.data = self.AfT_data * w[self.AfT.indices]
-        top = (self.AfT @ self.B).toarray()
-        H[:nf, :] = top
-        H[nf:, :nf] = top[:, nf:].T
-        if self.n_g:
-            gw = w * r.g_val
-            H[og:, og:] = np.diag(np.bincount(self.g_local, gw * r.g_val, minlength=self.n_g))
+        p, fg, r = self.p, self._falloff, self.rows
+        yg = (w * r.g_val)[:, None]
+        flat = fg["ff"].scatter(r.f_val * w[:, None], r.f_col, p, p * p)
+        off = fg["fg"].scatter(yg, r.g_col[:, None], p, p * p)
         if self.has_wall:
-            self._wall_blocks(H, w)
+            off += fg["fw"].scatter(r.w_val * w[:, None], r.w_col, p, p * p)
+        H = flat.reshape(p, p)
+        # the products above are f × (f, w, g) only; the f × (w, g) part is mirrored
+        O = off.reshape(p, p)
+        H += O + O.T
+        H[self.off_w:, self.off_w:] = self._lower_block(w, yg)
         return H
 
-    def _wall_blocks(self, H: np.ndarray, w: np.ndarray) -> None:
-        """Wall × wall (one 16×16 product per cell) and wall × gains (sums per cell and
-        image) into H."""
-        ow, og, n_w = self.off_w, self.off_g, self.n_w
-        ws = w[self.order]
-        vs = self.w_sorted * np.sqrt(ws)[:, None]
-        st = self.starts
-        blocks = np.empty((st.size - 1, 16, 16))
-        for k in range(st.size - 1):
-            b = vs[st[k]:st[k + 1]]
-            np.matmul(b.T, b, out=blocks[k])
-        H[ow:og, ow:og] = np.bincount(self.cell_idx, blocks.ravel(),
-                                      minlength=n_w * n_w).reshape(n_w, n_w)
+    def _lower_block(self, w: np.ndarray, yg: np.ndarray) -> np.ndarray:
+        """The wall and gain rows and columns of AᵀWA (the last one kept for a reuse)."""
+        if self._lower is not None and np.array_equal(self._lower[0], w):
+            return self._lower[1]
+        n_w = self.off_g - self.off_w
+        q = n_w + self.n_g
+        L = np.zeros((q, q))
         if self.n_g:
-            gw = ws * self.rows.g_val[self.order]
-            sums = np.add.reduceat(self.w_sorted * gw[:, None], self.seg, axis=0)
-            wg = np.bincount(self.seg_idx, sums.ravel(), minlength=self.n_g * n_w)
-            H[og:, ow:og] = wg.reshape(self.n_g, n_w)
-            H[ow:og, og:] = H[og:, ow:og].T
+            gg = np.bincount(self._falloff["g_local"], yg[:, 0] * self.rows.g_val,
+                             minlength=self.n_g)
+            L[n_w:, n_w:] = np.diag(gg)
+        if self.has_wall:
+            wd = self._wall
+            vs = wd["w_val"] * np.sqrt(w[self.order])[:, None]
+            st = wd["starts"]
+            blocks = np.empty((st.size - 1, 16, 16))
+            for k in range(st.size - 1):
+                b = vs[st[k]:st[k + 1]]
+                np.matmul(b.T, b, out=blocks[k])
+            L[:n_w, :n_w] = np.bincount(wd["cell_idx"], blocks.ravel(),
+                                        minlength=n_w * n_w).reshape(n_w, n_w)
+            if self.n_g:
+                wg = wd["wg"].scatter(yg, wd["g_col"][:, None], q, q * q).reshape(q, q)
+                L += wg + wg.T
+        self._lower = (w.copy(), L)
+        return L
 
 
 @dataclass(frozen=True)
@@ -145,7 +220,8 @@ def factor(H: np.ndarray):
 
 def irls(s, design: Design, *, lam_f: float, lam_w: float, n_iter: int = 3,
          init_weights: np.ndarray | None = None, init_scale: float = 0.01,
-         tol_f: float = 1e-4, wall: tuple | None = None) -> Fit:
+         tol_f: float = 1e-4, wall: tuple | None = None,
+         reuse: Normal | None = None) -> Fit:
     """Robust (Huber, then Cauchy) iteratively reweighted penalised least squares.
 
     Stops early once a Cauchy-weighted solve moves the falloff coefficients (log F) by
@@ -163,9 +239,12 @@ def irls(s, design: Design, *, lam_f: float, lam_w: float, n_iter: int = 3,
         Reweightings at most (0: one solve with ``init_weights``).
     wall : tuple, optional
         :meth:`Design.wall_rows` of the samples, reused.
+    reuse : Normal, optional
+        The normal equations of another fit of the same samples with the same wall and
+        gains (see :class:`Normal`).
     """
     rows = design.rows(s, wall)
-    normal = Normal(rows, design)
+    normal = Normal(rows, design, reuse)
     y, w0 = s.log_value, s.weight
     P = design.penalty(lam_f, lam_w)
     w = w0.copy() if init_weights is None else init_weights.copy()
@@ -178,8 +257,8 @@ def irls(s, design: Design, *, lam_f: float, lam_w: float, n_iter: int = 3,
         beta_prev = beta
         from scipy.linalg import cho_solve
 
-        beta = cho_solve(chol, rows.tdot(w * y, design.n_params))
-        r = y - rows.dot(beta)
+        beta = cho_solve(chol, normal.B.T @ (w * y))
+        r = y - normal.B @ beta
         if it == n_iter:
             break
         if (beta_prev is not None and it > cauchy_from

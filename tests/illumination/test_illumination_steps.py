@@ -124,3 +124,55 @@ def test_store_read_keeps_nothing(tmp_path):
     assert got.planes["green"].data.shape == (48, 64)
     assert store._decoded == {}
     assert store.sha256(f) == got.sha256
+
+
+def test_left_right_normal_reuses_the_wall_blocks():
+    """The halves' Normal, reusing the symmetric one's wall and gain blocks at the same
+    weights, equals a Normal built afresh (and AᵀWA)."""
+    s = _samples(seed=4)
+    kw = {"reach_rad": 1.5, "knot_f_rad": math.radians(4), "knot_w_rad": math.radians(8),
+          "n_images": 4, "has_wall": True, "knot_edge_rad": math.radians(0.25),
+          "edge_zone_rad": math.radians(6)}
+    d1, d2 = make_design(s, n_sides=1, **kw), make_design(s, n_sides=2, **kw)
+    w = np.random.default_rng(2).uniform(0.1, 2.0, s.theta.size)
+    sym = Normal(d1.rows(s), d1)
+    sym.matrix(w)
+    reused = Normal(d2.rows(s), d2, reuse=sym).matrix(w)
+    np.testing.assert_allclose(reused, Normal(d2.rows(s), d2).matrix(w), rtol=1e-12,
+                               atol=1e-12)
+    w2 = w * 1.5                   # other weights: the wall blocks are made again
+    np.testing.assert_allclose(Normal(d2.rows(s), d2, reuse=sym).matrix(w2),
+                               Normal(d2.rows(s), d2).matrix(w2), rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("b", [16, 8, 6])
+def test_block_counts_and_sums(b):
+    from measure.illumination.binning import _block_counts, _block_sums
+
+    rng = np.random.default_rng(b)
+    m = rng.random((5 * b, 7 * b)) < 0.7
+    x = rng.random((5 * b, 7 * b)).astype(np.float32)
+    assert np.array_equal(_block_counts(m, b), m.reshape(5, b, 7, b).sum(axis=(1, 3)))
+    np.testing.assert_allclose(_block_sums(x, b), x.reshape(5, b, 7, b).sum(
+        axis=(1, 3), dtype=np.float64), rtol=1e-6)
+
+
+def test_polar_bins_from_running_sums_equal_the_masked_ones():
+    """With a margin > 0 the polar bins' counts and sums from running sums equal those
+    from the pixel mask (specks and the dark edge included)."""
+    from measure.illumination.binning import _bin_one, _masked_bins, _prefix_bins, zone_radius
+
+    cam, planes = _wall_planes((0,))
+    p = planes[0]
+    data = p.data.copy()
+    data[100:104, 380:383] = 0.0                  # a dark speck near the edge
+    geos: dict = {}
+    im = _bin_one(_Plane(data, None, 0.0, 0.0, 1.0), 0, cam, geos, r_keep=None, bin_px=16.0,
+                  dark_fraction=0.1, zone_deg=7.0)
+    r_z = max(zone_radius([(im.geo.rmax, im.nbad, im.b)], cam, 7.0)[0], im.geo.r_keep)
+    z = im.geo.zone(r_z, ring_px=0.5, sector_px=48.0)
+    for margin, r_stop in ((3.0, None), (5.5, float(np.percentile(z["r"], 90)))):
+        a, b = _prefix_bins(im, z, margin, r_stop), _masked_bins(im, z, margin, r_stop)
+        assert np.array_equal(a[0], b[0]) and a[0].sum() > 100
+        for u, v in zip(a[1:], b[1:], strict=True):
+            np.testing.assert_allclose(u, v, rtol=1e-9, atol=1e-9)
