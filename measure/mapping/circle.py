@@ -255,9 +255,10 @@ def coarse_circle(small: np.ndarray, level: float):
     return cx, cy, r, cut
 
 
-def find_circle(data, valid, plane, small=None, q=None):
+def find_circle(data, valid, plane, small=None, q=None, data_f=None):
     """:func:`find_image_circle` on the plane's arrays (``small``: its block mean by ``q``,
-    if already computed). Returns ``(cx_px, cy_px, radius_px, cut)``, sensor px."""
+    if already computed; ``data_f``: ``data`` with NaN as 0, if already made). Returns
+    ``(cx_px, cy_px, radius_px, cut)``, sensor px."""
     h, w = data.shape
     nan = float("nan")
     if valid.sum() < 0.05 * data.size or h < 16 or w < 16:
@@ -276,7 +277,8 @@ def find_circle(data, valid, plane, small=None, q=None):
     off = (q - 1) / 2.0
     cxp, cyp, rp = cx * q + off, cy * q + off, r * q
     # refine at full resolution: mid-level crossing of the local rim step on each ray
-    ref = refine_rim(np.nan_to_num(data, nan=0.0), cxp, cyp, rp, half=3 * q + 6)
+    ref = refine_rim(np.nan_to_num(data, nan=0.0) if data_f is None else data_f, cxp, cyp, rp,
+                     half=3 * q + 6)
     if ref is not None:
         fx, fy, fr, inl, _rms = fit_circle(*ref)
         if np.isfinite(fr) and inl.sum() >= 0.15 * _N_RAYS and abs(fr - rp) < 3 * q + 3:

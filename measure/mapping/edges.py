@@ -45,14 +45,15 @@ from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import numpy as np
-from scipy import ndimage, signal
+from scipy import ndimage
 
 from measure.errors import TapeNotFound
 from measure.mapping.geometry import ImageGeometry, plane_arrays, resample_line_frame
 from measure.mapping.stepfit import fit_steps, step_model
 
 __all__ = ["EdgeSet", "Windows", "detect_transitions", "edge_windows", "find_edges",
-           "fit_fixed", "fit_free", "gather_windows", "k_hints", "screen_edges", "step_model"]
+           "find_peaks", "fit_fixed", "fit_free", "gather_windows", "k_hints", "screen_edges",
+           "step_model"]
 
 _ROW_FRACTION = 0.8        # rows used: |t| ≤ this × the tape's half-height (away from borders)
 _PROFILE_FRACTION = 0.6    # rows averaged for detection
@@ -155,6 +156,35 @@ def _profile(data_f, ok_f, plane, geometry, s):
         return np.nanmean(v, axis=0), np.nanmean(v[:3], axis=0), np.nanmean(v[4:], axis=0)
 
 
+def find_peaks(x, *, height: float, distance: int = 1) -> np.ndarray:
+    """Indices of the local maxima of ``x`` at least ``height`` high and ``distance`` apart.
+
+    The peaks of ``scipy.signal.find_peaks(x, height=height, distance=distance)`` (a flat
+    top's middle sample; of two peaks closer than ``distance`` samples the higher kept),
+    without importing scipy.signal (which costs ~2 s: it imports scipy.stats).
+
+    Examples
+    --------
+    >>> find_peaks(np.array([0, 2, 1, 3, 3, 0, 1, 0.5]), height=1.5, distance=1).tolist()
+    [1, 3]
+    """
+    x = np.asarray(x, dtype=float)
+    step = np.diff(x)
+    moves = np.flatnonzero(step)                 # x[i + 1] != x[i]
+    top = (step[moves[:-1]] > 0) & (step[moves[1:]] < 0)
+    peaks = (moves[:-1][top] + 1 + moves[1:][top]) // 2
+    peaks = peaks[x[peaks] >= height]
+    if distance <= 1 or peaks.size < 2:
+        return peaks
+    keep = np.ones(peaks.size, dtype=bool)
+    for j in np.argsort(x[peaks])[::-1]:         # highest first, as scipy does
+        if keep[j]:
+            near = np.abs(peaks - peaks[j]) < distance
+            near[j] = False
+            keep &= ~near
+    return peaks[keep]
+
+
 def _detect(prof, prof_a, prof_b, ds, step):
     """Candidate edges: extrema of d(log profile)/ds. Returns (indices, signs, strength)."""
     good = np.isfinite(prof) & np.isfinite(prof_a) & np.isfinite(prof_b)
@@ -177,10 +207,10 @@ def _detect(prof, prof_a, prof_b, ds, step):
     # the noise of d: half the spread of the difference of the two half-profiles
     dd = dlog(prof_a) - dlog(prof_b)
     noise = 0.5 * 1.4826 * np.median(np.abs(dd[good])) + 1e-12
-    pk, props = signal.find_peaks(ad, height=6 * noise, distance=max(1, int(1.5 / ds)))
+    pk = find_peaks(ad, height=6 * noise, distance=max(1, int(1.5 / ds)))
     if pk.size == 0:
         return pk, np.zeros(0), np.zeros(0)
-    heights = props["peak_heights"]
+    heights = ad[pk]
     thr = max(0.2 * np.percentile(heights, 90), 6 * noise)
     keep = heights > thr
     pk, heights = pk[keep], heights[keep]

@@ -197,17 +197,17 @@ def find_geometry(plane, *, width_px: int, height_px: int,
     if valid.sum() < 0.05 * data.size:
         raise TapeNotFound(image, "no valid pixels")
     small_lin, q = block_image(data, image=image)
-    cx, cy, radius_px, cut = find_circle(data, valid, plane, small_lin, q)
+    all_valid = bool(valid.all())
+    data_f = data if all_valid else np.nan_to_num(data, nan=0.0)
+    cx, cy, radius_px, cut = find_circle(data, valid, plane, small_lin, q, data_f=data_f)
     centre = (cx, cy) if np.isfinite(radius_px) else ((width_px - 1) / 2.0,
                                                       (height_px - 1) / 2.0)
     roll, ox, oy, strip_half_px = coarse_tape_line(small_lin, q, plane, centre, radius_px,
                                               image=image)
-    all_valid = bool(valid.all())
     bounds = LineBounds(int(width_px), int(height_px), (cx, cy, radius_px),
                         margin_rim=_RIM_MARGIN_PX + 3 * step,
                         margin_frame=_FRAME_MARGIN_PX + 2 * step)
-    line = refine_line(data if all_valid else np.nan_to_num(data, nan=0.0),
-                       None if all_valid else valid.astype(np.float32), plane, ox, oy, roll,
+    line = refine_line(data_f, None if all_valid else valid.astype(np.float32), plane, ox, oy, roll,
                        centre=centre, halfw0_px=strip_half_px, bounds=bounds, image=image)
     s_lo, s_hi = bounds.range(line.ox, line.oy, line.roll)
     chunk_s, chunk_h = line.chunk_s, line.chunk_h

@@ -24,7 +24,7 @@ from measure.mapping.summary import EDGE_COLUMNS, MappingPosterior
 from measure.model import radius
 from measure.results import estimate
 
-__all__ = ["add_lateral_color", "lateral_color"]
+__all__ = ["add_lateral_color", "laplace_start", "lateral_color"]
 
 
 def _geometry(st) -> Geometry:
@@ -77,12 +77,12 @@ def _channel_fit(post: MappingPosterior, sets, *, seed, n_steps, n_burn, max_ste
     problem = EdgeLikelihood(y, sig, img_c, kk, np.ones(y.size), width, geo, n_img,
                        np.zeros((n_img, 0)), np.zeros(n_img), np.zeros(0), fixed_phases=fixed,
                        centre_prior_px=st.get("centre_prior_px"))
-    # start: α from green, λ from a quick profile
+    # start: α from green, λ from a quick profile, then the optimum and its covariance
     grid = np.linspace(-3, 3, 25)
     lp = problem.log_prob(np.column_stack([np.full(grid.size, a0), grid]))
     x0 = np.array([a0, grid[int(np.argmax(lp))]])
     a_sd = max(float(np.diff(post.block["alpha"]["ci68"])[0]) / 2, 1e-4)
-    cov = np.diag([a_sd**2 * 4, 0.05])
+    x0, cov = laplace_start(problem, x0, np.diag([a_sd**2 * 4, 0.05]))
     flat, tau, total, conv, _acc = run_sampler(problem, x0, cov, seed=seed, n_walkers=None,
                                            n_burn=n_burn, n_steps=n_steps, max_steps=max_steps)
     rng = np.random.default_rng(seed + 7)
@@ -92,6 +92,42 @@ def _channel_fit(post: MappingPosterior, sets, *, seed, n_steps, n_burn, max_ste
     return dict(f_mm=f_px * st["pixel_pitch_mm"], alpha=flat[:, 0], converged=conv, tau=tau,
                 n_steps=total, used=pr > 0.5, f_px_med=float(np.median(f_px)),
                 alpha_med=float(np.median(flat[:, 0])), sc_med=sc_med), rows
+
+
+def laplace_start(problem: EdgeLikelihood, x0, cov0, n_iter: int = 4):
+    """The log-posterior's mode near ``x0`` and its Laplace covariance (−H⁻¹).
+
+    Newton steps on a central-difference gradient and Hessian, every stencil point of a
+    step in one vectorised ``log_prob`` call (1 + 2P + 2P(P − 1) points, steps of a
+    quarter of the current standard deviations). Returns ``(x0, cov0)`` unchanged where
+    the curvature is not that of a maximum (the sampler's burn-in then adapts as before).
+    """
+    x, cov = np.asarray(x0, float), np.asarray(cov0, float)
+    n = x.size
+    eye = np.eye(n)
+    pairs = [(i, j) for i in range(n) for j in range(i + 1, n)]
+    for _ in range(n_iter):
+        h = 0.25 * np.sqrt(np.diag(cov))
+        pts = [x] + [x + s * h[i] * eye[i] for i in range(n) for s in (1, -1)]
+        pts += [x + si * h[i] * eye[i] + sj * h[j] * eye[j] for i, j in pairs
+                for si, sj in ((1, 1), (-1, -1), (1, -1), (-1, 1))]
+        v = problem.log_prob(np.array(pts))
+        if not np.all(np.isfinite(v)):
+            return np.asarray(x0, float), np.asarray(cov0, float)
+        grad = np.array([(v[1 + 2 * i] - v[2 + 2 * i]) / (2 * h[i]) for i in range(n)])
+        hess = np.diag([(v[1 + 2 * i] - 2 * v[0] + v[2 + 2 * i]) / h[i] ** 2
+                        for i in range(n)])
+        for m, (i, j) in enumerate(pairs):
+            q = v[1 + 2 * n + 4 * m: 5 + 2 * n + 4 * m]
+            hess[i, j] = hess[j, i] = (q[0] + q[1] - q[2] - q[3]) / (4 * h[i] * h[j])
+        try:
+            cov_new = np.linalg.inv(-hess)
+            np.linalg.cholesky(cov_new)
+        except np.linalg.LinAlgError:
+            return np.asarray(x0, float), np.asarray(cov0, float)
+        step = cov_new @ grad
+        x, cov = x + np.clip(step, -4 * h, 4 * h), cov_new
+    return x, 0.5 * (cov + cov.T)
 
 
 def _lateral(post, red_sets, blue_sets, *, angles_deg, seed, n_steps, n_burn, max_steps):

@@ -19,10 +19,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from measure.mapping.forward import ALPHA_BOUNDS, Geometry, signed_theta
-from measure.model import radius
 
 __all__ = ["LOG_NOISE_PRIOR_SD", "OUTLIER_FRACTION", "OUTLIER_WIDTH_SQUARES", "STOP_FLOOR_PX",
-           "EdgeLikelihood", "Nuisances", "near_stop_sigma"]
+           "EdgeLikelihood", "Nuisances", "near_stop_sigma", "unit_radius"]
 
 LOG_NOISE_PRIOR_SD = 2.0           # log λ ~ N(0, 2²): λ = 1 when sigma_px is honest
 OUTLIER_FRACTION = 0.02            # prior probability that an indexed edge is stray
@@ -56,6 +55,31 @@ class Nuisances:
     def names(self) -> tuple[str, ...]:
         return ((("pupil_offset_mm",) if self.pupil_prior_mm is not None else ())
                 + (("square_scale",) if self.scale_sd is not None else ()))
+
+
+def unit_radius(theta_rad, alpha) -> np.ndarray:
+    """:func:`measure.model.radius` at f = 1 for one α per row of ``theta_rad`` (W, N).
+
+    r/f = sin(αθ)/α for α > 0, sinh(αθ)/α for α < 0, θ at α = 0 (the same function as
+    the model's sin(√q)/√q form, q = α|α|θ², to rounding): one transcendental per value,
+    rows split by the sign of their α, no per-element branches.
+
+    Examples
+    --------
+    >>> from measure.model import radius
+    >>> th = np.array([[0.5, -1.2], [0.5, -1.2], [0.5, -1.2]])
+    >>> a = np.array([0.46, -0.3, 0.0])
+    >>> bool(np.allclose(unit_radius(th, a), radius(th, 1.0, a[:, None]), rtol=1e-14))
+    True
+    """
+    theta_rad = np.asarray(theta_rad, dtype=float)
+    alpha = np.asarray(alpha, dtype=float)
+    out = np.array(theta_rad, dtype=float, copy=True)
+    for rows, fn in ((alpha > 0, np.sin), (alpha < 0, np.sinh)):
+        if rows.any():
+            a = alpha[rows, None]
+            out[rows] = fn(a * theta_rad[rows]) / a
+    return out
 
 
 def near_stop_sigma(s_px, sigma_px, extent) -> np.ndarray:
@@ -100,6 +124,19 @@ class EdgeLikelihood:
         j += self.i_s is not None
         self.ndim = j + 1
         self.used = p0 > 0.5
+        self._prepare()
+
+    def _prepare(self):
+        """The per-edge constants of the hot path: the azimuth step Δ·k as (cos, sin), so that a
+        walker's azimuths need the trig of its phases only; the log of each σ and the
+        stray density; the field angles themselves when nothing they depend on is sampled."""
+        dk = self.geo.square_rad * self.k
+        self._cos_dk, self._sin_dk = np.cos(dk), np.sin(dk)
+        self._log_sigma = np.log(self.sigma)
+        self._out_density = np.exp(self.log_out)
+        self._theta_fixed = None
+        if self.n_phase == 0 and self.i_d is None and self.i_s is None:
+            self._theta_fixed = self.theta(np.zeros((1, self.ndim)))[0]
 
     def phases(self, x):
         """Phase of every image for each row of x, shape (W, n_img)."""
@@ -109,20 +146,29 @@ class EdgeLikelihood:
 
     def theta(self, x):
         """Signed field angle of every edge for each row of x, shape (W, N)."""
-        sq = self.geo.square_rad
-        if self.i_s is not None:
-            sq = sq * (1.0 + x[:, self.i_s:self.i_s + 1])
-        phi = self.phases(x)[:, self.img] + sq * self.k
+        if getattr(self, "_theta_fixed", None) is not None:
+            return np.broadcast_to(self._theta_fixed, (x.shape[0], self.y.size))
         d = (self.geo.pupil_offset_mm if self.i_d is None
              else x[:, self.i_d:self.i_d + 1])
-        return signed_theta(phi, self.geo.table_radius_mm, d)
+        if self.i_s is not None:
+            sq = self.geo.square_rad * (1.0 + x[:, self.i_s:self.i_s + 1])
+            phi = self.phases(x)[:, self.img] + sq * self.k
+            return signed_theta(phi, self.geo.table_radius_mm, d)
+        # sin and cos of φ = phase + Δ·k from those of the phase and of Δ·k (the same angle
+        # as signed_theta's to rounding, with the trig of (W, n_img) values, not (W, N))
+        ph = self.phases(x)
+        sp, cp = np.sin(ph)[:, self.img], np.cos(ph)[:, self.img]
+        sin_phi = sp * self._cos_dk + cp * self._sin_dk
+        cos_phi = cp * self._cos_dk - sp * self._sin_dk
+        r_mm = self.geo.table_radius_mm
+        return np.arctan2(r_mm * sin_phi, r_mm * cos_phi - d)
 
     def linear(self, x):
         """Conditional solution of (f_px, s_c) for each row of x, shape (W, P)."""
         alpha = x[:, :1]
         lam2 = np.exp(2 * x[:, -1:])
         theta = self.theta(x)
-        h = -np.asarray(radius(theta, 1.0, alpha))               # (W, N)
+        h = -unit_radius(theta, alpha[:, 0])                     # (W, N)
         tau2 = lam2 * self.sigma**2
         w = self.p0 / tau2
         for it in range(_N_EM + 1):
@@ -176,9 +222,7 @@ class EdgeLikelihood:
             return out
         xs = x[ok]
         sol = self.linear(xs)
-        r, tau2 = sol["r"], sol["tau2"]
-        lin = np.log1p(-OUTLIER_FRACTION) - 0.5 * r * r / tau2 - 0.5 * np.log(2 * np.pi * tau2)
-        ll = np.sum(np.logaddexp(lin, self.log_out), axis=1)
+        ll = self._mixture(sol["r"], sol["tau2"], xs[:, -1])
         n_lin = 1 + self.n_img
         if self.wp > 0:
             ll += -0.5 * self.wp * np.sum(sol["sc"] ** 2, axis=1) + 0.5 * self.n_img * np.log(
@@ -190,6 +234,18 @@ class EdgeLikelihood:
         val = np.where(good, ll + self._log_prior(xs), -np.inf)
         out[ok] = np.where(np.isfinite(val), val, -np.inf)
         return out
+
+    def _mixture(self, r, tau2, log_lam):
+        """Σ over edges of log[(1 − ε)·N(r; 0, τ²) + ε/width] for each walker, shape (W,).
+
+        exp and log once per edge (not logaddexp's three): the Gaussian's normalisation
+        −log(√(2π)·λ·σ) is a walker's log λ plus an edge's log σ, and where the Gaussian
+        underflows the sum is the stray density, as it should be.
+        """
+        log_norm = (math.log1p(-OUTLIER_FRACTION) - 0.5 * math.log(2 * math.pi)
+                    - log_lam[:, None] - self._log_sigma)
+        return np.sum(np.log(np.exp(log_norm - 0.5 * r * r / tau2) + self._out_density),
+                      axis=1)
 
     def draw_linear(self, x, rng):
         """Draw (f_px, s_c (n_img)) from their Gaussian conditional for each row of x."""

@@ -44,10 +44,18 @@ def block_mean(a: np.ndarray, q: int) -> np.ndarray:
     if q <= 1:
         return a
     h, w = (a.shape[0] // q) * q, (a.shape[1] // q) * q
-    b = a[:h, :w].reshape(h // q, q, w // q, q)
-    ok = np.isfinite(b)
-    num = np.where(ok, b, 0).sum(axis=(1, 3), dtype=np.float64)
-    cnt = ok.sum(axis=(1, 3))
+    ok = np.isfinite(a[:h, :w])
+    all_ok = bool(ok.all())
+    b = a[:h, :w] if all_ok else np.where(ok, a[:h, :w], 0)
+    # the q² strided sub-images summed in float64 (a few float32 terms: exact, so the same
+    # as a reduction over the reshaped blocks, several times faster)
+    num = np.zeros((h // q, w // q))
+    cnt = np.zeros((h // q, w // q)) if not all_ok else float(q * q)
+    for di in range(q):
+        for dj in range(q):
+            num += b[di::q, dj::q]
+            if not all_ok:
+                cnt += ok[di::q, dj::q]
     with np.errstate(invalid="ignore", divide="ignore"):
         return (num / cnt).astype(np.float32)
 

@@ -110,7 +110,9 @@ def _burn_in(sampler, move, state, n_burn: int, scales):
         c = np.cov(flat, rowvar=False).reshape(ndim, ndim)
         sc = np.sqrt(np.clip(np.diag(c), 1e-30, None)) if np.all(np.isfinite(c)) else scales
         move.set(np.median(flat, axis=0), _safe_cov(c, sc) * _PROPOSAL_WIDEN**2)
-        if _round >= 2 and float(np.mean(sampler.acceptance_fraction)) > 0.3:
+        # (the walkers start as draws from the start's proposal: once it is accepted often
+        # they are spread as the posterior is, and the proposal just re-fitted is better)
+        if float(np.mean(sampler.acceptance_fraction)) > 0.3:
             break
     return state
 

@@ -94,6 +94,13 @@ def model_and_jacobian(p, s, t, sc, hw, foot, s_prev, s_next, mult):
     shape (E, n). The neighbouring edges (opposite polarity, at the fixed positions
     ``s_prev``, ``s_next``, shape (E,)) are part of the model, so their blur tails inside
     the window bias nothing. Returns model (E, n) and Jacobian (E, n, 7)."""
+    model, jac = _model_and_columns(p, s, t, sc, hw, foot, s_prev, s_next, mult)
+    return model, jac.transpose(0, 2, 1)
+
+
+def _model_and_columns(p, s, t, sc, hw, foot, s_prev, s_next, mult):
+    """:func:`model_and_jacobian` with the Jacobian as (E, 7, n): each parameter's column
+    contiguous over the pixels, as the normal equations J·Jᵀ read it (no strided copy)."""
     s0, lam, lw, a, b, g, kap = (p[:, k:k + 1] for k in range(7))
     w = np.exp(lw)
     bend = lam * t + kap * t * t
@@ -119,7 +126,7 @@ def model_and_jacobian(p, s, t, sc, hw, foot, s_prev, s_next, mult):
     model = pattern * shade + (1.0 - m) * g * x
     cols = [-b * d0 * shade, -b * d0 * t * shade, b * wsum * w * shade, shade,
             shape_ * shade, (m * pattern + 1.0 - m) * x, -b * d0 * t * t * shade]
-    return model, np.stack(cols, axis=-1)
+    return model, np.stack(cols, axis=1)
 
 
 def size_groups(n_pixels, max_groups: int = 3) -> list[np.ndarray]:
@@ -181,7 +188,7 @@ def _fit_group(p0, s, t, z, wt, sc, hw, foot, s_prev, s_next, free, n_iter, mult
     p = p0.copy()
     n_e = p.shape[0]
     mu = np.full(n_e, 1e-3)
-    model, jac = model_and_jacobian(p, s, t, sc, hw, foot, s_prev, s_next, mult)
+    model, jac = _model_and_columns(p, s, t, sc, hw, foot, s_prev, s_next, mult)
     res = (z - model) * wt
     cost = np.einsum("en,en->e", res, res)
     done = np.zeros(n_e, dtype=bool)
@@ -196,7 +203,7 @@ def _fit_group(p0, s, t, z, wt, sc, hw, foot, s_prev, s_next, free, n_iter, mult
 
         dp = _lm_step(take(jac), take(wt), take(res), take(mu), free, take(hw))
         p_new = take(p) + dp
-        m_new, j_new = model_and_jacobian(p_new, take(s), take(t), take(sc), take(hw), foot,
+        m_new, j_new = _model_and_columns(p_new, take(s), take(t), take(sc), take(hw), foot,
                                           take(s_prev), take(s_next), take(mult))
         r_new = (take(z) - m_new) * take(wt)
         c_new = np.einsum("en,en->e", r_new, r_new)
@@ -212,8 +219,8 @@ def _fit_group(p0, s, t, z, wt, sc, hw, foot, s_prev, s_next, free, n_iter, mult
         done[act] |= tiny & (better | (np.abs(rel) < 1e-9))
         if it > 1 and done.all():
             break
-    jw = jac[..., free] * wt[..., None]
-    jtj = jw.transpose(0, 2, 1) @ jw
+    jw = jac[:, free] * wt[:, None]
+    jtj = jw @ jw.transpose(0, 2, 1)
     n_obs = (wt > 0).sum(axis=1)
     dof = np.maximum(n_obs - len(free), 1)
     cov = _inverses(jtj) * (cost / dof)[:, None, None]
@@ -223,13 +230,14 @@ def _fit_group(p0, s, t, z, wt, sc, hw, foot, s_prev, s_next, free, n_iter, mult
 
 def _lm_step(jac, wt, res, mu, free, hw):
     """One damped Gauss–Newton step per edge (Marquardt's diagonal scaling), shape (E, 7):
-    zero on the parameters that are not free, |Δs0| ≤ half the window, |Δ log w| ≤ 1."""
+    zero on the parameters that are not free, |Δs0| ≤ half the window, |Δ log w| ≤ 1.
+    ``jac`` is (E, 7, n), as :func:`_model_and_columns` gives it."""
     n_par = len(free)
     eye = np.eye(n_par)
-    jw = jac[..., free] * wt[..., None]
-    jwt = jw.transpose(0, 2, 1)
-    jtj = jwt @ jw
-    jtr = (jwt @ res[..., None])[..., 0]
+    jw = jac[:, free]
+    jw *= wt[:, None]
+    jtj = jw @ jw.transpose(0, 2, 1)
+    jtr = (jw @ res[..., None])[..., 0]
     diag = np.einsum("epp->ep", jtj)
     a_mat = jtj + mu[:, None, None] * (diag[:, :, None] * eye + 1e-12 * eye)
     try:

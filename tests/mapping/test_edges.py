@@ -294,3 +294,22 @@ def test_screen_edges_gives_the_first_reason():
     why = screen_edges(**kw)
     assert why[2].startswith("window mostly invalid") and why[7].startswith("fits far worse")
     assert why[5].startswith("levels unlike") and (why[[0, 1, 3, 4, 6, 8, 9, 10, 11]] == "").all()
+
+
+@pytest.mark.parametrize("distance", [1, 2, 3, 7])
+def test_find_peaks_matches_scipy(distance):
+    """The numpy peak pick gives scipy.signal.find_peaks' peaks: noise, smoothed noise with
+    flat tops (quantised), and a derivative-like profile of many edges."""
+    from scipy import ndimage, signal
+
+    from measure.mapping.edges import find_peaks
+    rng = np.random.default_rng(distance)
+    sm = ndimage.gaussian_filter1d(rng.standard_normal(4000), 2.0)
+    s = np.arange(3000) * 0.5
+    prof = np.abs(np.cos(s / 9.0)) ** 8 + 0.02 * rng.standard_normal(s.size)
+    for x in (rng.standard_normal(500), np.round(sm * 20) / 20, sm, prof):
+        h = float(np.percentile(x, 60))
+        want, _ = signal.find_peaks(x, height=h, distance=distance)
+        assert_allclose(find_peaks(x, height=h, distance=distance), want)
+    assert find_peaks(np.zeros(10), height=0.0, distance=2).size == 0
+    assert find_peaks(np.array([1.0]), height=0.0).size == 0
