@@ -10,7 +10,7 @@ What this implementation adds to the paper's recipe (each for a measured reason,
   white) instead of one unknown per code: 16-bit codes cost no more than 8-bit ones and the
   curve is smooth without a large smoothness term that bends it;
 - monotonic by construction: the spline coefficients are cumulative sums of non-negative
-  increments (a bounded least-squares problem, ``scipy.optimize.lsq_linear``);
+  increments (a bounded least-squares problem, solved by active sets: ``_spline``);
 - the pixel radiances ln E_i are eliminated exactly (weighted centring per pixel), so the
   solve is a small dense problem in the spline and the free exposure times only;
 - noise-aware weights: 1 / variance of g(Z), i.e. 1 / (g'(Z)² σ_Z²(Z)), with the code noise
@@ -24,10 +24,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.interpolate import BSpline
-from scipy.optimize import lsq_linear
 
 from measure.response._common import MethodFit, Samples
+from measure.response._spline import Spline, basis, bounded_lstsq
 
 NAME = "debevec1997"
 
@@ -158,7 +157,7 @@ def _design(samples: Samples, log_t, free, n_segments) -> _Design:
     zc = np.clip(codes, lo, hi)
     u, inv = _distinct(zc)
     s_u = _warp(u, zmax)
-    B = BSpline.design_matrix(s_u, knots, 3).toarray()  # shape (U, K)
+    B = basis(s_u, knots, 3)  # shape (U, K)
     A = np.cumsum(B[:, ::-1], axis=1)[:, ::-1][:, 1:]  # c_k = c0 + sum_{m<=k} d_m; drop c0
     nd = K - 1
     Xc = np.zeros((u.size, P, nd + nf))
@@ -207,12 +206,12 @@ def _solve(d: _Design, w, b2, smoothing, zmax):
     # ||M x − rhs||² = ||R x − y||² + const with G = RᵀR
     R = np.linalg.cholesky(G).T
     y = np.linalg.solve(R.T, h)
-    sol = lsq_linear(R, y, bounds=(d.lb, d.ub), method="bvls").x
+    sol = bounded_lstsq(R, y, np.isfinite(d.lb))  # (d.ub: none)
     pred = (d.Xc @ sol)[d.cell] - b2.reshape(d.cell.shape)
     W = w.sum(axis=1)
     r = pred - ((w * pred).sum(axis=1) / W)[:, None]  # minus the pixel's mean: ln E_i
     c = d.T @ sol[:d.nd]
-    spl = BSpline(d.knots, c, 3)  # c0 = 0: the offset is free (absorbed by ln E_i)
+    spl = Spline(d.knots, c, 3)  # c0 = 0: the offset is free (absorbed by ln E_i)
     dspl = spl.derivative()
     s_lo, s_hi = d.s_lo, d.s_hi
 
