@@ -49,6 +49,7 @@ from scipy import ndimage
 
 from measure.errors import TapeNotFound
 from measure.mapping.geometry import ImageGeometry, plane_arrays, resample_line_frame
+from measure.mapping.planes import zeroed
 from measure.mapping.stepfit import fit_steps, step_model
 
 __all__ = ["EdgeSet", "Windows", "detect_transitions", "edge_windows", "find_edges",
@@ -257,7 +258,19 @@ def _running_line(s, y, half):
     two occluded neighbours)."""
     n = y.size
     out = np.empty(n)
-    for i in range(n):
+    full = np.arange(half, n - half)                # rows with all 2·half neighbours
+    if full.size:
+        off = np.r_[-half:0, 1:half + 1]
+        nb = full[:, None] + off[None, :]
+        sj, yj = s[nb], y[nb]
+        sm, ym = np.median(sj, axis=1), np.median(yj, axis=1)
+        ds = sj - sm[:, None]
+        ok = np.abs(ds) > 1e-9
+        with np.errstate(invalid="ignore", divide="ignore"):
+            slopes = np.where(ok, (yj - ym[:, None]) / np.where(ok, ds, 1.0), np.nan)
+        slope = _row_nanmedian(slopes)
+        out[full] = ym + slope * (s[full] - sm)
+    for i in np.setdiff1d(np.arange(n), full):     # the ends: fewer neighbours
         j = np.r_[max(0, i - half):i, i + 1:min(n, i + half + 1)]
         if j.size < 2:
             out[i] = y[j].mean() if j.size else y[i]
@@ -270,10 +283,25 @@ def _running_line(s, y, half):
     return out
 
 
+def _row_nanmedian(a):
+    """The median of each row's finite values (0 where there is none), as np.median of them."""
+    srt = np.sort(a, axis=1)                        # NaN sorts last
+    cnt = np.isfinite(a).sum(axis=1)
+    rows = np.arange(a.shape[0])
+    lo = srt[rows, np.maximum((cnt - 1) // 2, 0)]
+    hi = srt[rows, np.maximum(cnt // 2, 0)]
+    return np.where(cnt > 0, np.where(cnt % 2 == 1, lo, (lo + hi) / 2), 0.0)
+
+
 def _running_median(x, half):
+    """The median of each x and its ±half neighbours (fewer at the ends)."""
     n = x.size
     out = np.empty(n)
-    for i in range(n):
+    full = np.arange(half, n - half)
+    if full.size:
+        out[full] = np.median(np.lib.stride_tricks.sliding_window_view(x, 2 * half + 1),
+                              axis=1)
+    for i in np.setdiff1d(np.arange(n), full):
         out[i] = np.median(x[max(0, i - half): i + half + 1])
     return out
 
@@ -331,50 +359,58 @@ def edge_windows(s_det, geometry: ImageGeometry, step: float):
     return hw, hh, inside
 
 
+def _window_boxes(plane, geometry: ImageGeometry, s_centre, halfw, tmax, shape):
+    """Each window's bounding box in plane indices: (i0, i1, j0, j1) arrays, inclusive."""
+    step = float(plane.step_px)
+    h, w = shape
+    c, sn = np.cos(geometry.roll_rad), np.sin(geometry.roll_rad)
+    cx_ = geometry.line_x_px + c * s_centre
+    cy_ = geometry.line_y_px + sn * s_centre
+    ext = halfw * abs(c) + tmax * abs(sn) + step
+    eyt = halfw * abs(sn) + tmax * abs(c) + step
+    j0 = np.maximum(0, np.floor((cx_ - ext - plane.x0_px) / step).astype(int))
+    j1 = np.minimum(w - 1, np.ceil((cx_ + ext - plane.x0_px) / step).astype(int))
+    i0 = np.maximum(0, np.floor((cy_ - eyt - plane.y0_px) / step).astype(int))
+    i1 = np.minimum(h - 1, np.ceil((cy_ + eyt - plane.y0_px) / step).astype(int))
+    return i0, i1, j0, j1
+
+
 def gather_windows(data, valid, plane, geometry: ImageGeometry, s_centre, halfw, hh,
                    row_fraction: float) -> Windows:
-    """The valid pixels of each window |s − s_centre| ≤ halfw, |t| ≤ row_fraction·hh."""
+    """The valid pixels of each window |s − s_centre| ≤ halfw, |t| ≤ row_fraction·hh.
+
+    All windows at once: every box is laid out on one (E, rows, cols) grid of the largest
+    box (cells past a box's own size masked), the pixels of each window then packed to the
+    row's start in the box's row-major order (as one window at a time would list them)."""
     step = float(plane.step_px)
-    h, w = data.shape
-    ox, oy = geometry.line_x_px, geometry.line_y_px
+    s_centre, halfw = np.asarray(s_centre, float), np.asarray(halfw, float)
+    tmax = row_fraction * np.asarray(hh, float)
+    i0, i1, j0, j1 = _window_boxes(plane, geometry, s_centre, halfw, tmax, data.shape)
+    nr, nc = np.maximum(i1 - i0 + 1, 0), np.maximum(j1 - j0 + 1, 0)
+    ne = s_centre.size
+    ii = i0[:, None, None] + np.arange(max(1, nr.max(initial=1)))[None, :, None]
+    jj = j0[:, None, None] + np.arange(max(1, nc.max(initial=1)))[None, None, :]
+    in_box = (ii <= i1[:, None, None]) & (jj <= j1[:, None, None])
+    ii, jj = np.minimum(ii, data.shape[0] - 1), np.minimum(jj, data.shape[1] - 1)
     c, sn = np.cos(geometry.roll_rad), np.sin(geometry.roll_rad)
-    rows = []
-    for sc, hwi, hhi in zip(s_centre, halfw, hh, strict=True):
-        tmax = row_fraction * hhi
-        # bounding box in plane indices
-        cx_ = ox + c * sc
-        cy_ = oy + sn * sc
-        ext = hwi * abs(c) + tmax * abs(sn) + step
-        eyt = hwi * abs(sn) + tmax * abs(c) + step
-        j0 = max(0, int(np.floor((cx_ - ext - plane.x0_px) / step)))
-        j1 = min(w - 1, int(np.ceil((cx_ + ext - plane.x0_px) / step)))
-        i0 = max(0, int(np.floor((cy_ - eyt - plane.y0_px) / step)))
-        i1 = min(h - 1, int(np.ceil((cy_ + eyt - plane.y0_px) / step)))
-        if j1 < j0 or i1 < i0:
-            rows.append((np.zeros(0), np.zeros(0), np.zeros(0), 0))
-            continue
-        jj, ii = np.meshgrid(np.arange(j0, j1 + 1), np.arange(i0, i1 + 1))
-        x = plane.x0_px + step * jj
-        y = plane.y0_px + step * ii
-        dx, dy = x - ox, y - oy
-        sp = c * dx + sn * dy
-        tp = -sn * dx + c * dy
-        inwin = (np.abs(sp - sc) <= hwi) & (np.abs(tp) <= tmax)
-        n_all = int(inwin.sum())
-        ok = inwin & valid[i0:i1 + 1, j0:j1 + 1]
-        rows.append((sp[ok], tp[ok], data[i0:i1 + 1, j0:j1 + 1][ok].astype(float), n_all))
-    n_max = max(1, max(r[0].size for r in rows))
-    ne = len(rows)
-    S = np.zeros((ne, n_max))
-    T = np.zeros((ne, n_max))
-    Z = np.zeros((ne, n_max))
-    W = np.zeros((ne, n_max))
-    frac = np.zeros(ne)
-    for e, (sp, tp, zp, n_all) in enumerate(rows):
-        k = sp.size
-        S[e, :k], T[e, :k], Z[e, :k], W[e, :k] = sp, tp, zp, 1.0
-        S[e, k:] = s_centre[e]
-        frac[e] = k / n_all if n_all else 0.0
+    dx = (plane.x0_px + step * jj) - geometry.line_x_px
+    dy = (plane.y0_px + step * ii) - geometry.line_y_px
+    sp = c * dx + sn * dy
+    tp = -sn * dx + c * dy
+    inwin = in_box & (np.abs(sp - s_centre[:, None, None]) <= halfw[:, None, None]) & \
+        (np.abs(tp) <= tmax[:, None, None])
+    ok = (inwin & valid[ii, jj]).reshape(ne, -1)
+    n_all, k = inwin.reshape(ne, -1).sum(1), ok.sum(1)
+    n_max = max(1, int(k.max(initial=0)))
+    rows, cols = np.nonzero(ok)
+    pos = (np.cumsum(ok, axis=1) - 1)[rows, cols]
+    S = np.repeat(s_centre[:, None], n_max, axis=1)
+    T, Z, W = np.zeros((ne, n_max)), np.zeros((ne, n_max)), np.zeros((ne, n_max))
+    S[rows, pos] = sp.reshape(ne, -1)[rows, cols]
+    T[rows, pos] = tp.reshape(ne, -1)[rows, cols]
+    Z[rows, pos] = data[ii, jj].reshape(ne, -1)[rows, cols].astype(float)
+    W[rows, pos] = 1.0
+    frac = np.where(n_all > 0, k / np.maximum(n_all, 1), 0.0)
     return Windows(S, T, Z, W, frac)
 
 
@@ -545,7 +581,7 @@ def find_edges(plane, geometry: ImageGeometry, *, image: str = "mapping/m00.jpg"
     data, valid = plane_arrays(plane)
     step = float(plane.step_px)
     all_valid = bool(valid.all())
-    data_f = data if all_valid else np.nan_to_num(data, nan=0.0)
+    data_f = data if all_valid else zeroed(data, valid)
     ok_f = None if all_valid else valid.astype(np.float32)
     s_lo, s_hi = geometry.s_min_px, geometry.s_max_px
     if not (np.isfinite(s_lo) and np.isfinite(s_hi) and s_hi > s_lo):

@@ -35,6 +35,7 @@ from measure.mapping.planes import (
     line_frame_coords,
     plane_arrays,
     resample_line_frame,
+    zeroed,
 )
 from measure.mapping.tapeline import LineBounds, coarse_line, log_image, refine_line
 
@@ -198,7 +199,7 @@ def find_geometry(plane, *, width_px: int, height_px: int,
         raise TapeNotFound(image, "no valid pixels")
     small_lin, q = block_image(data, image=image)
     all_valid = bool(valid.all())
-    data_f = data if all_valid else np.nan_to_num(data, nan=0.0)
+    data_f = data if all_valid else zeroed(data, valid)
     cx, cy, radius_px, cut = find_circle(data, valid, plane, small_lin, q, data_f=data_f)
     centre = (cx, cy) if np.isfinite(radius_px) else ((width_px - 1) / 2.0,
                                                       (height_px - 1) / 2.0)

@@ -13,7 +13,8 @@ from scipy import ndimage
 
 from measure.errors import TapeNotFound
 
-__all__ = ["block_mean", "line_frame_coords", "plane_arrays", "resample_line_frame", "strip"]
+__all__ = ["block_mean", "line_frame_coords", "plane_arrays", "resample_line_frame", "strip",
+           "zeroed"]
 
 
 def plane_arrays(plane) -> tuple[np.ndarray, np.ndarray]:
@@ -28,6 +29,13 @@ def plane_arrays(plane) -> tuple[np.ndarray, np.ndarray]:
     if not valid.all():
         data = np.where(valid, data, np.float32(np.nan))
     return data, valid
+
+
+def zeroed(data: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """``data`` with its invalid pixels 0, from :func:`plane_arrays`' pair (there NaN marks
+    every invalid pixel and nothing else is non-finite: ``np.nan_to_num`` of it, in one pass
+    instead of its several)."""
+    return np.where(valid, data, data.dtype.type(0))
 
 
 def line_frame_coords(x_px, y_px, origin_x_px: float, origin_y_px: float, roll_rad: float):
