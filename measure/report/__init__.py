@@ -13,6 +13,7 @@ __getattr__, __dir__, __all__ = _lazy.attach(
     submod_attrs={
         "page": ["prefetch_figures", "render_report"],
         "inputs": [
+            "BoardInputs",
             "FileRecord",
             "IlluminationInputs",
             "MappingInputs",
@@ -21,6 +22,7 @@ __getattr__, __dir__, __all__ = _lazy.attach(
             "ReportInputs",
             "ResponseInputs",
             "SessionInfo",
+            "board_inputs",
             "collect_versions",
             "inputs_from_run",
             "thumbnail",
@@ -31,6 +33,9 @@ __getattr__, __dir__, __all__ = _lazy.attach(
         "pool": ["figure_pool", "warm_worker"],
         "figures": [
             "CHANNEL_COLORS",
+            "board_arrow_scale",
+            "board_radius_figure",
+            "board_residuals_figure",
             "corner_figure",
             "cos4_reference",
             "departure_figure",

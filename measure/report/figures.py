@@ -30,6 +30,9 @@ from measure.report.inputs import ReportImage
 __all__ = [
     "CHANNEL_COLORS",
     "ReportImage",
+    "board_arrow_scale",
+    "board_radius_figure",
+    "board_residuals_figure",
     "corner_figure",
     "cos4_reference",
     "departure_figure",
@@ -791,4 +794,127 @@ def points_figure(table, *, image: ReportImage | None = None) -> str:
         az.grid(False)
         az.set_title(image.caption or "points on the image", fontsize=8)
         az.tick_params(labelsize=6.5)
+    return to_svg(fig)
+
+
+# --------------------------------------------------------------------------- planar boards
+def _nice_scale(value: float) -> float:
+    """The 1-2-5 number nearest below ``value`` (> 0), for an arrow exaggeration."""
+    e = 10.0 ** np.floor(np.log10(value))
+    return float(max(m for m in (1.0, 2.0, 5.0, 10.0) if m * e <= value * (1 + 1e-9)) * e)
+
+
+def board_arrow_scale(residual_px, extent_px: float) -> float:
+    """How much the residual arrows are exaggerated: the 95th-percentile residual drawn
+    as 8 % of ``extent_px`` (a board's size in the picture), rounded down to 1, 2 or 5
+    times a power of ten."""
+    mag = np.hypot(*np.asarray(residual_px, float).reshape(-1, 2).T)
+    p95 = float(np.nanpercentile(mag, 95)) if np.isfinite(mag).any() else 0.0
+    return _nice_scale(0.08 * extent_px / p95) if p95 > 0 and extent_px > 0 else 1.0
+
+
+@_styled
+def board_residuals_figure(table, *, scale: float | None = None, max_views: int = 30) -> str:
+    """The fit's residual of every corner as an arrow on its view, one panel per view.
+
+    Each panel is the part of the picture the board covers (x right, y down, sensor px);
+    one exaggeration for every panel, so that arrows compare across views.
+
+    Parameters
+    ----------
+    table : DataFrame
+        board.csv: ``view``, ``x_px``, ``y_px`` (measured corner), ``residual_x_px``,
+        ``residual_y_px`` (model − measured, px), optionally ``outlier`` (bool).
+    scale : float, optional
+        Arrow exaggeration (default :func:`board_arrow_scale` of the median board size).
+    max_views : int
+        Panels drawn at most (the first views, in the table's order).
+    """
+    names = table["view"].astype(str).to_numpy()
+    views = list(dict.fromkeys(names))[:max_views]
+    xy = table[["x_px", "y_px"]].to_numpy(float)
+    res = table[["residual_x_px", "residual_y_px"]].to_numpy(float)
+    out = table["outlier"].to_numpy(bool) if "outlier" in table else np.zeros(len(names), bool)
+    sizes = [float(np.ptp(xy[names == v], axis=0).max()) for v in views]
+    k = scale or board_arrow_scale(res, float(np.median(sizes)))
+    ncols = min(5, len(views))
+    nrows = -(-len(views) // ncols)
+    panel_w = (_WIDTH_IN - 0.2) / ncols
+    fig, axes = _figure(nrows * (panel_w * 0.8 + 0.3) + 0.35, nrows=nrows, ncols=ncols,
+                        squeeze=False, margins_in=(0.1, 0.1, 0.05, 0.45), gap_in=(0.3, 0.08))
+    for ax, view in zip(axes.ravel(), views, strict=False):
+        sel = names == view
+        _board_panel(ax, xy[sel], res[sel] * k, out[sel])
+        rms = float(np.sqrt(np.nanmean(np.sum(res[sel] ** 2, axis=1))))
+        ax.set_title(f"{view.rsplit('/', 1)[-1]} · rms {rms:.3g} px", fontsize=7, pad=2)
+    for ax in axes.ravel()[len(views):]:
+        ax.set_visible(False)
+    fig.suptitle(f"Residual of every corner, model − measured, arrows × {k:g} "
+                 f"({len(views)} views, {len(names)} corners; red: flagged outliers)",
+                 x=0.02, ha="left", fontsize=9)
+    return to_svg(fig)
+
+
+def _board_panel(ax, xy, d, outlier) -> None:
+    """One view: its corners and their arrows (outliers in red), framed on the board."""
+    ends = np.vstack([xy, xy + d])
+    lo, hi = np.nanmin(ends, axis=0), np.nanmax(ends, axis=0)
+    pad = 0.08 * float((hi - lo).max()) + 1.0
+    ax.set_xlim(lo[0] - pad, hi[0] + pad)
+    ax.set_ylim(hi[1] + pad, lo[1] - pad)  # y down, as in the picture
+    ax.set_aspect("equal")
+    ax.grid(False)
+    ax.xaxis.set_major_locator(ticker.NullLocator())
+    ax.yaxis.set_major_locator(ticker.NullLocator())
+    for side in ("top", "right"):
+        ax.spines[side].set_visible(True)
+    for a in ax.spines.values():
+        a.set_color(_MUTED)
+    ax.plot(xy[:, 0], xy[:, 1], ".", ms=1.0, color="#888888")
+    ax.quiver(xy[:, 0], xy[:, 1], d[:, 0], d[:, 1], color=np.where(outlier, "#c0392b", _ACCENT),
+              angles="xy", scale_units="xy", scale=1, width=0.007, headwidth=3.5,
+              headlength=4, headaxislength=3.5, minlength=0.3)
+
+
+@_styled
+def board_radius_figure(radius_px, residuals: Mapping[str, np.ndarray], *,
+                        bins: int = 10) -> str:
+    """Held-out residual of each corner against its image radius, for each model.
+
+    Parameters
+    ----------
+    radius_px : array_like, shape (N,)
+        Distance of each corner from the fitted image centre, px.
+    residuals : mapping label → array, shape (N,)
+        Length of each corner's held-out residual, px (NaN where not measured), one
+        entry per model (ours first).
+    bins : int
+        Radius bins for the rms lines (equal counts of corners).
+    """
+    r = np.asarray(radius_px, float)
+    fig, ax = _figure(3.1)
+    colors = (_ACCENT, "#c77d14", "#6c3483")
+    top = 0.0
+    for (label, vals), color in zip(residuals.items(), colors, strict=False):
+        v = np.asarray(vals, float)
+        ok = np.isfinite(v) & np.isfinite(r)
+        if not ok.any():
+            continue
+        edges = np.unique(np.quantile(r[ok], np.linspace(0, 1, bins + 1)))
+        idx = np.clip(np.searchsorted(edges, r[ok], side="right") - 1, 0, len(edges) - 2)
+        cnt = np.bincount(idx, minlength=len(edges) - 1)
+        rms = np.sqrt(np.bincount(idx, v[ok] ** 2, len(edges) - 1) / np.maximum(cnt, 1))
+        mid = np.bincount(idx, r[ok], len(edges) - 1) / np.maximum(cnt, 1)
+        ax.plot(r[ok], v[ok], ".", ms=2.0, color=color, alpha=0.35, rasterized=ok.sum() > 3000)
+        total = float(np.sqrt(np.mean(v[ok] ** 2)))
+        ax.plot(mid[cnt > 0], rms[cnt > 0], "-o", ms=3.2, lw=1.4, color=color,
+                label=f"{label}: held-out rms {total:.3g} px")
+        top = max(top, float(np.nanpercentile(v[ok], 99)) * 1.15, float(rms.max()) * 1.3)
+    ax.set_ylim(0, top or 1.0)
+    ax.set_xlim(left=0)
+    ax.set_xlabel("image radius of the corner, from the fitted centre (px)")
+    ax.set_ylabel("held-out residual (px)")
+    ax.set_title("Residual against radius, leave one view out (dots: corners; lines: rms "
+                 "per radius bin)")
+    ax.legend(loc="upper left", frameon=True, framealpha=0.9, edgecolor="none")
     return to_svg(fig)

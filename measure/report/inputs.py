@@ -17,6 +17,7 @@ import numpy as np
 from measure.errors import MeasureError
 
 __all__ = [
+    "BoardInputs",
     "FileRecord",
     "IlluminationInputs",
     "MappingInputs",
@@ -25,6 +26,7 @@ __all__ = [
     "ReportInputs",
     "ResponseInputs",
     "SessionInfo",
+    "board_inputs",
     "collect_versions",
     "inputs_from_run",
     "thumbnail",
@@ -188,6 +190,31 @@ class PointsInputs:
 
 
 @dataclass(frozen=True)
+class BoardInputs:
+    """A planar-board mapping's corners for its figures.
+
+    Attributes
+    ----------
+    table : DataFrame
+        board.csv: one row per corner (``view``, ``x_px``, ``y_px``, ``residual_x_px``,
+        ``residual_y_px``, ``heldout_x_px``, ``heldout_y_px``, ``outlier``, and OpenCV's
+        ``opencv_heldout_x_px``, ``opencv_heldout_y_px`` where it ran); residuals are
+        model − measured, px.
+    centre_xy_px : (float, float)
+        The fitted image centre (posterior median), px.
+    model : str
+        Our model chosen by held-out error ("alpha", "alpha+k1", …).
+    notes : sequence of str
+        The board stage's remarks (views skipped, corners measured again, …).
+    """
+
+    table: Any = None
+    centre_xy_px: tuple[float, float] | None = None
+    model: str = "alpha"
+    notes: Sequence[str] = ()
+
+
+@dataclass(frozen=True)
 class ReportInputs:
     """Everything the report draws besides results.json; every field optional.
 
@@ -202,6 +229,7 @@ class ReportInputs:
     mapping: MappingInputs | None = None
     illumination: IlluminationInputs | None = None
     points: PointsInputs | None = None
+    board: BoardInputs | None = None
     warnings: Sequence[str] = ()
     stages: Mapping[str, str] | None = None
     title: str | None = None
@@ -325,9 +353,12 @@ def inputs_from_run(*, session=None, response=None, mapping=None, illumination=N
     """
     warnings = [str(n) for n in notes]
     post = getattr(mapping, "posterior", mapping)
+    board = None
     if post is not None and getattr(mapping, "source", "tape") == "points":
         points = points if points is not None else post
         post = None
+    elif post is not None and getattr(mapping, "source", "tape") == "board":
+        board, post = board_inputs(post), None
     return ReportInputs(
         session=None if session is None else session_info(session, images),
         versions=versions or collect_versions(),
@@ -339,7 +370,7 @@ def inputs_from_run(*, session=None, response=None, mapping=None, illumination=N
                                                                             session),
         points=None if points is None else PointsInputs(
             table=points.table, notes=tuple(getattr(points, "notes", ()) or ())),
-        warnings=tuple(warnings))
+        board=board, warnings=tuple(warnings))
 
 
 def session_info(session, images=None) -> SessionInfo:
@@ -407,6 +438,17 @@ def mapping_inputs(post, mapping, session, images, warnings: list[str]) -> Mappi
         centre_xy_px=centre, zoom_half_px=zoom_half,
         chain=getattr(post, "chain", None),  # the sampler may keep only the samples
         notes=tuple(post.notes or ()))
+
+
+def board_inputs(bm) -> BoardInputs:
+    """The corners table, centre and chosen model of a board mapping (``BoardMapping``:
+    ``table``, ``block``, ``notes``)."""
+    blk = bm.block or {}
+    centre = tuple(float((blk.get(k) or {}).get("value", np.nan))
+                   for k in ("centre_x_px", "centre_y_px"))
+    return BoardInputs(table=bm.table, centre_xy_px=centre,
+                       model=str((blk.get("board") or {}).get("model", "alpha")),
+                       notes=tuple(bm.notes or ()))
 
 
 def _mapping_views(images, shot, edges, cam):

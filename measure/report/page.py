@@ -25,6 +25,7 @@ from measure.report.budget import budget_section, budget_warnings
 from measure.report.checks import ASYMMETRY_LIMIT, BENIGN_SKIPS, report_warnings
 from measure.report.example import example_report
 from measure.report.inputs import (
+    BoardInputs,
     FileRecord,
     IlluminationInputs,
     MappingInputs,
@@ -58,6 +59,7 @@ __all__ = [
     "ASYMMETRY_LIMIT",
     "BENIGN_SKIPS",
     "MAX_CORNER_PARAMS",
+    "BoardInputs",
     "FileRecord",
     "IlluminationInputs",
     "MappingInputs",

@@ -14,6 +14,7 @@ import numpy as np
 from measure.errors import MeasureError
 from measure.report import tables as T
 from measure.report.inputs import (
+    BoardInputs,
     FileRecord,
     IlluminationInputs,
     MappingInputs,
@@ -180,11 +181,76 @@ def _mapping(page: _Page, results: Mapping, inputs: ReportInputs) -> str:
                         _dropped(results, inputs, "mapping", "mapping"))
     mi = mi or MappingInputs()
     mb = mb or {}
+    if inputs.board is not None or isinstance(mb.get("board"), Mapping):
+        return _section("mapping", "Radial mapping", _mapping_numbers(mb)
+                        + _board(page, mb.get("board") or {}, inputs.board))
     samples = None if mi.samples is None else np.asarray(mi.samples, float)
     body = (_mapping_numbers(mb) + _notes(mi.notes) + _radius_figures(page, results, mi, mb)
             + _convergence(mi, samples) + _posterior_figures(page, mi, samples)
             + _edges_image(page, mi))
     return _section("mapping", "Radial mapping", body)
+
+
+#: how the report names the models of a board mapping
+_BOARD_MODELS = {"alpha": "ours (α model)", "alpha+k1": "ours (α model + k₁)",
+                 "alpha+k1+k2": "ours (α model + k₁, k₂)"}
+
+
+def _board(page: _Page, bb: Mapping, bi: BoardInputs | None) -> str:
+    """A planar-board mapping: its numbers (ours against OpenCV's fisheye model, both
+    held out one view at a time), the residual arrows per view and against radius."""
+    oc = bb.get("opencv_fisheye") or {}
+    px = lambda v: f"{_num(v, 3)} px" if v is not None else "—"  # noqa: E731
+    ours = _BOARD_MODELS.get(str(bb.get("model", "alpha")), str(bb.get("model")))
+    rows = [("Board views used", _num(bb.get("views_used"))),
+            ("Views skipped (board not found)", ", ".join(bb.get("views_skipped") or [])
+             or "none"),
+            ("Corners used", _num(bb.get("corners_used"))),
+            ("Corners flagged as outliers", _num(bb.get("outliers"))),
+            ("Model chosen by held-out error", ours),
+            ("Reprojection rms, ours (all views fitted)", px(bb.get("reprojection_rms_px"))),
+            ("Held-out rms, ours (leave one view out)", px(bb.get("heldout_rms_px"))),
+            ("OpenCV fisheye (Kannala–Brandt): train / held-out rms",
+             f"{px(oc.get('train_rms_px'))} / {px(oc.get('heldout_rms_px'))}"),
+            ("OpenCV fisheye status", str(oc.get("status", "—"))),
+            ("Corners reach", f"{float(bb['reach_deg']):.1f}°" if bb.get("reach_deg")
+             is not None else "—")]
+    body = "<h3>Planar board</h3>" + _kv_table(rows)
+    if bi is None or bi.table is None or not len(bi.table):
+        return body + _note("No corner table was given: the board figures are left out.")
+    body += _notes(bi.notes)
+    t = bi.table
+    svg = page.fig("board residuals", "board_residuals_figure", t)
+    if svg:
+        n_views = t["view"].astype(str).nunique()
+        body += _figure(svg, f"{n_views} views, {len(t)} corners. "
+                        "Each view's corners (gray dots, sensor px, y down) and the "
+                        "fit's residual at each one (model − measured), drawn as an arrow "
+                        "exaggerated by the factor in the title; every view on the same "
+                        "scale; red arrows are corners the robust likelihood flags as "
+                        "outliers.")
+    svg = _board_radius(page, t, bi, ours)
+    if svg:
+        body += _figure(svg, "Length of each corner's held-out residual (its view left out "
+                        "of the fit, then only its pose fitted), px, against its distance "
+                        "from the fitted image centre, px, for our model and for OpenCV's "
+                        "fisheye model on the same corners; lines: rms in radius bins of "
+                        "equal counts.")
+    return body
+
+
+def _board_radius(page: _Page, t, bi: BoardInputs, ours: str) -> str | None:
+    """The residual-against-radius figure (ours, and OpenCV's where it ran)."""
+    cx, cy = bi.centre_xy_px or (np.nan, np.nan)
+    r_px = np.hypot(t["x_px"].to_numpy(float) - cx, t["y_px"].to_numpy(float) - cy)
+    res = {ours: np.hypot(t["heldout_x_px"].to_numpy(float),
+                          t["heldout_y_px"].to_numpy(float))}
+    if {"opencv_heldout_x_px", "opencv_heldout_y_px"} <= set(t.columns):
+        res["OpenCV fisheye"] = np.hypot(t["opencv_heldout_x_px"].to_numpy(float),
+                                         t["opencv_heldout_y_px"].to_numpy(float))
+    if not np.isfinite(r_px).any():
+        return None
+    return page.fig("board radius", "board_radius_figure", r_px, res)
 
 
 def _mapping_numbers(mb: Mapping) -> str:
