@@ -867,10 +867,9 @@ def _write_tables(out_dir: Path, ctx, prof, results) -> None:
 def _render_report(ctx, results, prof, stages, notes) -> str:
     from measure import report
 
-    # a board mapping has no tape figures: the page shows its numbers from results.json
-    mapping = None if getattr(ctx.mapping, "source", "") == "board" else ctx.mapping
+    # a board mapping brings its corners (board.csv) for the board figures
     return report.render_report(results, report.inputs_from_run(
-        session=ctx.session, response=ctx.response, mapping=mapping, illumination=prof,
+        session=ctx.session, response=ctx.response, mapping=ctx.mapping, illumination=prof,
         images=ctx.images, notes=notes), executor=ctx.figure_pool or None,
         memo=ctx.figure_memo)
 
