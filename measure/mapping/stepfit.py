@@ -83,10 +83,21 @@ def step_terms(u, w, foot):
     half = 0.5 * foot
     up, um = u + half, u - half
     rw = 1.0 / (_SQRT2 * w)
-    ep, em = erf(up * rw), erf(um * rw)
-    gp, gm = np.exp(-0.5 * (up / w) ** 2), np.exp(-0.5 * (um / w) ** 2)
-    big_b = (up * ep - um * em + _SQRT2_PI * w * (gp - gm)) / foot
-    return big_b, (ep - em) / foot, _SQRT2_PI * (gp - gm) / foot
+    xp, xm = up * rw, um * rw
+    ep, em = erf(xp), erf(xm)
+    # exp(−½(u/w)²) = exp(−(u·rw)²)
+    xp *= xp
+    xm *= xm
+    gd = np.exp(-xp)
+    gd -= np.exp(-xm)
+    big_b = up * ep
+    big_b -= um * em
+    big_b += (_SQRT2_PI * w) * gd
+    big_b /= foot
+    ep -= em
+    ep /= foot
+    gd *= _SQRT2_PI / foot
+    return big_b, ep, gd
 
 
 def model_and_jacobian(p, s, t, sc, hw, foot, s_prev, s_next, mult):
@@ -94,39 +105,69 @@ def model_and_jacobian(p, s, t, sc, hw, foot, s_prev, s_next, mult):
     shape (E, n). The neighbouring edges (opposite polarity, at the fixed positions
     ``s_prev``, ``s_next``, shape (E,)) are part of the model, so their blur tails inside
     the window bias nothing. Returns model (E, n) and Jacobian (E, n, 7)."""
-    model, jac = _model_and_columns(p, s, t, sc, hw, foot, s_prev, s_next, mult)
+    fixed = _Window(s, t, t * t, (s - sc[:, None]) / hw[:, None], hw, s_prev, s_next,
+                    mult[:, None])
+    model, jac = _model_and_columns(p, fixed, foot)
     return model, jac.transpose(0, 2, 1)
 
 
-def _model_and_columns(p, s, t, sc, hw, foot, s_prev, s_next, mult):
+class _Window(NamedTuple):
+    """What a batch's model needs that the parameters do not change: the pixels' s, t and
+    t², the position across the window x = (s − s_c)/h_w, the half-widths, the neighbours'
+    positions and the falloff's kind (E, 1)."""
+
+    s: np.ndarray
+    t: np.ndarray
+    tt: np.ndarray
+    x: np.ndarray
+    hw: np.ndarray
+    s_prev: np.ndarray
+    s_next: np.ndarray
+    m: np.ndarray
+
+    def take(self, idx):
+        return _Window(*(a[idx] for a in self))
+
+
+def _model_and_columns(p, win: _Window, foot):
     """:func:`model_and_jacobian` with the Jacobian as (E, 7, n): each parameter's column
-    contiguous over the pixels, as the normal equations J·Jᵀ read it (no strided copy)."""
+    contiguous over the pixels, as the normal equations J·Jᵀ read it (no strided copy),
+    each written in place."""
     s0, lam, lw, a, b, g, kap = (p[:, k:k + 1] for k in range(7))
     w = np.exp(lw)
-    bend = lam * t + kap * t * t
-    b0, d0, w0 = step_terms(s - s0 - bend, w, foot)
+    bend = lam * win.t
+    bend += kap * win.tt
+    shape_, d0, wsum = step_terms(win.s - s0 - bend, w, foot)
     # the neighbours: +1 and −1 far away; computed only where their tails reach the window
-    shape_ = b0.copy()
-    wsum = w0.copy()
-    near = hw < 4.5 * w[:, 0] + foot
+    near = win.hw < 4.5 * w[:, 0] + foot
     if near.any():
         wn_ = w[near]
-        bp, _dp, wp = step_terms(s[near] - s_prev[near, None] - bend[near], wn_, foot)
-        bn, _dn, wn = step_terms(s[near] - s_next[near, None] - bend[near], wn_, foot)
-        shape_[near] = b0[near] - bp - bn
-        wsum[near] = w0[near] - wp - wn
-    x = (s - sc[:, None]) / hw[:, None]
+        bp, _dp, wp = step_terms(win.s[near] - win.s_prev[near, None] - bend[near], wn_, foot)
+        bn, _dn, wn = step_terms(win.s[near] - win.s_next[near, None] - bend[near], wn_, foot)
+        shape_[near] = shape_[near] - bp - bn
+        wsum[near] = wsum[near] - wp - wn
     # the lens's falloff multiplies the pattern: levels × (1 + g·x), not levels + g·x (an
     # additive slope would leave a V-shaped misfit that pulls s0 where the falloff is steep)
     # (windows narrower than 4 plane pixels cannot tell the falloff's product term from the
     # step, and take the additive slope: ``mult`` 0)
-    m = mult[:, None]
-    shade = 1.0 + m * g * x
-    pattern = a + b * shape_
-    model = pattern * shade + (1.0 - m) * g * x
-    cols = [-b * d0 * shade, -b * d0 * t * shade, b * wsum * w * shade, shade,
-            shape_ * shade, (m * pattern + 1.0 - m) * x, -b * d0 * t * t * shade]
-    return model, np.stack(cols, axis=1)
+    m, x = win.m, win.x
+    jac = np.empty((p.shape[0], N_PARAMS, x.shape[1]))
+    shade = jac[:, 3]
+    np.multiply(m * g, x, out=shade)
+    shade += 1.0
+    pattern = b * shape_
+    pattern += a
+    model = pattern * shade
+    model += ((1.0 - m) * g) * x
+    np.multiply(-b * d0, shade, out=jac[:, 0])
+    np.multiply(jac[:, 0], win.t, out=jac[:, 1])
+    np.multiply(jac[:, 1], win.t, out=jac[:, 6])
+    np.multiply((b * w) * wsum, shade, out=jac[:, 2])
+    np.multiply(shape_, shade, out=jac[:, 4])
+    pattern *= m
+    pattern += 1.0 - m
+    np.multiply(pattern, x, out=jac[:, 5])
+    return model, jac
 
 
 def size_groups(n_pixels, max_groups: int = 3) -> list[np.ndarray]:
@@ -188,7 +229,9 @@ def _fit_group(p0, s, t, z, wt, sc, hw, foot, s_prev, s_next, free, n_iter, mult
     p = p0.copy()
     n_e = p.shape[0]
     mu = np.full(n_e, 1e-3)
-    model, jac = _model_and_columns(p, s, t, sc, hw, foot, s_prev, s_next, mult)
+    win = _Window(s, t, t * t, (s - sc[:, None]) / hw[:, None], hw, s_prev, s_next,
+                  mult[:, None])
+    model, jac = _model_and_columns(p, win, foot)
     res = (z - model) * wt
     cost = np.einsum("en,en->e", res, res)
     done = np.zeros(n_e, dtype=bool)
@@ -203,8 +246,7 @@ def _fit_group(p0, s, t, z, wt, sc, hw, foot, s_prev, s_next, free, n_iter, mult
 
         dp = _lm_step(take(jac), take(wt), take(res), take(mu), free, take(hw))
         p_new = take(p) + dp
-        m_new, j_new = _model_and_columns(p_new, take(s), take(t), take(sc), take(hw), foot,
-                                          take(s_prev), take(s_next), take(mult))
+        m_new, j_new = _model_and_columns(p_new, win if full else win.take(act), foot)
         r_new = (take(z) - m_new) * take(wt)
         c_new = np.einsum("en,en->e", r_new, r_new)
         c_old = take(cost)
@@ -234,8 +276,7 @@ def _lm_step(jac, wt, res, mu, free, hw):
     ``jac`` is (E, 7, n), as :func:`_model_and_columns` gives it."""
     n_par = len(free)
     eye = np.eye(n_par)
-    jw = jac[:, free]
-    jw *= wt[:, None]
+    jw = (jac if n_par == N_PARAMS else jac[:, free]) * wt[:, None]
     jtj = jw @ jw.transpose(0, 2, 1)
     jtr = (jw @ res[..., None])[..., 0]
     diag = np.einsum("epp->ep", jtj)
