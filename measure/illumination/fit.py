@@ -51,7 +51,12 @@ from measure.illumination.binning import (
     reach,
 )
 from measure.illumination.design import make_design, wall_map
-from measure.illumination.intervals import blur_bias, noise_sd_and_confounding, robust_variance
+from measure.illumination.intervals import (
+    blur_bias,
+    cluster_ids,
+    noise_sd_and_confounding,
+    robust_variance,
+)
 from measure.illumination.profile import (
     CORE_FIELD_DEG,
     MAX_EXTRAPOLATION_DEG,
@@ -231,11 +236,12 @@ def fit_illumination(planes: Sequence, rotations_rad: Sequence[float], camera, *
         s_fit = s.remap_images(used)
         fit, corrected, confounding = _fit_symmetric(s_fit, rot, used, reach_rad, opt, notes)
         t_fit = time.perf_counter() - t0 - t_collect
-        est = _estimates(fit, s_fit, camera, reach_rad, reach_side, ang, edge, opt)
+        clusters = cluster_ids(s_fit, math.radians(opt.wall_cell_deg))
+        est = _estimates(fit, s_fit, camera, reach_rad, reach_side, ang, edge, opt, clusters)
         if est["ang_ex"]:
             notes.append(_extrapolation_note(est, math.degrees(reach_rad), edge))
         halves = _halves(fit, s_fit, est["grid"], reach_rad, reach_side, ang, corrected, opt,
-                         notes)
+                         notes, clusters)
         wall = wall_map(fit.design, fit.beta, s_fit) if corrected else None
     diagnostics = {"n_blocks": [int(n) for n in s.n_blocks], "n_used": int(s.theta.size),
                    "residual_scale": float(fit.scale), "n_params": int(fit.design.n_params),
@@ -337,7 +343,7 @@ def _separable(fit: Fit, reach_deg: float, max_model_sd: float, notes: list[str]
 
 
 def _estimates(fit: Fit, s_fit: Samples, camera, reach_rad: float, reach_side, ang, edge,
-               opt: _Options) -> dict:
+               opt: _Options, clusters: dict | None = None) -> dict:
     """F with its intervals on the grid, at the angles measured and at those continued to
     the field stop (past the reach but inside the stop: the last pixels before it are left
     out only because its blurred edge darkens them, not because the lens sends no light)."""
@@ -358,7 +364,8 @@ def _estimates(fit: Fit, s_fit: Samples, camera, reach_rad: float, reach_side, a
         M_ex, curv = extrapolated_rows(fit.design, fit.beta, reach_rad, np.radians(ang_ex))
         M = np.vstack([M, M_ex])
     f_hat = M @ fit.beta
-    sd = np.sqrt(robust_variance(fit, s_fit, M, wall_cell_rad=math.radians(opt.wall_cell_deg)))
+    sd = np.sqrt(robust_variance(fit, s_fit, M, wall_cell_rad=math.radians(opt.wall_cell_deg),
+                                 clusters=clusters))
     # the image is blurred (PSF ≈ the field stop's measured edge σ): where F bends
     # sharply the blurred falloff differs from F by σ²/2·∇²F; that is added to the σ
     th_bias = np.r_[th_all, np.full(len(ang_ex), reach_rad)]
@@ -388,7 +395,8 @@ def _extrapolation_note(est: dict, reach_deg: float, edge: dict) -> str:
 
 
 def _halves(fit: Fit, s_fit: Samples, grid, reach_rad: float, reach_side, ang,
-            corrected: bool, opt: _Options, notes: list[str]) -> dict:
+            corrected: bool, opt: _Options, notes: list[str],
+            clusters: dict | None = None) -> dict:
     """Left and right halves, each its own falloff (shared wall and gains), with the
     symmetric fit's weights, not reweighted (reweighting moved the halves' falloff by 7e-5
     in log F on the bench session, under the IRLS tolerance)."""
@@ -419,7 +427,7 @@ def _halves(fit: Fit, s_fit: Samples, grid, reach_rad: float, reach_side, ang,
         FL, FR = np.exp(ML @ fit_lr.beta), np.exp(MR @ fit_lr.beta)
         # linearised: δ(F_L − F_R) = F_L·δf_L − F_R·δf_R
         D = FL[:, None] * ML - FR[:, None] * MR
-        sdd = np.sqrt(robust_variance(fit_lr, s_fit, D,
+        sdd = np.sqrt(robust_variance(fit_lr, s_fit, D, clusters=clusters,
                                       wall_cell_rad=math.radians(opt.wall_cell_deg)))
         for k, a in enumerate(a_lr):
             v = float(FL[k] - FR[k])

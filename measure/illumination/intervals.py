@@ -24,47 +24,81 @@ import numpy as np
 from measure.illumination.solve import Fit
 from measure.model import radius, radius_derivative
 
-__all__ = ["SANDWICH_INFLATION", "blur_bias", "noise_sd_and_confounding", "robust_variance"]
+__all__ = ["SANDWICH_INFLATION", "blur_bias", "cluster_ids", "noise_sd_and_confounding",
+           "robust_variance"]
 
 SANDWICH_INFLATION = 1.4
 _PLACE_PX = 0.1            # uncertainty of a sample's radius (sensor px): a systematic σ
 
 
-def _scores(fit: Fit, cluster: np.ndarray, n_c: int):
-    """Sparse (n_c, p) scores A_cᵀ (w r)_c of the clusters: C·diag(w r)·A in one product."""
+def cluster_ids(s, wall_cell_rad: float) -> dict:
+    """The clusters of the two-way covariance: each row's (wall patch, image tile) cluster,
+    and each such cluster's tile and wall patch (shared by every fit of the samples)."""
+    from measure.illumination.solve import _dense_ids
+
+    ip = np.floor(s.psi / wall_cell_rad).astype(np.int64)
+    ie = np.floor(s.elev / wall_cell_rad).astype(np.int64)
+    ie -= ie.min()
+    wall, n_wall = _dense_ids((ip - ip.min()) * (int(ie.max()) + 1) + ie)
+    n_tile = int(s.cluster.max()) + 1
+    both, n_both = _dense_ids(wall * n_tile + s.cluster)
+    first = np.empty(n_both, dtype=np.int64)
+    first[both] = np.arange(both.size)
+    return {"both": both, "n_both": n_both, "of_tile": s.cluster[first],
+            "of_wall": wall[first], "n_tile": n_tile, "n_wall": n_wall}
+
+
+def _cluster_scores(fit: Fit, cl: dict, Z: np.ndarray) -> np.ndarray:
+    """Σ_c (w r)ᵢ Aᵢ·Z over the rows of each (wall, tile) cluster, shape (n_both, m).
+
+    With few columns of Z, A·Z first (one sparse-times-dense product) and a sum per
+    cluster; else the sparse scores C·diag(w r)·A times Z.
+    """
     from scipy import sparse
 
     wr = fit.weights * fit.resid
-    C = sparse.csr_array((wr, (cluster, np.arange(wr.size))), shape=(n_c, wr.size))
-    return C @ fit.normal.B
+    both, n_both = cl["both"], cl["n_both"]
+    if Z.shape[1] <= 8:
+        AZ = fit.normal.B @ Z                                   # shape (N, m)
+        return np.stack([np.bincount(both, wr * AZ[:, j], minlength=n_both)
+                         for j in range(Z.shape[1])], axis=1)
+    C = sparse.csr_array((wr, (both, np.arange(wr.size))), shape=(n_both, wr.size))
+    return np.asarray((C @ fit.normal.B) @ Z)
 
 
-def robust_variance(fit: Fit, s, M: np.ndarray, *, wall_cell_rad: float) -> np.ndarray:
-    """Two-way cluster-robust variance of M·β, shape (m,) (M dense (m, p))."""
+def robust_variance(fit: Fit, s, M: np.ndarray, *, wall_cell_rad: float,
+                    clusters: dict | None = None) -> np.ndarray:
+    """Two-way cluster-robust variance of M·β, shape (m,) (M dense (m, p)).
+
+    Where M has fewer non-zero columns k than rows (the falloff's: a grid of angles), the
+    sandwich is made for those k coefficients and M applied after, so the scores are
+    (clusters × k), not (clusters × m). ``clusters``: :func:`cluster_ids` of ``s``, reused.
+    """
     from scipy import sparse
 
-    Z = fit.solve(np.ascontiguousarray(np.asarray(M).T))     # shape (p, m)
+    M = np.asarray(M, dtype=np.float64)
+    cl = clusters if clusters is not None else cluster_ids(s, wall_cell_rad)
     n, p = fit.resid.size, fit.design.n_params
-    ip = np.floor(s.psi / wall_cell_rad).astype(np.int64)
-    ie = np.floor(s.elev / wall_cell_rad).astype(np.int64)
-    wall = np.unique(ip * 100003 + ie, return_inverse=True)[1]
-    key = wall.astype(np.int64) * (int(s.cluster.max()) + 1) + s.cluster
-    ukey, both = np.unique(key, return_inverse=True)
-    n_both = ukey.size
-    T_both = np.asarray(_scores(fit, both, n_both) @ Z)         # shape (n_both, m)
-    # every (wall, tile) cluster lies in one tile and one wall patch: their scores add up
-    of_tile = ukey % (int(s.cluster.max()) + 1)
-    of_wall = ukey // (int(s.cluster.max()) + 1)
+    cols = np.flatnonzero(np.any(M != 0, axis=0))
+    by_coef = cols.size < M.shape[0]
+    if by_coef:                              # H⁻¹ columns of the coefficients M uses
+        E = np.zeros((p, cols.size))
+        E[cols, np.arange(cols.size)] = 1.0
+        Z, Mc = fit.solve(E), M[:, cols]
+    else:
+        Z = fit.solve(np.ascontiguousarray(M.T))                # shape (p, m)
+    T_both = _cluster_scores(fit, cl, Z)
     out = []
-    for parent in (of_tile, of_wall, None):
-        if parent is None:
-            T, c = T_both, n_both
-        else:
-            c = int(parent.max()) + 1
-            C = sparse.csr_array((np.ones(n_both), (parent, np.arange(n_both))),
-                                 shape=(c, n_both))
+    # every (wall, tile) cluster lies in one tile and one wall patch: their scores add up
+    for parent, c in ((cl["of_tile"], cl["n_tile"]), (cl["of_wall"], cl["n_wall"]),
+                      (None, cl["n_both"])):
+        T = T_both
+        if parent is not None:
+            C = sparse.csr_array((np.ones(cl["n_both"]), (parent, np.arange(cl["n_both"]))),
+                                 shape=(c, cl["n_both"]))
             T = C @ T_both
-        out.append(np.sum(T * T, axis=0) * c / max(c - 1, 1) * (n - 1) / max(n - p, 1))
+        ss = np.einsum("ij,jk,ik->i", Mc, T.T @ T, Mc) if by_coef else np.sum(T * T, axis=0)
+        out.append(ss * c / max(c - 1, 1) * (n - 1) / max(n - p, 1))
     v_tile, v_wall, v_both = out
     v = np.maximum(v_tile + v_wall - v_both, np.maximum(v_tile, v_wall))
     return v * SANDWICH_INFLATION ** 2

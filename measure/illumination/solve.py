@@ -13,10 +13,10 @@ from a sparse-times-sparse product. The rows are put in wall-cell order once; th
 - gains × gains: ``np.bincount``.
 
 On the 28-image bench session (207k rows, 630 unknowns) one H takes 85 ms of CPU
-against 250 ms for the earlier sparse-times-sparse falloff rows (same loaded box). The left/right fit reuses the wall and
-gain blocks of the symmetric fit's last H (same rows, same weights). H is factorised
-densely (Cholesky, one BLAS thread), and the same factor gives the covariance for the
-intervals (:mod:`.intervals`).
+against 250 ms for the earlier sparse-times-sparse falloff rows (same loaded box). The
+left/right fit reuses the wall and gain blocks of the symmetric fit's last H (same rows,
+same weights). H is factorised densely (Cholesky, one BLAS thread), and the same factor
+gives the covariance for the intervals (:mod:`.intervals`).
 """
 
 from __future__ import annotations
@@ -47,31 +47,29 @@ class _Grouped:
     """Σ over each group's rows of x_rowᵀ·y_row, for rows whose columns are the group's.
 
     ``X`` (N, a) holds the rows' values in the columns ``x_cols`` (N, a); the rows with one
-    ``key`` share those columns (and the columns of any ``y`` multiplied later). The
-    values sit once in a sparse (N × groups·a) matrix G, so each product with a dense
-    ``y`` (N, b) is one sparse-times-dense call, Gᵀ·y.
+    ``key`` share those columns and the columns ``y_cols`` (N, b) of the ``y`` multiplied
+    later. The values sit once in a sparse (N × groups·a) matrix G, so each product with
+    a dense ``y`` is one sparse-times-dense call, Gᵀ·y, scattered to (x_col, y_col) of a
+    flat array whose rows are ``n_cols`` long.
     """
 
-    def __init__(self, key: np.ndarray, X: np.ndarray, x_cols: np.ndarray):
+    def __init__(self, key: np.ndarray, X: np.ndarray, x_cols: np.ndarray,
+                 y_cols: np.ndarray, n_cols: int):
         from scipy import sparse
 
         n, a = X.shape
         gid, n_g = _dense_ids(key)
-        cols = (gid[:, None] * a + np.arange(a, dtype=np.int64)[None, :]).astype(np.int32)
+        cols = gid.astype(np.int32)[:, None] * np.int32(a) + np.arange(a, dtype=np.int32)
         self.G = sparse.csr_array((np.ascontiguousarray(X, dtype=np.float64).ravel(),
                                    cols.ravel(), np.arange(n + 1, dtype=np.int32) * a),
                                   shape=(n, n_g * a))
-        self.first = np.empty(n_g, dtype=np.int64)     # one row of each group
-        self.first[gid] = np.arange(n)
-        self.x_cols = x_cols[self.first]                # shape (n_groups, a)
+        first = np.empty(n_g, dtype=np.int64)          # one row of each group
+        first[gid] = np.arange(n)
+        self.idx = (x_cols[first][:, :, None] * n_cols + y_cols[first][:, None, :]).ravel()
 
-    def scatter(self, y: np.ndarray, y_cols: np.ndarray, n_cols: int, size: int):
-        """The groups' blocks Σ xᵀy added up at (x_col, y_col) of a flat (size,) array whose
-        rows are ``n_cols`` long; ``y`` (N, b), ``y_cols`` (N, b) the columns of y."""
-        blocks = self.G.T @ y                   # shape (n_groups·a, b)
-        yc = y_cols[self.first]                 # shape (n_groups, b)
-        idx = self.x_cols[:, :, None] * n_cols + yc[:, None, :]
-        return np.bincount(idx.ravel(), blocks.ravel(), minlength=size)
+    def scatter(self, y: np.ndarray, size: int) -> np.ndarray:
+        """Σ xᵀy of every group, added up in a flat array of ``size`` (``y`` shape (N, b))."""
+        return np.bincount(self.idx, (self.G.T @ y).ravel(), minlength=size)
 
 
 class Normal:
@@ -89,101 +87,115 @@ class Normal:
     """
 
     def __init__(self, rows: Rows, design: Design, reuse: Normal | None = None):
-        from scipy import sparse
-
         self.rows, self.p = rows, design.n_params
-        n = rows.f_col.shape[0]
         self.n_f, self.off_w, self.off_g = design.n_f, design.n_f, design.n_f + design.n_wcols
         self.n_g = design.n_g
         self.has_wall = rows.w_col is not None
-        # the rows as one sparse matrix (for A·β, Aᵀ·v and the scores of the intervals)
-        m = 5 + (16 if self.has_wall else 0)
-        col, val = np.empty((n, m), dtype=np.int32), np.empty((n, m))
-        col[:, :4], val[:, :4] = rows.f_col, rows.f_val
-        if self.has_wall:
-            col[:, 4:20], val[:, 4:20] = rows.w_col, rows.w_val
-        col[:, -1], val[:, -1] = rows.g_col, rows.g_val
-        self.B = sparse.csr_array((val.ravel(), col.ravel(),
-                                   np.arange(n + 1, dtype=np.int32) * m), shape=(n, self.p))
+        self.B = _row_matrix(rows, self.p, self.has_wall)
         self._lower = None
         if reuse is not None and self.has_wall == reuse.has_wall and reuse.n_g == self.n_g:
             self.order, self._wall = reuse.order, reuse._wall
             self._lower = reuse._lower
         else:
+            n = rows.f_col.shape[0]
             self.order = (np.argsort(rows.cell, kind="stable") if self.has_wall
                           else np.arange(n))
             self._wall = self._wall_groups(design) if self.has_wall else None
-        self._falloff = self._falloff_groups(design)
+        self._falloff = self._falloff_groups()
 
     def _sorted(self, a: np.ndarray) -> np.ndarray:
         return np.ascontiguousarray(a[self.order])
 
     def _wall_groups(self, design: Design) -> dict:
-        """Cells (their row ranges in cell order) and the wall × gain groups."""
+        """The rows' wall parts in cell order, the cells' row ranges and the wall × gain
+        groups."""
         r, n = self.rows, self.rows.f_col.shape[0]
         cell = r.cell[self.order]
         starts = np.r_[0, np.flatnonzero(np.diff(cell)) + 1, n]
-        wl = r.w_col - self.off_w                                 # (N, 16), block columns
-        cc = wl[self.order[starts[:-1]]]                          # (n_cells, 16)
+        wl = self._sorted(r.w_col) - self.off_w                  # (N, 16), block columns
+        cc = wl[starts[:-1]]                                      # (n_cells, 16)
         n_w = design.n_w
-        g = r.g_col - self.off_w                                  # gains after the wall
-        return {"starts": starts, "w_val": self._sorted(r.w_val), "g_col": g,
+        q = n_w + self.n_g
+        g = self._sorted(r.g_col) - self.off_w                    # gains after the wall
+        w_val = self._sorted(r.w_val)
+        return {"starts": starts, "w_val": w_val, "w_col": wl, "cell": cell,
                 "cell_idx": (cc[:, :, None] * n_w + cc[:, None, :]).ravel(),
-                "wg": _Grouped(r.cell * self.n_g + (g - n_w), r.w_val, wl)}
+                "wg": _Grouped(cell * self.n_g + (g - n_w), w_val, wl, g[:, None], q)}
 
-    def _falloff_groups(self, design: Design) -> dict:
-        """Groups of rows sharing their falloff span (and wall cell, image)."""
-        r = self.rows
-        fc, fv = r.f_col, r.f_val
+    def _falloff_groups(self) -> dict:
+        """The rows' falloff parts in cell order, grouped by falloff span (and wall cell,
+        image)."""
+        r, p = self.rows, self.p
+        fc, fv = self._sorted(r.f_col), self._sorted(r.f_val)
         span = fc[:, 3]                       # the last column: one per span (and half)
-        g = r.g_col - self.off_g
-        out = {"ff": _Grouped(span, fv, fc), "fg": _Grouped(span * max(self.n_g, 1) + g, fv, fc),
-               "g_local": g}
+        gc = self._sorted(r.g_col)
+        g = gc - self.off_g
+        out = {"f_val": fv, "g_val": self._sorted(r.g_val), "g_local": g,
+               "ff": _Grouped(span, fv, fc, fc, p),
+               "fg": _Grouped(span * max(self.n_g, 1) + g, fv, fc, gc[:, None], p)}
         if self.has_wall:
-            out["fw"] = _Grouped(r.cell * (int(span.max()) + 1) + span, fv, fc)
+            cell, wc = self._wall["cell"], self._wall["w_col"] + self.off_w
+            out["fw"] = _Grouped(cell * (int(span.max()) + 1) + span, fv, fc, wc, p)
         return out
 
     def matrix(self, w: np.ndarray) -> np.ndarray:
         """AᵀWA, dense (p, p), for row weights ``w`` (N,)."""
-        p, fg, r = self.p, self._falloff, self.rows
-        yg = (w * r.g_val)[:, None]
-        flat = fg["ff"].scatter(r.f_val * w[:, None], r.f_col, p, p * p)
-        off = fg["fg"].scatter(yg, r.g_col[:, None], p, p * p)
+        p, fg = self.p, self._falloff
+        ws = w[self.order]
+        yg = (ws * fg["g_val"])[:, None]
+        flat = fg["ff"].scatter(fg["f_val"] * ws[:, None], p * p)
+        off = fg["fg"].scatter(yg, p * p)
+        yw = None
         if self.has_wall:
-            off += fg["fw"].scatter(r.w_val * w[:, None], r.w_col, p, p * p)
+            yw = self._wall["w_val"] * ws[:, None]
+            off += fg["fw"].scatter(yw, p * p)
         H = flat.reshape(p, p)
         # the products above are f × (f, w, g) only; the f × (w, g) part is mirrored
         O = off.reshape(p, p)
         H += O + O.T
-        H[self.off_w:, self.off_w:] = self._lower_block(w, yg)
+        H[self.off_w:, self.off_w:] = self._lower_block(w, yg, yw)
         return H
 
-    def _lower_block(self, w: np.ndarray, yg: np.ndarray) -> np.ndarray:
-        """The wall and gain rows and columns of AᵀWA (the last one kept for a reuse)."""
+    def _lower_block(self, w: np.ndarray, yg: np.ndarray, yw) -> np.ndarray:
+        """The wall and gain rows and columns of AᵀWA (the last one kept for a reuse);
+        ``yg``, ``yw``: the gain and wall values times the weights, in cell order."""
         if self._lower is not None and np.array_equal(self._lower[0], w):
             return self._lower[1]
         n_w = self.off_g - self.off_w
         q = n_w + self.n_g
         L = np.zeros((q, q))
         if self.n_g:
-            gg = np.bincount(self._falloff["g_local"], yg[:, 0] * self.rows.g_val,
+            gg = np.bincount(self._falloff["g_local"], yg[:, 0] * self._falloff["g_val"],
                              minlength=self.n_g)
             L[n_w:, n_w:] = np.diag(gg)
         if self.has_wall:
             wd = self._wall
-            vs = wd["w_val"] * np.sqrt(w[self.order])[:, None]
-            st = wd["starts"]
+            v, st = wd["w_val"], wd["starts"]
             blocks = np.empty((st.size - 1, 16, 16))
             for k in range(st.size - 1):
-                b = vs[st[k]:st[k + 1]]
-                np.matmul(b.T, b, out=blocks[k])
+                np.matmul(v[st[k]:st[k + 1]].T, yw[st[k]:st[k + 1]], out=blocks[k])
             L[:n_w, :n_w] = np.bincount(wd["cell_idx"], blocks.ravel(),
                                         minlength=n_w * n_w).reshape(n_w, n_w)
             if self.n_g:
-                wg = wd["wg"].scatter(yg, wd["g_col"][:, None], q, q * q).reshape(q, q)
+                wg = wd["wg"].scatter(yg, q * q).reshape(q, q)
                 L += wg + wg.T
         self._lower = (w.copy(), L)
         return L
+
+
+def _row_matrix(rows: Rows, p: int, has_wall: bool):
+    """The rows as one sparse (N, p) matrix, for A·β, Aᵀ·v and the intervals' scores."""
+    from scipy import sparse
+
+    n = rows.f_col.shape[0]
+    m = 5 + (16 if has_wall else 0)
+    col, val = np.empty((n, m), dtype=np.int32), np.empty((n, m))
+    col[:, :4], val[:, :4] = rows.f_col, rows.f_val
+    if has_wall:
+        col[:, 4:20], val[:, 4:20] = rows.w_col, rows.w_val
+    col[:, -1], val[:, -1] = rows.g_col, rows.g_val
+    return sparse.csr_array((val.ravel(), col.ravel(), np.arange(n + 1, dtype=np.int32) * m),
+                            shape=(n, p))
 
 
 @dataclass(frozen=True)
