@@ -18,9 +18,11 @@ from __future__ import annotations
 
 import dataclasses
 import datetime as _dt
+import importlib
 import math
 import os
 import sys
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -107,6 +109,7 @@ def _response_stage(ctx) -> tuple[str, Any, dict | None]:
     """(status, ResponseCurve or None, results block or None)."""
     from measure import response as resp
 
+    ctx.warm.wait("response")
     s = ctx.session
     shots = [*s.mapping, *s.illumination]
     needs = any(not is_raw(x.path) for x in shots)
@@ -117,7 +120,7 @@ def _response_stage(ctx) -> tuple[str, Any, dict | None]:
                             [b.exposure_s for b in s.bracket])
         hit, check = ctx.cache.load("linearity", key)
         if not hit:
-            imgs = ctx.images.load(s.bracket, ("green",), label="bracket")
+            imgs = _images(ctx, s.bracket, ("green",), "bracket")
             planes = [im.planes["green"] for im in imgs]
             check = resp.check_linearity([p.data for p in planes],
                                          [im.exposure_s for im in imgs],
@@ -172,7 +175,7 @@ def _response_stage(ctx) -> tuple[str, Any, dict | None]:
 def _solve_bracket(ctx, bracket, method):
     from measure import response as resp
 
-    imgs = ctx.images.load(bracket, ("green", "red", "blue"), label="bracket")
+    imgs = _images(ctx, bracket, ("green", "red", "blue"), "bracket")
     frames = {ch: [im.planes[ch].data for im in imgs] for ch in ("green", "red", "blue")}
     missing = [im.file for im in imgs if im.exposure_s is None]
     if missing:
@@ -230,14 +233,12 @@ MIN_TAPE_HALFHEIGHT = 3.0  # plane pixels across half the tape, at least, for th
 
 
 def _fit_tape(ctx, session, curve) -> MappingOutcome:
+    ctx.warm.wait("mapping")
     from measure.mapping import edges as edg
     from measure.mapping import geometry
-    from measure.mapping import posterior as fit
 
     channels = ("green", "red", "blue")
-    # raw: the green of every site too, from the same decode (used on small frames below)
-    extra = ("green_full",) if any(is_raw(sh.path) for sh in session.mapping) else ()
-    imgs = ctx.images.load(session.mapping, channels + extra, label="mapping")
+    imgs = _images(ctx, session.mapping, _mapping_channels(session), "mapping")
     eopts = ctx.options["knobs"].get("edges", {})
     geos, greens, full_notes = [], [], []
     for im in imgs:
@@ -284,6 +285,9 @@ def _fit_tape(ctx, session, curve) -> MappingOutcome:
     sets = {ch: [found[j, ch] for j in range(len(imgs))] for ch in channels}
     extents = [picture_extent(geo, es) for geo, es in zip(geos, sets["green"], strict=True)]
     p = session.protocol
+    ctx.warm.wait("posterior")
+    from measure.mapping import posterior as fit
+
     post = fit.fit_mapping(
         sets["green"], pixel_pitch_mm=session.pixel_pitch_mm,
         table_radius_mm=p.table_diameter_m * 500.0, square_deg=p.square_deg,
@@ -378,6 +382,8 @@ def _mapping_key(ctx, session) -> str:
 
 def _mapping_stage(ctx) -> tuple[str, MappingOutcome | None]:
     s = ctx.session
+    if not s.mapping:
+        _await_early(ctx)
     if s.mapping:
         key = _mapping_key(ctx, s)
         hit, out = ctx.cache.load("mapping", key)
@@ -471,7 +477,8 @@ def _reused_mapping(ctx, src: Path) -> tuple[str, MappingOutcome]:
     other = load_session(src)
     if not other.mapping:
         raise StageError(f"session.toml: reuse.mapping = {src} has no [[mapping]] images")
-    sub = _Context(other, ctx.cache, ctx.images, ctx.options, ctx.progress)
+    sub = _Context(other, ctx.cache, ctx.images, ctx.options, ctx.progress, warm=ctx.warm,
+                   early=ctx.early)
     sub.response, sub.response_key = ctx.response, ctx.response_key
     if any(not is_raw(sh.path) for sh in other.mapping) and ctx.response is None:
         _, curve, _ = _response_stage(sub)
@@ -496,6 +503,7 @@ def _wall_loader(ctx, shot):
 def _illumination_stage(ctx) -> tuple[str, Any]:
     from measure import illumination as ill
 
+    ctx.warm.wait("illumination")
     s = ctx.session
     if not s.illumination:
         return "skipped: no illumination images", None
@@ -541,6 +549,8 @@ class _Context:
     mapping: MappingOutcome | None = None
     figure_pool: Any = None
     figure_memo: dict | None = None
+    warm: _Warmup = field(default_factory=lambda: _Warmup(()))
+    early: dict = field(default_factory=dict)   # label → (shots, channels, Future)
 
     def prefetch_figures(self, results: dict) -> None:
         """Submit the response and mapping figures to the pool now (see
@@ -550,6 +560,7 @@ class _Context:
             return
         from measure import report
 
+        self.warm.wait("report")
         inputs = report.inputs_from_run(session=self.session, response=self.response,
                                         mapping=self.mapping, images=self.images)
         self.figure_memo = report.prefetch_figures(results, inputs, self.figure_pool)
@@ -564,7 +575,11 @@ class _Context:
         """
         if self.figure_pool is not None:
             return
-        from measure.report.page import figure_pool
+        with self.warm.gate:  # never fork while another thread is inside an import
+            self._start_figure_pool()
+
+    def _start_figure_pool(self) -> None:
+        from measure.report.pool import figure_pool
 
         try:
             n = int(os.environ.get("MEASURE_FIGURE_WORKERS", "0") or 0) or None
@@ -584,6 +599,134 @@ class _Context:
             self.figure_pool = False
             return
         self.figure_pool = pool
+
+
+# --------------------------------------------------------------------------- start-up
+
+#: the modules each part of a run imports, in the order a tape session needs them
+_STAGE_MODULES = {
+    "decode": ("measure.ingest.decode",),
+    "response": ("measure.response.solve",),
+    "mapping": ("measure.mapping.geometry", "measure.mapping.edges"),
+    "posterior": ("measure.mapping.posterior",),
+    "illumination": ("measure.illumination.fit",),
+    "report": ("measure.report.page", "measure.report.inputs", "measure.export.section"),
+}
+
+
+class _Warmup:
+    """The heavy modules the later stages need, imported in a background thread while the
+    first pictures decode (the decoders release the GIL), so the stages do not wait on them.
+
+    Each group (``_STAGE_MODULES``) sets its event once imported; a stage calls
+    :meth:`wait` for its group before it imports from it, so two threads never import the
+    same module at once (a cycle between two imports would hand one of them a half-made
+    module). :attr:`gate` is held during each import: a fork (the figure workers) takes
+    it, so no child inherits a module lock held by this thread. An import that fails here
+    is left to the stage, which imports it again and reports its error as before. The
+    report's group also looks the camera up in lensfun's database (the Exports section).
+    """
+
+    def __init__(self, groups, camera_model: str | None = None):
+        self.gate = threading.Lock()
+        self.groups = tuple(groups)
+        self.cpu_s: dict[str, float] = {}
+        self._done = {g: threading.Event() for g in self.groups}
+        self._camera = camera_model
+        self._thread = threading.Thread(target=self._run, name="measure-warmup", daemon=True)
+
+    @classmethod
+    def for_session(cls, s) -> _Warmup:
+        """Started on the groups the session's stages use."""
+        wanted = {"decode": True, "response": bool(s.bracket or s.reuse_response),
+                  "mapping": bool(s.mapping), "posterior": bool(s.mapping),
+                  "illumination": bool(s.illumination), "report": True}
+        warm = cls([g for g in _STAGE_MODULES if wanted[g]], s.camera_model)
+        warm._thread.start()
+        return warm
+
+    def _run(self) -> None:
+        for group in self.groups:
+            t0 = time.thread_time()
+            try:
+                for name in _STAGE_MODULES[group]:
+                    with self.gate:
+                        importlib.import_module(name)
+                if group == "report" and self._camera:
+                    with self.gate:
+                        from measure.export.lensfun import known_camera
+
+                        known_camera(self._camera)
+            except Exception:  # the stage imports it again and says why
+                pass
+            finally:
+                self.cpu_s[group] = time.thread_time() - t0
+                self._done[group].set()
+
+    def wait(self, group: str) -> None:
+        """Block until ``group`` is imported (at once when it is not being imported)."""
+        done = self._done.get(group)
+        if done is not None:
+            done.wait()
+
+
+def _will_compute(ctx, stage: str) -> bool:
+    """True when ``stage`` certainly computes: no cache, or no entry of it at all (the
+    cache keeps one entry per stage)."""
+    return not ctx.cache.enabled or not any(ctx.cache.folder.glob(f"{stage}-*.pkl"))
+
+
+def _computes_any(ctx) -> bool:
+    """True when one of the session's fitting stages certainly computes (see above)."""
+    s = ctx.session
+    parts = {"response": s.bracket, "mapping": s.mapping, "illumination": s.illumination,
+             "board": getattr(s, "board", ()), "points": getattr(s, "points", ())}
+    return any(_will_compute(ctx, st) for st, shots in parts.items() if shots)
+
+
+def _mapping_channels(session) -> tuple[str, ...]:
+    """The planes the tape fit decodes: raw pictures add the green of every site."""
+    extra = ("green_full",) if any(is_raw(sh.path) for sh in session.mapping) else ()
+    return ("green", "red", "blue", *extra)
+
+
+def _start_early_decode(ctx) -> None:
+    """Decode now, in one background thread (each decode on the store's threads), the
+    pictures of the first stages that will compute: the bracket, then the tape pictures.
+
+    They decode while the stages' modules import; a stage takes them with :func:`_images`.
+    The store is never used from two threads at once: anything else waits for these first
+    (:func:`_await_early`)."""
+    s = ctx.session
+    todo = []
+    if s.bracket and _will_compute(ctx, "linearity" if all(is_raw(b.path) for b in s.bracket)
+                                   else "response"):
+        raw = all(is_raw(b.path) for b in s.bracket)
+        todo.append(("bracket", s.bracket, ("green",) if raw else ("green", "red", "blue")))
+    if s.mapping and _will_compute(ctx, "mapping"):
+        todo.append(("mapping", s.mapping, _mapping_channels(s)))
+    if not todo:
+        return
+    pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="measure-decode")
+    for label, shots, channels in todo:
+        ctx.early[label] = (tuple(shots), channels,
+                            pool.submit(ctx.images.load, shots, channels, label=label))
+    pool.shutdown(wait=False)
+
+
+def _images(ctx, shots, channels: tuple[str, ...], label: str) -> list:
+    """``ctx.images.load(shots, channels)``, taken from the early decode where it has them."""
+    early = ctx.early.pop(label, None)
+    if early is not None and early[0] == tuple(shots) and early[1] == channels:
+        return early[2].result()
+    _await_early(ctx)
+    return ctx.images.load(shots, channels, label=label)
+
+
+def _await_early(ctx) -> None:
+    """Wait for the early decodes still running (their errors come with their stage)."""
+    for _, _, fut in list(ctx.early.values()):
+        fut.exception()
 
 
 def default_out_dir(session) -> Path:
@@ -650,11 +793,16 @@ def run(session, out=None, *, use_cache: bool = True, quiet: bool = True,
     if replayed is not None:
         return _replayed(s, out_dir, replayed, t_start)
     since = time.time()
+    if _computes_any(ctx):
+        ctx.warm_figures()  # forked first, while this process has no other thread
+    ctx.warm = _Warmup.for_session(s)
+    _start_early_decode(ctx)
     ledger = _Ledger()
     ledger.attempt("ingest", lambda: _ingest_step(ctx, ledger))
     if ledger.stages.get("ingest", "ran") == "ran":
         ledger.attempt("response", lambda: _response_step(ctx, ledger))
     ledger.attempt("mapping", lambda: _mapping_step(ctx, ledger))
+    _await_early(ctx)
     prof = ledger.attempt("illumination", lambda: _illumination_step(ctx, ledger))
 
     results = _results_document(ctx, ledger)
@@ -867,6 +1015,7 @@ def _write_tables(out_dir: Path, ctx, prof, results) -> None:
 def _render_report(ctx, results, prof, stages, notes) -> str:
     from measure import report
 
+    ctx.warm.wait("report")
     # a board mapping brings its corners (board.csv) for the board figures
     return report.render_report(results, report.inputs_from_run(
         session=ctx.session, response=ctx.response, mapping=ctx.mapping, illumination=prof,
