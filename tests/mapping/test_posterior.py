@@ -413,3 +413,95 @@ def test_type_b_terms_widen_the_intervals_not_the_values(one_image):
         assert (w1 / 3.92) ** 2 == pytest.approx((w0 / 3.92) ** 2 + u ** 2, rel=0.15)
         assert b1[key]["value"] == pytest.approx(b0[key]["value"], abs=0.2 * u)
     assert FIT_IMAGE_SYSTEMATIC[0] > 0 and FIT_IMAGE_SYSTEMATIC[1] > 0
+
+
+def _reference_log_prob(problem, x):
+    """The log-posterior as written before the hot path was reworked: signed_theta of the
+    full azimuths, measure.model.radius and logaddexp of the mixture (no shortcuts)."""
+    from measure.mapping.forward import signed_theta
+    from measure.mapping.likelihood import OUTLIER_FRACTION
+
+    sq = problem.geo.square_rad * (1.0 + (x[:, problem.i_s:problem.i_s + 1]
+                                          if problem.i_s is not None else 0.0))
+    phi = problem.phases(x)[:, problem.img] + sq * problem.k
+    d = (problem.geo.pupil_offset_mm if problem.i_d is None
+         else x[:, problem.i_d:problem.i_d + 1])
+    theta = signed_theta(phi, problem.geo.table_radius_mm, d)
+    h = -np.asarray(radius(theta, 1.0, x[:, :1]))
+    tau2 = np.exp(2 * x[:, -1:]) * problem.sigma ** 2
+    w = problem.p0 / tau2
+    wi = w @ problem.onehot + problem.wp
+    hbar, ybar = ((w * h) @ problem.onehot) / wi, ((w * problem.y) @ problem.onehot) / wi
+    dh, dy = h - hbar[:, problem.img], problem.y - ybar[:, problem.img]
+    shh = np.sum(w * dh * dh, axis=1) + problem.wp * np.sum(hbar * hbar, axis=1)
+    f = (np.sum(w * dh * dy, axis=1) + problem.wp * np.sum(hbar * ybar, axis=1)) / shh
+    r = dy - f[:, None] * dh
+    lin = np.log1p(-OUTLIER_FRACTION) - 0.5 * r * r / tau2 - 0.5 * np.log(2 * np.pi * tau2)
+    ll = np.sum(np.logaddexp(lin, problem.log_out), axis=1)
+    sc = ybar - f[:, None] * hbar
+    ll += -0.5 * problem.wp * np.sum(sc ** 2, axis=1) + 0.5 * problem.n_img * np.log(
+        problem.wp / (2 * np.pi))
+    ll += 0.5 * (1 + problem.n_img) * np.log(2 * np.pi) - 0.5 * (
+        np.log(shh) + np.sum(np.log(wi), axis=1))
+    return ll + problem._log_prior(x)
+
+
+@pytest.mark.parametrize("nuisance", ["exact rig", "pupil and scale sampled", "phases fixed"])
+def test_vectorised_log_prob_equals_the_plain_formula(nuisance):
+    """The hot path (trig of the phases only, sin(αθ)/α, one exp and log per edge) gives
+    the plain formula's log-posterior, α on both branches and near 0."""
+    from measure.mapping.forward import Geometry
+    from measure.mapping.likelihood import EdgeLikelihood, Nuisances
+
+    rng = np.random.default_rng(5)
+    n, n_img = 150, 2
+    img = np.repeat(np.arange(n_img), n // n_img)
+    k = np.tile(np.arange(-37, 38), n_img)
+    geo = Geometry(math.radians(SQUARE_DEG), R_MM, 12.0)
+    y = -radius(np.radians(SQUARE_DEG) * k, 670.0, 0.4) + rng.normal(0, 0.02, n)
+    sig = rng.uniform(0.01, 0.05, n)
+    nuis = (Nuisances((12.0, 3.0), 0.002) if nuisance == "pupil and scale sampled"
+            else Nuisances())
+    fixed = np.array([0.01, -0.02]) if nuisance == "phases fixed" else None
+    p = EdgeLikelihood(y, sig, img, k, (rng.random(n) > 0.05).astype(float),
+                       np.full(n, 0.5), geo, n_img, np.eye(n_img), np.zeros(n_img),
+                       np.zeros(n_img), fixed_phases=fixed, centre_prior_px=10.0,
+                       nuisances=nuis)
+    x = np.zeros((7, p.ndim))
+    x[:, 0] = [0.4, -0.3, 0.0, 1e-9, -1e-7, 0.7, 0.05]
+    if p.n_phase:
+        x[:, 1:1 + p.n_phase] = rng.normal(0, 0.005, (7, p.n_phase))
+    if p.i_d is not None:
+        x[:, p.i_d] = rng.normal(12.0, 2.0, 7)
+    if p.i_s is not None:
+        x[:, p.i_s] = rng.normal(0, 0.002, 7)
+    x[:, -1] = rng.normal(0, 0.3, 7)
+    want = _reference_log_prob(p, x)
+    np.testing.assert_allclose(p.log_prob(x), want, rtol=1e-11, atol=1e-8)
+
+
+def test_laplace_start_finds_a_gaussian_posterior():
+    """The Laplace start of the lateral-colour fits: the mode and covariance of a
+    correlated Gaussian, from one stencil call per Newton step."""
+    from measure.mapping.lateral import laplace_start
+
+    mean = np.array([0.46, -0.2])
+    cov = np.array([[4e-6, 3e-5], [3e-5, 2.5e-3]])
+    icov = np.linalg.inv(cov)
+
+    class Gauss:
+        calls = 0
+
+        def log_prob(self, x):
+            Gauss.calls += 1
+            d = np.atleast_2d(x) - mean
+            return -0.5 * np.einsum("ni,ij,nj->n", d, icov, d)
+
+    x0, c0 = laplace_start(Gauss(), np.array([0.4605, 0.0]), np.diag([1.6e-5, 0.05]))
+    np.testing.assert_allclose(x0, mean, atol=1e-9)
+    np.testing.assert_allclose(c0, cov, rtol=1e-6)
+    assert Gauss.calls == 4
+    # no maximum there (a saddle): the start is returned unchanged
+    icov = np.diag([1.0, -1.0])
+    x1, c1 = laplace_start(Gauss(), np.zeros(2), np.eye(2))
+    assert np.array_equal(x1, np.zeros(2)) and np.array_equal(c1, np.eye(2))
