@@ -207,13 +207,17 @@ def _bin_one(item, k: int, camera, geos: dict, *, r_keep: float | None, bin_px: 
     hb, wb = geo.rmax.shape
     d = data[:hb * b, :wb * b].astype(np.float32, copy=False)
     good = d > 0                                    # NaN compares false
-    good &= d < np.inf
     if valid is not None:
         good &= valid[:hb * b, :wb * b]
     dz = np.where(good, d, np.float32(0))           # good ⇔ dz > 0
+    sums = _block_sums(dz, b)
+    if not np.isfinite(sums).all():                 # +inf pixels (rare): not good either
+        good &= d < np.inf
+        dz = np.where(good, d, np.float32(0))
+        sums = _block_sums(dz, b)
     del d
     nb = _block_counts(good, b)
-    mean = _block_sums(dz, b) / np.maximum(nb, 1)
+    mean = sums / np.maximum(nb, 1)
     full = nb >= 0.9 * b * b
     central = full & np.isfinite(geo.theta) & (geo.theta < np.radians(40.0))
     if not central.any():

@@ -50,22 +50,32 @@ class _Grouped:
     ``key`` share those columns and the columns ``y_cols`` (N, b) of the ``y`` multiplied
     later. The values sit once in a sparse (N × groups·a) matrix G, so each product with
     a dense ``y`` is one sparse-times-dense call, Gᵀ·y, scattered to (x_col, y_col) of a
-    flat array whose rows are ``n_cols`` long.
+    flat array whose rows are ``n_cols`` long (``y_offset`` added to ``y_cols``). With
+    ``order``, G's rows (and those of every ``y``) are the rows in that order.
     """
 
     def __init__(self, key: np.ndarray, X: np.ndarray, x_cols: np.ndarray,
-                 y_cols: np.ndarray, n_cols: int):
+                 y_cols: np.ndarray, n_cols: int, order: np.ndarray | None = None,
+                 y_offset: int = 0):
         from scipy import sparse
 
+        if order is not None:               # G's rows (and y's) in this order of the rows
+            key, X = key[order], X[order]
         n, a = X.shape
         gid, n_g = _dense_ids(key)
-        cols = gid.astype(np.int32)[:, None] * np.int32(a) + np.arange(a, dtype=np.int32)
+        cols = np.empty((n, a), dtype=np.int32)
+        base = gid.astype(np.int32) * np.int32(a)
+        for j in range(a):
+            np.add(base, np.int32(j), out=cols[:, j])
         self.G = sparse.csr_array((np.ascontiguousarray(X, dtype=np.float64).ravel(),
                                    cols.ravel(), np.arange(n + 1, dtype=np.int32) * a),
                                   shape=(n, n_g * a))
         first = np.empty(n_g, dtype=np.int64)          # one row of each group
         first[gid] = np.arange(n)
-        self.idx = (x_cols[first][:, :, None] * n_cols + y_cols[first][:, None, :]).ravel()
+        if order is not None:
+            first = order[first]
+        yc = y_cols[first] + y_offset
+        self.idx = (x_cols[first][:, :, None] * n_cols + yc[:, None, :]).ravel()
 
     def scatter(self, y: np.ndarray, size: int) -> np.ndarray:
         """Σ xᵀy of every group, added up in a flat array of ``size`` (``y`` shape (N, b))."""
@@ -112,60 +122,57 @@ class Normal:
         r, n = self.rows, self.rows.f_col.shape[0]
         cell = r.cell[self.order]
         starts = np.r_[0, np.flatnonzero(np.diff(cell)) + 1, n]
-        wl = self._sorted(r.w_col) - self.off_w                  # (N, 16), block columns
-        cc = wl[starts[:-1]]                                      # (n_cells, 16)
+        wl = r.w_col - self.off_w                                 # (N, 16), block columns
+        cc = wl[self.order[starts[:-1]]]                          # (n_cells, 16)
         n_w = design.n_w
-        q = n_w + self.n_g
-        g = self._sorted(r.g_col) - self.off_w                    # gains after the wall
-        w_val = self._sorted(r.w_val)
-        return {"starts": starts, "w_val": w_val, "w_col": wl, "cell": cell,
+        g = r.g_col - self.off_g                                  # gain of each row
+        return {"starts": starts, "w_val": self._sorted(r.w_val), "w_col": wl,
+                "g_val": self._sorted(r.g_val),
                 "cell_idx": (cc[:, :, None] * n_w + cc[:, None, :]).ravel(),
-                "wg": _Grouped(cell * self.n_g + (g - n_w), w_val, wl, g[:, None], q)}
+                "wg": _Grouped(r.cell * self.n_g + g, r.w_val, wl, g[:, None],
+                               n_w + self.n_g, self.order, y_offset=n_w)}
 
     def _falloff_groups(self) -> dict:
-        """The rows' falloff parts in cell order, grouped by falloff span (and wall cell,
-        image)."""
+        """The rows grouped by falloff span (and wall cell, image): falloff × wall in cell
+        order (as the wall values), the others as the rows come."""
         r, p = self.rows, self.p
-        fc, fv = self._sorted(r.f_col), self._sorted(r.f_val)
+        fc, fv = r.f_col, r.f_val
         span = fc[:, 3]                       # the last column: one per span (and half)
-        gc = self._sorted(r.g_col)
-        g = gc - self.off_g
-        out = {"f_val": fv, "g_val": self._sorted(r.g_val), "g_local": g,
-               "ff": _Grouped(span, fv, fc, fc, p),
-               "fg": _Grouped(span * max(self.n_g, 1) + g, fv, fc, gc[:, None], p)}
+        g = r.g_col - self.off_g
+        out = {"g_local": g, "ff": _Grouped(span, fv, fc, fc, p),
+               "fg": _Grouped(span * max(self.n_g, 1) + g, fv, fc, r.g_col[:, None], p)}
         if self.has_wall:
-            cell, wc = self._wall["cell"], self._wall["w_col"] + self.off_w
-            out["fw"] = _Grouped(cell * (int(span.max()) + 1) + span, fv, fc, wc, p)
+            out["fw"] = _Grouped(r.cell * (int(span.max()) + 1) + span, fv, fc,
+                                 self._wall["w_col"], p, self.order, y_offset=self.off_w)
         return out
 
     def matrix(self, w: np.ndarray) -> np.ndarray:
         """AᵀWA, dense (p, p), for row weights ``w`` (N,)."""
-        p, fg = self.p, self._falloff
-        ws = w[self.order]
-        yg = (ws * fg["g_val"])[:, None]
-        flat = fg["ff"].scatter(fg["f_val"] * ws[:, None], p * p)
-        off = fg["fg"].scatter(yg, p * p)
-        yw = None
-        if self.has_wall:
+        p, fg, r = self.p, self._falloff, self.rows
+        flat = fg["ff"].scatter(r.f_val * w[:, None], p * p)
+        off = fg["fg"].scatter((w * r.g_val)[:, None], p * p)
+        yw = ws = None
+        if self.has_wall:                   # in cell order
+            ws = w[self.order]
             yw = self._wall["w_val"] * ws[:, None]
             off += fg["fw"].scatter(yw, p * p)
         H = flat.reshape(p, p)
         # the products above are f × (f, w, g) only; the f × (w, g) part is mirrored
         O = off.reshape(p, p)
         H += O + O.T
-        H[self.off_w:, self.off_w:] = self._lower_block(w, yg, yw)
+        H[self.off_w:, self.off_w:] = self._lower_block(w, ws, yw)
         return H
 
-    def _lower_block(self, w: np.ndarray, yg: np.ndarray, yw) -> np.ndarray:
+    def _lower_block(self, w: np.ndarray, ws, yw) -> np.ndarray:
         """The wall and gain rows and columns of AᵀWA (the last one kept for a reuse);
-        ``yg``, ``yw``: the gain and wall values times the weights, in cell order."""
+        ``ws``, ``yw``: the weights and the wall values times them, in cell order."""
         if self._lower is not None and np.array_equal(self._lower[0], w):
             return self._lower[1]
         n_w = self.off_g - self.off_w
         q = n_w + self.n_g
         L = np.zeros((q, q))
         if self.n_g:
-            gg = np.bincount(self._falloff["g_local"], yg[:, 0] * self._falloff["g_val"],
+            gg = np.bincount(self._falloff["g_local"], w * self.rows.g_val ** 2,
                              minlength=self.n_g)
             L[n_w:, n_w:] = np.diag(gg)
         if self.has_wall:
@@ -177,7 +184,7 @@ class Normal:
             L[:n_w, :n_w] = np.bincount(wd["cell_idx"], blocks.ravel(),
                                         minlength=n_w * n_w).reshape(n_w, n_w)
             if self.n_g:
-                wg = wd["wg"].scatter(yg, q * q).reshape(q, q)
+                wg = wd["wg"].scatter((ws * wd["g_val"])[:, None], q * q).reshape(q, q)
                 L += wg + wg.T
         self._lower = (w.copy(), L)
         return L

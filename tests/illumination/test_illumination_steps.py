@@ -176,3 +176,20 @@ def test_polar_bins_from_running_sums_equal_the_masked_ones():
         assert np.array_equal(a[0], b[0]) and a[0].sum() > 100
         for u, v in zip(a[1:], b[1:], strict=True):
             np.testing.assert_allclose(u, v, rtol=1e-9, atol=1e-9)
+
+
+def test_infinite_pixels_are_not_good():
+    """+inf pixels are left out of the blocks as invalid ones are (the fallback pass)."""
+    from measure.illumination.binning import _bin_one
+
+    cam, planes = _wall_planes((0,))
+    data = planes[0].data.copy()
+    bad = np.zeros(data.shape, dtype=bool)
+    bad[50:60, 100:140] = True
+    inf = data.copy()
+    inf[bad] = np.inf
+    kw = {"r_keep": None, "bin_px": 16.0, "dark_fraction": 0.1, "zone_deg": 7.0}
+    a = _bin_one(_Plane(inf, None, 0.0, 0.0, 1.0), 0, cam, {}, **kw)
+    b = _bin_one(_Plane(data, ~bad, 0.0, 0.0, 1.0), 0, cam, {}, **kw)
+    assert np.array_equal(a.n, b.n) and np.array_equal(a.nbad, b.nbad)
+    np.testing.assert_array_equal(a.mean, b.mean)
