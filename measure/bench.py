@@ -300,6 +300,27 @@ def process_figures(sdir: Path, work: Path, tree: Path | None, tag: str) -> dict
             "results": ip.get("results")}
 
 
+#: rounds of :func:`process_figures` per tree, the trees alternating within each round
+PROCESS_ROUNDS = 2
+
+
+def alternated_process_figures(sdir: Path, work: Path, trees: dict,
+                               rounds: int = PROCESS_ROUNDS) -> dict[str, dict]:
+    """:func:`process_figures` for every tree, ``rounds`` times with the trees taking turns
+    (so a shared machine's load falls on both alike); per tree, the round whose fresh cold
+    run was fastest (each round's figures kept together, ratios to the floors measured
+    beside them). ``rounds_cold_s`` lists every round's cold process, wall seconds."""
+    runs: dict[str, list[dict]] = {name: [] for name in trees}
+    for _ in range(rounds):
+        for name, tree in trees.items():
+            runs[name].append(process_figures(sdir, work, tree, name.replace(" ", "-")))
+    best = {}
+    for name, rs in runs.items():
+        best[name] = dict(min(rs, key=lambda f: f["process_cold_s"]),
+                          rounds_cold_s=[f["process_cold_s"] for f in rs])
+    return best
+
+
 def _shares(stages: dict) -> str:
     total = stages.get("total") or sum(v for k, v in stages.items() if k != "total") or math.nan
     return ", ".join(f"{k} {v:.2f} s ({100 * v / total:.0f} %)" for k, v in stages.items()
@@ -308,7 +329,8 @@ def _shares(stages: dict) -> str:
 
 def print_process_figures(figs: dict[str, dict]) -> None:
     """The cold run against both decode floors, and the cached re-run, per tree."""
-    print("\n== cold run against its decode floor (fresh processes; wall seconds)")
+    print("\n== cold run against its decode floor (fresh processes; wall seconds; per tree "
+          "the fastest of the alternated rounds)")
     names = list(figs)
     print(f"  {'':<34}" + "".join(f"{n:>16}" for n in names))
 
@@ -329,6 +351,8 @@ def print_process_figures(figs: dict[str, dict]) -> None:
     row("  = % of the cold process",
         lambda f: f"{100 * f['process_cached_s'] / f['process_cold_s']:.1f} %")
     row("peak memory, cold process", lambda f: f"{f['process_peak_rss_mb']:.0f} MB")
+    row("cold process, every round", lambda f: " ".join(
+        f"{x:.1f}" for x in f.get("rounds_cold_s", [f["process_cold_s"]])) + " s")
     for n in names:
         print(f"  stages [{n}], cold process: {_shares(figs[n]['process_stages_s'])}")
         print(f"  stages [{n}], in-process:   {_shares(figs[n]['in_process_stages_s'])}")
@@ -603,8 +627,7 @@ def run_from_args(args) -> int:
                    "peak_rss_figure_worker_mb": rss_child, "errors": err,
                    "stages_cold": cold.timings_s, "n_images": n_images, "sweeps": {}}
 
-        figs = {name: process_figures(sdir, work, tree, name.replace(" ", "-"))
-                for name, tree in trees.items()}
+        figs = alternated_process_figures(sdir, work, trees)
         print_process_figures(figs)
         for name, f in figs.items():
             if f.get("results"):
