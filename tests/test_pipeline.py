@@ -226,3 +226,42 @@ def test_run_inside_a_daemonic_pool_worker_draws_figures_in_turn(session_dir, tm
         code, report = pool.apply(_run_in_daemon, ((session_dir, tmp_path / "out"),))
     assert code == 0 and report == "ran"
     assert (tmp_path / "out" / "report.html").read_text().count("<figure") >= 5
+
+
+# --------------------------------------------------------------------------- start-up
+
+
+def test_warmup_imports_every_group_the_session_uses():
+    from measure.session import load_session
+
+    s = load_session(Path(__file__).resolve().parents[1] / "sample_data" / "nikon-8mm-f5.6")
+    warm = pipeline._Warmup.for_session(s)
+    for group in warm.groups:
+        warm.wait(group)
+    assert set(warm.groups) == set(pipeline._STAGE_MODULES)
+    assert set(warm.cpu_s) == set(warm.groups)
+    for names in pipeline._STAGE_MODULES.values():
+        assert all(n in sys.modules for n in names)
+    warm.wait("not a group")  # returns at once
+
+
+def test_early_decode_serves_the_stages_the_same_images(tmp_path):
+    from measure.cache import StageCache
+    from measure.session import load_session
+    from measure.store import ImageStore
+
+    s = load_session(Path(__file__).resolve().parents[1] / "sample_data" / "nikon-8mm-f5.6")
+    ctx = pipeline._Context(s, StageCache(tmp_path / ".cache", enabled=False), ImageStore(),
+                            {"knobs": {}})
+    pipeline._start_early_decode(ctx)
+    assert set(ctx.early) == {"bracket", "mapping"}
+    channels = pipeline._mapping_channels(s)
+    got = pipeline._images(ctx, s.mapping, channels, "mapping")   # waits for its decode
+    assert "mapping" not in ctx.early
+    want = ImageStore().load(s.mapping, channels, label="mapping")
+    for a, b in zip(got, want, strict=True):
+        assert a.sha256 == b.sha256 and set(a.planes) == set(b.planes)
+        assert all((a.planes[c].data == b.planes[c].data).all() for c in channels)
+    # asked again (or for fewer planes), the store serves what it holds: nothing decoded twice
+    assert pipeline._images(ctx, s.mapping, ("green",), "mapping")[0] is got[0]
+    pipeline._await_early(ctx)
