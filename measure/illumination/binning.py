@@ -52,7 +52,7 @@ class Samples:
         """The rows where ``m`` holds (clusters renumbered)."""
         return Samples(self.log_value[m], self.theta[m], self.psi[m], self.elev[m],
                        self.left[m], self.image[m],
-                       np.unique(self.cluster[m], return_inverse=True)[1], self.n_blocks,
+                       _renumbered(self.cluster[m]), self.n_blocks,
                        self.weight[m])
 
     def remap_images(self, used: np.ndarray) -> Samples:
@@ -61,6 +61,15 @@ class Samples:
         pos[used] = np.arange(used.size)
         return Samples(self.log_value, self.theta, self.psi, self.elev, self.left,
                        pos[self.image], self.cluster, self.n_blocks, self.weight)
+
+
+def _renumbered(key: np.ndarray) -> np.ndarray:
+    """Non-negative integer keys as 0 … n − 1 in key order (``np.unique``'s inverse,
+    by one ``bincount`` instead of a sort)."""
+    if key.size == 0:
+        return key.astype(np.int64)
+    present = np.bincount(key) > 0
+    return (np.cumsum(present) - 1)[key]
 
 
 def camera_theta(camera, r_px):
@@ -543,7 +552,7 @@ def bin_pictures(planes, rotations_rad, camera, *, bin_px: float, band_rad: floa
 
     per_image = _map(rows_of, list(range(len(imgs))))
     cat = [np.concatenate([cols[c] for cols, _ in per_image]) for c in range(8)]
-    cluster = np.unique(cat[6].astype(np.int64), return_inverse=True)[1]
+    cluster = _renumbered(cat[6].astype(np.int64))
     samples = Samples(log_value=cat[0], theta=cat[1], psi=cat[2], elev=cat[3],
                       left=cat[4].astype(bool), image=cat[5].astype(np.int64),
                       cluster=cluster, n_blocks=np.array([n for _, n in per_image]),

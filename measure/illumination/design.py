@@ -127,7 +127,8 @@ class Rows:
     """The non-zeros of the design's rows: f (N, 4), w (N, 16; None without a wall), γ (N,).
 
     ``cell`` is each row's wall cell (ψ interval × e interval: the rows of one cell share
-    their 16 wall columns), −1 without a wall.
+    their 16 wall columns), −1 without a wall. ``f_basis`` is ``bspline_rows(θ, t_f)``,
+    from which the f part was made (another design with the same knots reuses it).
     """
 
     f_col: np.ndarray
@@ -137,6 +138,7 @@ class Rows:
     cell: np.ndarray
     g_col: np.ndarray
     g_val: np.ndarray
+    f_basis: tuple | None = None
 
     def dot(self, beta: np.ndarray) -> np.ndarray:
         """A·β, shape (N,)."""
@@ -188,9 +190,11 @@ class Design:
     def n_params(self) -> int:
         return self.n_f + self.n_wcols + self.n_g
 
-    def f_rows(self, theta: np.ndarray, side: np.ndarray | None = None):
-        """Columns and values of the f part for field angles (side 0 left / 1 right)."""
-        idx, val = bspline_rows(theta, self.t_f)
+    def f_rows(self, theta: np.ndarray, side: np.ndarray | None = None,
+               basis: tuple | None = None):
+        """Columns and values of the f part for field angles (side 0 left / 1 right);
+        ``basis``: ``bspline_rows(theta, t_f)`` already computed, reused."""
+        idx, val = basis if basis is not None else bspline_rows(theta, self.t_f)
         pos = np.full(self.n_fb, -1, dtype=np.int64)
         pos[self.f_free] = np.arange(len(self.f_free))
         col = pos[idx]
@@ -218,11 +222,13 @@ class Design:
         vw = (vp[:, None, :] * ve[None, :, :]).reshape(16, -1).T
         return cell[:, None] + offsets[None, :], np.ascontiguousarray(vw), cell
 
-    def rows(self, s, wall: tuple | None = None) -> Rows:
+    def rows(self, s, wall: tuple | None = None, f_basis: tuple | None = None) -> Rows:
         """The rows of the samples ``s`` (``wall``: :meth:`wall_rows` already computed for
-        the same wall knots, reused)."""
+        the same wall knots, ``f_basis``: ``bspline_rows(s.theta, t_f)``, both reused)."""
         side = (~s.left).astype(np.int64)
-        cf, vf = self.f_rows(s.theta, side)
+        if f_basis is None:
+            f_basis = bspline_rows(s.theta, self.t_f)
+        cf, vf = self.f_rows(s.theta, side, f_basis)
         off = self.n_f
         if self.has_wall:
             cw, vw, cell = wall if wall is not None else self.wall_rows(s.psi, s.elev)
@@ -235,7 +241,7 @@ class Design:
             cell = np.full(s.theta.size, -1, dtype=np.int64)
             g = s.image
             gv = np.ones(s.theta.size)
-        return Rows(cf, vf, cw, vw, cell, np.maximum(g, 0) + off, gv)
+        return Rows(cf, vf, cw, vw, cell, np.maximum(g, 0) + off, gv, f_basis)
 
     def penalty(self, lam_f: float, lam_w: float) -> np.ndarray:
         """The second-difference penalty, dense (n_params, n_params)."""

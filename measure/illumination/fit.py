@@ -414,9 +414,10 @@ def _halves(fit: Fit, s_fit: Samples, grid, reach_rad: float, reach_side, ang,
     if corrected:
         r = fit.rows
         wall = (r.w_col - fit.design.n_f, r.w_val, r.cell)
+    basis = fit.rows.f_basis if np.array_equal(d_lr.t_f, fit.design.t_f) else None
     fit_lr = irls(s_fit, d_lr, lam_f=opt.smooth_falloff, lam_w=opt.smooth_wall, n_iter=0,
                   init_weights=fit.weights, init_scale=fit.scale, wall=wall,
-                  reuse=fit.normal)
+                  reuse=fit.normal, f_basis=basis)
     for side, arr in ((0, left), (1, right)):
         ok = grid <= reach_side[side] + 1e-12
         arr[ok] = np.exp(d_lr.f_matrix(grid[ok], side) @ fit_lr.beta)

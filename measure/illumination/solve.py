@@ -240,7 +240,7 @@ def factor(H: np.ndarray):
 def irls(s, design: Design, *, lam_f: float, lam_w: float, n_iter: int = 3,
          init_weights: np.ndarray | None = None, init_scale: float = 0.01,
          tol_f: float = 1e-4, wall: tuple | None = None,
-         reuse: Normal | None = None) -> Fit:
+         reuse: Normal | None = None, f_basis: tuple | None = None) -> Fit:
     """Robust (Huber, then Cauchy) iteratively reweighted penalised least squares.
 
     Stops early once a Cauchy-weighted solve moves the falloff coefficients (log F) by
@@ -261,8 +261,10 @@ def irls(s, design: Design, *, lam_f: float, lam_w: float, n_iter: int = 3,
     reuse : Normal, optional
         The normal equations of another fit of the same samples with the same wall and
         gains (see :class:`Normal`).
+    f_basis : tuple, optional
+        ``bspline_rows(s.theta, design.t_f)``, reused.
     """
-    rows = design.rows(s, wall)
+    rows = design.rows(s, wall, f_basis)
     normal = Normal(rows, design, reuse)
     y, w0 = s.log_value, s.weight
     P = design.penalty(lam_f, lam_w)
