@@ -94,6 +94,7 @@ def to_svg(fig, *, dpi: float = 96, tight: bool = False) -> str:
     figures never collide in one HTML document.
     """
     buf = io.StringIO()
+    _flat_ticks(fig)
     fig.savefig(buf, format="svg", bbox_inches="tight" if tight else None, pad_inches=0.04,
                 dpi=dpi, metadata={"Date": None, "Creator": None})
     text = buf.getvalue()
@@ -104,6 +105,137 @@ def to_svg(fig, *, dpi: float = 96, tight: bool = False) -> str:
     text = re.sub(r'<svg([^>]*?) width="[^"]*" height="[^"]*"', r'<svg\1', text, count=1)
     text = text.replace("<svg", '<svg role="img" class="figure-svg"', 1)
     return text.strip()
+
+
+def _side_params(axis, kw: dict, name: str) -> dict:
+    """What an axis draws at one side ("bottom"/"top" of x, "left"/"right" of y): ticks,
+    labels, their size, pad, rotation (its tick parameters, else the rc defaults)."""
+    rc = matplotlib.rcParams
+    ax_name = axis.axis_name
+    first = name in ("bottom", "left")
+    return {"ticks": kw.get(name, rc[f"{ax_name}tick.{name}"]),
+            "labels": kw.get("label" + name, rc[f"{ax_name}tick.label{name}"]),
+            "size_pt": kw.get("length", rc[f"{ax_name}tick.major.size"]),
+            "width_pt": kw.get("width", rc[f"{ax_name}tick.major.width"]),
+            "pad_pt": kw.get("pad", rc[f"{ax_name}tick.major.pad"]),
+            "fontsize": kw.get("labelsize", rc[f"{ax_name}tick.labelsize"]),
+            "rotation": kw.get("rotation", 0.0), "sign": -1.0 if first else 1.0,
+            "at": 0.0 if first else 1.0}
+
+
+def _tick_text_size_pt(text: str, fontsize, rotation: float) -> tuple[float, float]:
+    """(width, height) in points of a tick label's box (rotated as drawn)."""
+    from matplotlib.font_manager import FontProperties
+    from matplotlib.textpath import text_to_path
+
+    prop = FontProperties(size=fontsize)
+    w, _, _ = text_to_path.get_text_width_height_descent(text or "0", prop, ismath=False)
+    h = float(matplotlib.font_manager.FontProperties(size=fontsize).get_size_in_points()) * 1.16
+    if rotation:
+        c, s = abs(np.cos(np.radians(rotation))), abs(np.sin(np.radians(rotation)))
+        return w * c + h * s, w * s + h * c
+    return w, h
+
+
+def _flat_axis(ax, axis, locs) -> None:
+    """Draw ``axis``'s ticks, grid and labels as a few plain artists (a line of tick marks,
+    one grid collection, one text per label) instead of five artists per tick, and put
+    the axis label where matplotlib would (outside the labels)."""
+    from matplotlib.lines import Line2D
+    from matplotlib.markers import TICKDOWN, TICKLEFT, TICKRIGHT, TICKUP
+    from matplotlib.transforms import ScaledTranslation
+
+    rc = matplotlib.rcParams
+    kw = axis.get_tick_params(which="major")
+    is_x = axis.axis_name == "x"
+    trans = ax.get_xaxis_transform() if is_x else ax.get_yaxis_transform()
+    fmt = axis.get_major_formatter()
+    labels = fmt.format_ticks(list(locs)) if len(locs) else []
+    if kw.get("gridOn", rc["axes.grid"]) and len(locs):
+        seg = [((v, 0), (v, 1)) if is_x else ((0, v), (1, v)) for v in locs]
+        ax.add_collection(LineCollection(seg, transform=trans, colors=rc["grid.color"],
+                                         linewidths=rc["grid.linewidth"], zorder=1.5),
+                          autolim=False)
+    extent = 0.0
+    for side in (("bottom", "top") if is_x else ("left", "right")):
+        sp = _side_params(axis, kw, side)
+        if sp["ticks"] and len(locs):
+            marker = {"bottom": TICKDOWN, "top": TICKUP, "left": TICKLEFT,
+                      "right": TICKRIGHT}[side]
+            xy = (locs, np.full(len(locs), sp["at"])) if is_x else (np.full(len(locs),
+                                                                             sp["at"]), locs)
+            ax.add_line(Line2D(*xy, transform=trans, ls="none", marker=marker,
+                               ms=sp["size_pt"], mew=sp["width_pt"], color="k", zorder=1.5,
+                               clip_on=False))
+        if not sp["labels"]:
+            continue
+        off = sp["sign"] * (sp["size_pt"] * bool(sp["ticks"]) + sp["pad_pt"]) / 72
+        shift = ScaledTranslation(0, off, ax.figure.dpi_scale_trans) if is_x else \
+            ScaledTranslation(off, 0, ax.figure.dpi_scale_trans)
+        for v, text in zip(locs, labels, strict=True):
+            if not text:
+                continue
+            pos = (v, sp["at"]) if is_x else (sp["at"], v)
+            ha = "center" if is_x else ("right" if sp["sign"] < 0 else "left")
+            va = ("top" if sp["sign"] < 0 else "bottom") if is_x else "center_baseline"
+            ax.text(*pos, text, transform=trans + shift, ha=ha, va=va, clip_on=False,
+                    fontsize=sp["fontsize"], rotation=sp["rotation"])
+            w, h = _tick_text_size_pt(text, sp["fontsize"], sp["rotation"])
+            extent = max(extent, (h if is_x else w) + abs(off) * 72)
+    _place_axis_label(ax, axis, extent)
+    _offset_text(ax, axis, fmt, is_x)
+
+
+def _place_axis_label(ax, axis, extent_pt: float) -> None:
+    """The axis label outside its tick labels (unless placed by hand)."""
+    from matplotlib.transforms import ScaledTranslation
+
+    if not getattr(axis, "_autolabelpos", True):
+        return
+    gap = (extent_pt + axis.labelpad) / 72
+    if axis.axis_name == "x":
+        down = axis.get_label_position() == "bottom"
+        axis.set_label_coords(0.5, 0.0 if down else 1.0, transform=ax.transAxes
+                              + ScaledTranslation(0, -gap if down else gap,
+                                                  ax.figure.dpi_scale_trans))
+    else:
+        left = axis.get_label_position() == "left"
+        axis.set_label_coords(0.0 if left else 1.0, 0.5, transform=ax.transAxes
+                              + ScaledTranslation(-gap if left else gap, 0,
+                                                  ax.figure.dpi_scale_trans))
+
+
+def _offset_text(ax, axis, fmt, is_x: bool) -> None:
+    """The formatter's offset or scale ("1e−5", "+7.958"), where matplotlib draws it."""
+    off = fmt.get_offset() if hasattr(fmt, "get_offset") else ""
+    if not off:
+        return
+    size = matplotlib.rcParams[f"{axis.axis_name}tick.labelsize"]
+    if is_x:
+        ax.annotate(off, (1, 0), xycoords="axes fraction", xytext=(0, -22),
+                    textcoords="offset points", ha="right", va="top", fontsize=size)
+    else:
+        ax.annotate(off, (0, 1), xycoords="axes fraction", xytext=(0, 4),
+                    textcoords="offset points", ha="left", va="bottom", fontsize=size)
+
+
+def _flat_ticks(fig) -> None:
+    """Every visible axis of ``fig`` drawn without Tick objects (:func:`_flat_axis`);
+    the tick positions of all axes are read first (shared axes share one locator)."""
+    todo = []
+    for ax in fig.axes:
+        if not ax.get_visible() or not ax.axison:
+            continue
+        for axis in (ax.xaxis, ax.yaxis):
+            lo, hi = sorted(axis.get_view_interval())
+            locs = np.asarray(axis.get_majorticklocs(), float)
+            tol = 1e-10 * max(abs(lo), abs(hi), hi - lo, 1e-300)
+            todo.append((ax, axis, locs[(locs >= lo - tol) & (locs <= hi + tol)]))
+    for ax, axis, locs in todo:
+        _flat_axis(ax, axis, locs)
+    for _ax, axis, _ in todo:
+        axis.set_major_locator(ticker.NullLocator())
+        axis.set_minor_locator(ticker.NullLocator())
 
 
 def _figure(height_in: float, *, ncols: int = 1, nrows: int = 1, width_in: float = _WIDTH_IN,
@@ -432,13 +564,30 @@ def _padded_hist2d(x, y, rng_x, rng_y, bins: int = _CORNER_BINS):
 
 
 def _corner_pair(ax, x, y, rng_x, rng_y) -> None:
-    """Filled 1σ/2σ contours of the samples' density, and their outlines (one panel)."""
+    """Filled 1σ/2σ contours of the samples' density, and their outlines (one panel):
+    the polygons straight from ``contourpy`` as two collections (a ContourSet per panel
+    costs several times more)."""
+    import contourpy
+    from matplotlib.collections import PathCollection
+    from matplotlib.path import Path
+
     xc, yc, ht, h = _padded_hist2d(x, y, rng_x, rng_y)
     v = _density_levels(h)
+    gen = contourpy.contour_generator(xc, yc, ht, fill_type="OuterCode",
+                                      line_type="SeparateCode")
     rgb = matplotlib.colors.to_rgb(_ACCENT)
-    ax.contourf(xc, yc, ht, np.concatenate([[0], v, [h.max() * (1 + 1e-4)]]),
-                colors=[(*rgb, 0.0), (*rgb, 1 / 3), (*rgb, 1.0)], antialiased=False)
-    ax.contour(xc, yc, ht, v, colors=_ACCENT, linewidths=1.0)
+    bands = ((v[0], v[1], (*rgb, 1 / 3)), (v[1], h.max() * (1 + 1e-4), (*rgb, 1.0)))
+    for lo, hi, color in bands:
+        pts, codes = gen.filled(lo, hi)
+        if pts:
+            ax.add_collection(PathCollection([Path(p, c) for p, c in zip(pts, codes,
+                                                                        strict=True)],
+                                             facecolors=[color], edgecolors="none",
+                                             linewidths=0, antialiaseds=False),
+                              autolim=False)
+    lines = [seg for level in v for seg in gen.lines(level)[0]]
+    if lines:
+        ax.add_collection(LineCollection(lines, colors=_ACCENT, linewidths=1.0), autolim=False)
     ax.set_xlim(*rng_x)
     ax.set_ylim(*rng_y)
 
@@ -460,7 +609,6 @@ def _corner_marginal(ax, x, rng, name: str) -> None:
 
 def _corner_ticks(ax, i: int, j: int, p: int, names) -> None:
     """Two ticks per axis; labels on the outer panels only (rotated, as corner does)."""
-    ax.grid(False)
     ax.tick_params(labelsize=7, labelbottom=i == p - 1, labelleft=j == 0 and i > 0)
     ax.xaxis.set_major_locator(ticker.MaxNLocator(2, prune="lower"))
     if i != j:
@@ -505,6 +653,7 @@ def corner_figure(samples, param_names: Sequence[str], *, truths=None,
         s[:, j] = s[:, j] + np.linspace(-1e-9, 1e-9, len(s)) * max(1.0, abs(s[0, j]))
     ranges = [(float(s[:, j].min()), float(s[:, j].max())) for j in range(p)]
     size = min(_WIDTH_IN, 1.25 * p + 1.2)
+    matplotlib.rcParams["axes.grid"] = False  # (inside the figure's rc context)
     fig = Figure(figsize=(size, size), dpi=96)
     gs = fig.add_gridspec(p, p, left=0.13, bottom=0.13, right=0.98, top=0.93,
                           wspace=0.05, hspace=0.05)
@@ -567,8 +716,10 @@ def trace_figure(param_names: Sequence[str], *, chain=None, samples=None,
         elif samples is not None:
             s = np.asarray(samples, dtype=float)[:, j]
             step = max(1, len(s) // (4 * _TRACE_POINTS))
+            # one line of at most 2800 points: as a vector path it costs less than the
+            # raster layer (a figure-sized bitmap and a PNG per panel)
             ax.plot(np.arange(0, len(s), step), s[::step], lw=0.4, color=_ACCENT,
-                    rasterized=True)
+                    rasterized=len(s) // step > 4 * _TRACE_POINTS)
         if burn_in:
             ax.axvline(burn_in, color="#c0392b", ls="--", lw=0.8)
         title = param_names[j]
@@ -840,13 +991,14 @@ def board_residuals_figure(table, *, scale: float | None = None, max_views: int 
     ncols = min(5, len(views))
     nrows = -(-len(views) // ncols)
     panel_w = (_WIDTH_IN - 0.2) / ncols
-    fig, axes = _figure(nrows * (panel_w * 0.8 + 0.3) + 0.35, nrows=nrows, ncols=ncols,
-                        squeeze=False, margins_in=(0.1, 0.1, 0.05, 0.45), gap_in=(0.3, 0.08))
+    fig, axes = _figure(nrows * (panel_w * 0.8 + 0.4) + 0.35, nrows=nrows, ncols=ncols,
+                        squeeze=False, margins_in=(0.1, 0.1, 0.05, 0.55), gap_in=(0.4, 0.08))
     for ax, view in zip(axes.ravel(), views, strict=False):
         sel = names == view
         _board_panel(ax, xy[sel], res[sel] * k, out[sel])
         rms = float(np.sqrt(np.nanmean(np.sum(res[sel] ** 2, axis=1))))
-        ax.set_title(f"{view.rsplit('/', 1)[-1]} · rms {rms:.3g} px", fontsize=7, pad=2)
+        stem = view.rsplit("/", 1)[-1].rsplit(".", 1)[0]
+        ax.set_title(f"{stem}\nrms {rms:.3g} px", fontsize=6.5, pad=2, linespacing=1.1)
     for ax in axes.ravel()[len(views):]:
         ax.set_visible(False)
     fig.suptitle(f"Residual of every corner, model − measured, arrows × {k:g} "
