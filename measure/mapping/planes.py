@@ -81,10 +81,26 @@ def resample_line_frame(data_f: np.ndarray, ok_f, plane, ox, oy, roll, ss, tt) -
     out_of = (i < 0) | (i > h - 1) | (j < 0) | (j > w - 1)
     v = ndimage.map_coordinates(data_f, [i, j], order=1, mode="nearest")
     if ok_f is not None:
-        m = ndimage.map_coordinates(ok_f, [i, j], order=1, mode="nearest")
-        out_of |= m < 0.999
+        # the validity interpolated only where a neighbour may be invalid (elsewhere it is 1)
+        maybe = _maybe_invalid(ok_f, i, j)
+        m = ndimage.map_coordinates(ok_f, [i[maybe], j[maybe]], order=1, mode="nearest")
+        out_of[maybe] |= m < 0.999
     v[out_of] = np.nan
     return v
+
+
+def _maybe_invalid(ok_f: np.ndarray, i: np.ndarray, j: np.ndarray) -> np.ndarray:
+    """Where not all four pixels around (i, j) (plane indices) have validity 1: the cells
+    of the bilinear interpolation, clipped to the plane, over the points' rows only."""
+    h, w = ok_f.shape
+    if h < 2 or w < 2:
+        return np.ones(i.shape, dtype=bool)
+    i0 = np.clip(np.floor(i), 0, h - 2).astype(np.intp)
+    j0 = np.clip(np.floor(j), 0, w - 2).astype(np.intp)
+    lo, hi = int(i0.min(initial=0)), int(i0.max(initial=0)) + 2
+    good = ok_f[lo:hi] >= 1.0
+    cell = good[:-1, :-1] & good[1:, :-1] & good[:-1, 1:] & good[1:, 1:]
+    return ~cell[i0 - lo, j0]
 
 
 def strip(data_f: np.ndarray, ok_f: np.ndarray, plane, ox, oy, roll, s, t):

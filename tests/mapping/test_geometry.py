@@ -171,3 +171,30 @@ def test_line_range_inside_frame_and_circle():
     assert (lo, hi) == pytest.approx((-276.0, 276.0))
     lo, hi = LineBounds(1000, 600, (np.nan,) * 3, 4.0, 2.0).range(500.0, 300.0, 0.0)
     assert (lo, hi) == pytest.approx((-498.5, 497.5))  # 2 px inside the pixel border
+
+
+def test_resample_line_frame_masks_what_the_interpolated_validity_masks():
+    """The validity is interpolated only near invalid pixels: the same NaNs as interpolating
+    it everywhere (m < 0.999), including points on the last row and column and outside."""
+    from scipy import ndimage
+
+    from measure.mapping.planes import resample_line_frame
+
+    rng = np.random.default_rng(11)
+    data = rng.random((60, 80)).astype(np.float32)
+    ok = rng.random(data.shape) > 0.03
+    ok[:, 79] = ok[59, :] = True
+    ok[59, 79] = False
+    ok_f = ok.astype(np.float32)
+    plane = SimpleNamespace(x0_px=0.5, y0_px=0.5, step_px=1.0)
+    ss = rng.uniform(-45, 45, (30, 40))
+    tt = rng.uniform(-34, 34, (30, 40))
+    ss[0, :3], tt[0, :3] = [39.0, 39.0, 38.6], [29.0, 28.0, 29.0]   # last column / row
+    got = resample_line_frame(np.where(ok, data, 0), ok_f, plane, 40.0, 30.0, 0.0, ss, tt)
+    i, j = tt + 30.0 - 0.5, ss + 40.0 - 0.5
+    want = ndimage.map_coordinates(np.where(ok, data, 0), [i, j], order=1, mode="nearest")
+    bad = (ndimage.map_coordinates(ok_f, [i, j], order=1, mode="nearest") < 0.999) | \
+        (i < 0) | (i > 59) | (j < 0) | (j > 79)
+    want[bad] = np.nan
+    np.testing.assert_array_equal(got, want)
+    assert 0 < np.isnan(got).sum() < got.size
