@@ -127,10 +127,10 @@ class Normal:
         n_w = design.n_w
         g = r.g_col - self.off_g                                  # gain of each row
         return {"starts": starts, "w_val": self._sorted(r.w_val), "w_col": wl,
-                "g_val": self._sorted(r.g_val),
                 "cell_idx": (cc[:, :, None] * n_w + cc[:, None, :]).ravel(),
-                "wg": _Grouped(r.cell * self.n_g + g, r.w_val, wl, g[:, None],
-                               n_w + self.n_g, self.order, y_offset=n_w)}
+                # gains × wall: one non-zero a row in G, times the weighted wall values
+                "gw": _Grouped(r.cell * self.n_g + g, r.g_val[:, None], (g + n_w)[:, None],
+                               wl, n_w + self.n_g, self.order)}
 
     def _falloff_groups(self) -> dict:
         """The rows grouped by falloff span (and wall cell, image): falloff × wall in cell
@@ -151,21 +151,20 @@ class Normal:
         p, fg, r = self.p, self._falloff, self.rows
         flat = fg["ff"].scatter(r.f_val * w[:, None], p * p)
         off = fg["fg"].scatter((w * r.g_val)[:, None], p * p)
-        yw = ws = None
+        yw = None
         if self.has_wall:                   # in cell order
-            ws = w[self.order]
-            yw = self._wall["w_val"] * ws[:, None]
+            yw = self._wall["w_val"] * w[self.order][:, None]
             off += fg["fw"].scatter(yw, p * p)
         H = flat.reshape(p, p)
         # the products above are f × (f, w, g) only; the f × (w, g) part is mirrored
         O = off.reshape(p, p)
         H += O + O.T
-        H[self.off_w:, self.off_w:] = self._lower_block(w, ws, yw)
+        H[self.off_w:, self.off_w:] = self._lower_block(w, yw)
         return H
 
-    def _lower_block(self, w: np.ndarray, ws, yw) -> np.ndarray:
+    def _lower_block(self, w: np.ndarray, yw) -> np.ndarray:
         """The wall and gain rows and columns of AᵀWA (the last one kept for a reuse);
-        ``ws``, ``yw``: the weights and the wall values times them, in cell order."""
+        ``yw``: the wall values times the weights, in cell order."""
         if self._lower is not None and np.array_equal(self._lower[0], w):
             return self._lower[1]
         n_w = self.off_g - self.off_w
@@ -184,8 +183,8 @@ class Normal:
             L[:n_w, :n_w] = np.bincount(wd["cell_idx"], blocks.ravel(),
                                         minlength=n_w * n_w).reshape(n_w, n_w)
             if self.n_g:
-                wg = wd["wg"].scatter((ws * wd["g_val"])[:, None], q * q).reshape(q, q)
-                L += wg + wg.T
+                gw = wd["gw"].scatter(yw, q * q).reshape(q, q)
+                L += gw + gw.T
         self._lower = (w.copy(), L)
         return L
 
