@@ -317,6 +317,17 @@ def _no_offset(ax) -> None:
             fmt.set_useOffset(False)
 
 
+def _columns(table) -> dict[str, np.ndarray]:
+    """A table (DataFrame, or a mapping of column → array) as numpy columns: the figures
+    read them so, and the pool sends them so (a worker then never imports pandas)."""
+    return {str(k): np.asarray(table[k]) for k in table}
+
+
+def _rows(cols: Mapping[str, np.ndarray], keep) -> dict[str, np.ndarray]:
+    """The rows of ``cols`` where ``keep`` (bool, shape (N,)) is true."""
+    return {k: v[keep] for k, v in cols.items()}
+
+
 def cos4_reference(theta_deg):
     """cos⁴θ, the classical relative-illumination reference (shape of ``theta_deg``)."""
     th = np.radians(np.asarray(theta_deg, dtype=float))
@@ -400,8 +411,8 @@ def _fitted_channel(edges, channel: str | None = None):
     if "channel" not in edges:
         return edges, "edges"
     chans = edges["channel"].astype(str)
-    ch = channel or ("green" if (chans == "green").any() else chans.iloc[0])
-    return edges[chans == ch], ch
+    ch = channel or ("green" if (chans == "green").any() else str(chans[0]))
+    return _rows(edges, chans == ch), ch
 
 
 def _channel_groups(edges):
@@ -409,9 +420,9 @@ def _channel_groups(edges):
     if chans is None:
         return [("edges", np.ones(len(edges), bool), _ACCENT)]
     out = []
-    for ch in sorted(chans.unique(), key=lambda c: ("green", "red", "blue").index(c)
+    for ch in sorted(np.unique(chans), key=lambda c: ("green", "red", "blue").index(c)
                      if c in ("green", "red", "blue") else 9):
-        out.append((ch, (chans == ch).to_numpy(), CHANNEL_COLORS.get(ch, _ACCENT)))
+        out.append((ch, chans == ch, CHANNEL_COLORS.get(ch, _ACCENT)))
     return out
 
 
@@ -435,12 +446,12 @@ def mapping_figure(edges, *, f_mm: float, alpha: float, pixel_pitch_mm: float,
         The channel the fit used (default green); other channels are left to the
         lateral-colour figure.
     """
-    edges, _ = _fitted_channel(edges, channel)
-    th = np.abs(edges["theta_deg"].to_numpy(float))
-    r = np.abs(edges["r_px"].to_numpy(float))
-    used = edges["used"].to_numpy(bool) if "used" in edges else np.ones(len(th), bool)
-    res = edges["residual_px"].to_numpy(float) if "residual_px" in edges else None
-    sig = edges["sigma_px"].to_numpy(float) if "sigma_px" in edges else None
+    edges, _ = _fitted_channel(_columns(edges), channel)
+    th = np.abs(edges["theta_deg"].astype(float))
+    r = np.abs(edges["r_px"].astype(float))
+    used = edges["used"].astype(bool) if "used" in edges else np.ones(len(th), bool)
+    res = edges["residual_px"].astype(float) if "residual_px" in edges else None
+    sig = edges["sigma_px"].astype(float) if "sigma_px" in edges else None
     fig, (ax, axr) = _figure(4.6, nrows=2, sharex=True, gridspec_kw={"height_ratios": [2, 1.2]})
     tmax = max(float(np.nanmax(th)) if th.size else 90.0, 1.0) * 1.03
     grid_deg = np.linspace(0, tmax, 400)
@@ -496,10 +507,10 @@ def departure_figure(edges, *, f_mm: float, alpha: float, pixel_pitch_mm: float,
     a sin-type fisheye (α > 0) falls below zero toward the rim. Parameters as
     :func:`mapping_figure`.
     """
-    edges, _ = _fitted_channel(edges, channel)
-    th = np.abs(edges["theta_deg"].to_numpy(float))
-    r = np.abs(edges["r_px"].to_numpy(float))
-    used = edges["used"].to_numpy(bool) if "used" in edges else np.ones(len(th), bool)
+    edges, _ = _fitted_channel(_columns(edges), channel)
+    th = np.abs(edges["theta_deg"].astype(float))
+    r = np.abs(edges["r_px"].astype(float))
+    used = edges["used"].astype(bool) if "used" in edges else np.ones(len(th), bool)
     f_px = f_mm / pixel_pitch_mm
     fig, ax = _figure(2.9)
     tmax = max(float(np.nanmax(th)) if th.size else 90.0, 1.0) * 1.03
@@ -842,25 +853,26 @@ def illumination_figure(table, *, angles_deg: Sequence[float] = ()) -> str:
     angles_deg : sequence of float
         The protocol's report angles (thin vertical lines).
     """
-    t = table["theta_deg"].to_numpy(float)
-    v = table["value"].to_numpy(float)
-    has_lr = {"left", "right"} <= set(table.columns) and np.isfinite(
-        table["left"].to_numpy(float) - table["right"].to_numpy(float)).any()
+    table = {k: c.astype(float) for k, c in _columns(table).items()}
+    t = table["theta_deg"]
+    v = table["value"]
+    has_lr = {"left", "right"} <= set(table) and np.isfinite(
+        table["left"] - table["right"]).any()
     fig, axes = _figure(5.0 if has_lr else 4.0, nrows=2 if has_lr else 1, sharex=True,
                         gridspec_kw={"height_ratios": [3, 1]} if has_lr else None,
                         margins_in=(0.72, 0.12, 0.42, 0.27))
     ax = axes[0] if has_lr else axes
-    if {"ci95_lo", "ci95_hi"} <= set(table.columns):
+    if {"ci95_lo", "ci95_hi"} <= set(table):
         ax.fill_between(t, 100 * table["ci95_lo"], 100 * table["ci95_hi"], color=_ACCENT,
                         alpha=0.15, lw=0, label="95 % interval")
-    if {"ci68_lo", "ci68_hi"} <= set(table.columns):
+    if {"ci68_lo", "ci68_hi"} <= set(table):
         ax.fill_between(t, 100 * table["ci68_lo"], 100 * table["ci68_hi"], color=_ACCENT,
                         alpha=0.28, lw=0, label="68 % interval")
     ax.plot(t, 100 * v, color=_ACCENT, lw=1.5, label="relative illumination (both halves)")
     for col, style, lab in (("left", (0, (4, 2)), "left half of the picture"),
                             ("right", (0, (1, 1.5)), "right half")):
-        if col in table.columns and np.isfinite(table[col].to_numpy(float)).any():
-            ax.plot(t, 100 * table[col].to_numpy(float), color="#c77d14", ls=style, lw=1.1,
+        if col in table and np.isfinite(table[col]).any():
+            ax.plot(t, 100 * table[col], color="#c77d14", ls=style, lw=1.1,
                     label=lab)
     grid = np.linspace(0, max(float(np.nanmax(t)), 1.0), 300)
     ax.plot(grid, 100 * cos4_reference(grid), color="#777", lw=0.9, ls="-.", label="cos⁴θ")
@@ -876,7 +888,7 @@ def illumination_figure(table, *, angles_deg: Sequence[float] = ()) -> str:
     ax.legend(loc="lower left", frameon=True, framealpha=0.92, edgecolor="none", ncols=2)
     last = ax
     if has_lr:
-        d = 100 * (table["left"].to_numpy(float) - table["right"].to_numpy(float))
+        d = 100 * (table["left"] - table["right"])
         axes[1].plot(t, d, color="#c77d14", lw=1.1)
         axes[1].axhline(0, color="k", lw=0.7)
         axes[1].set_ylabel("left − right\n(points)")
@@ -922,10 +934,11 @@ def wall_figure(wall, *, extent_deg: tuple[float, float, float, float],
 @_styled
 def points_figure(table, *, image: ReportImage | None = None) -> str:
     """Points at known angles (stars): residuals against θ, and where they are."""
-    th = table["theta_deg"].to_numpy(float)
-    res = table["residual_px"].to_numpy(float)
-    used = table["used"].to_numpy(bool) if "used" in table else np.ones(len(th), bool)
-    has_img = image is not None and {"x_px", "y_px"} <= set(table.columns)
+    table = _columns(table)
+    th = table["theta_deg"].astype(float)
+    res = table["residual_px"].astype(float)
+    used = table["used"].astype(bool) if "used" in table else np.ones(len(th), bool)
+    has_img = image is not None and {"x_px", "y_px"} <= set(table)
     fig, axes = _figure(3.2, ncols=2 if has_img else 1,
                         gridspec_kw={"width_ratios": [1.4, 1]} if has_img else None)
     ax = axes[0] if has_img else axes
@@ -981,11 +994,12 @@ def board_residuals_figure(table, *, scale: float | None = None, max_views: int 
     max_views : int
         Panels drawn at most (the first views, in the table's order).
     """
-    names = table["view"].astype(str).to_numpy()
+    table = _columns(table)
+    names = table["view"].astype(str)
     views = list(dict.fromkeys(names))[:max_views]
-    xy = table[["x_px", "y_px"]].to_numpy(float)
-    res = table[["residual_x_px", "residual_y_px"]].to_numpy(float)
-    out = table["outlier"].to_numpy(bool) if "outlier" in table else np.zeros(len(names), bool)
+    xy = np.column_stack([table["x_px"], table["y_px"]]).astype(float)
+    res = np.column_stack([table["residual_x_px"], table["residual_y_px"]]).astype(float)
+    out = table["outlier"].astype(bool) if "outlier" in table else np.zeros(len(names), bool)
     sizes = [float(np.ptp(xy[names == v], axis=0).max()) for v in views]
     k = scale or board_arrow_scale(res, float(np.median(sizes)))
     ncols = min(5, len(views))

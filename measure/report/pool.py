@@ -78,6 +78,7 @@ class _Page:
         self._count += 1
         number = self._count
         if self.executor is not None:
+            args, kwargs = _plain(args), _plain(kwargs)
             token = f"\x00figure-{number}\x00"
             key = _call_key(number, make, args, kwargs) if self.memo is not None else None
             fut = self.memo.get(key) if key is not None else None
@@ -128,6 +129,16 @@ class _Page:
                     t = t.replace(token, svg)
             out.append(t)
         return out
+
+
+def _plain(x):
+    """``x`` (a tuple or dict of figure arguments) with every DataFrame as a dict of numpy
+    columns: a worker that unpickles it never imports pandas (half a second of CPU)."""
+    def one(v):
+        if hasattr(v, "columns") and hasattr(v, "to_numpy"):
+            return {str(c): v[c].to_numpy() for c in v.columns}
+        return v
+    return {k: one(v) for k, v in x.items()} if isinstance(x, dict) else tuple(map(one, x))
 
 
 def _call_key(number: int, make, args, kwargs) -> tuple | None:
