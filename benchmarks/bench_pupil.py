@@ -122,10 +122,12 @@ def main(argv=None) -> None:
     ap.add_argument("--rig-errors", action="store_true")
     ap.add_argument("--advice", action="store_true")
     ap.add_argument("--seeds", type=int, default=3, help="seeds per offset")
+    ap.add_argument("--first-seed", type=int, default=0,
+                    help="the first seed (a check on cases the Type-B terms were not set on)")
     ap.add_argument("--offsets", type=float, nargs="*", default=list(OFFSETS_MM))
     ap.add_argument("--cache", type=Path, default=Path("/tmp/pupil-renders"))
     a = ap.parse_args(argv)
-    seeds = range(a.seeds)
+    seeds = range(a.first_seed, a.first_seed + a.seeds)
     if a.panned:
         run_cases([dict(pupil_mm=d, pans_deg=PANS_3, seed=s) for d in a.offsets for s in seeds],
                   a.cache, "three panned pictures (−30°, 0°, +30°), offset not in the manifest")

@@ -414,6 +414,15 @@ def gather_windows(data, valid, plane, geometry: ImageGeometry, s_centre, halfw,
     return Windows(S, T, Z, W, frac)
 
 
+#: the least second difference of log bright level that flags a knee of the falloff (2 %)
+_KNEE_TOL = 0.02
+
+
+def _bright_levels(win: Windows, p):
+    """Each window's bright level, a + |b|, in the window's own units."""
+    return (np.abs(p[:, 3]) + np.abs(p[:, 4])) * _normalised(win)[1][:, 0]
+
+
 def _normalised(win: Windows):
     """The window values over each window's largest |value| (levels of order 1), the scale."""
     scale = np.maximum(np.abs(win.z).max(1, initial=0.0), 1e-30)[:, None]
@@ -471,24 +480,58 @@ def fit_free(win: Windows, s_det, sign, hw, step: float):
     return p1, good1, kap_all, lw_all
 
 
-def fit_fixed(win: Windows, s_c, sign, hw, step: float, p1, good1, kappa, log_w):
+def falloff_knee(s, bright, good, tol: float = _KNEE_TOL):
+    """Edges whose windows a knee of the falloff bends across (as mechanical vignetting
+    does near the rim), and their neighbours.
+
+    The bright level of consecutive sound edges follows the lens's falloff times the
+    squares' print; its second difference in log is small where the falloff is smooth and
+    jumps at a knee. An edge is flagged where that exceeds ``tol`` and six robust spreads of
+    all of them (the print's square-to-square variation). On renders whose falloff drops
+    20 % over 2° (88–90°), the linear shade left the three edges there 0.01–0.05 px inward
+    (z −2 to −9; the pupil offset read 0.2 mm short); a quadratic shade on the flagged
+    windows brought the edges' rms z from 1.76 to 1.21 (docs/method.md).
+
+    >>> s = np.arange(10.0); b = np.r_[np.ones(7), 0.9, 0.7, 0.6] * (1 + 1e-3 * (-1) ** s)
+    >>> np.flatnonzero(falloff_knee(s, b, np.ones(10, bool))).tolist()
+    [5, 6, 7, 8, 9]
+    """
+    out = np.zeros(s.size, bool)
+    idx = np.flatnonzero(good & (bright > 0))
+    idx = idx[np.argsort(s[idx])]
+    if idx.size < 3:
+        return out
+    lb = np.log(bright[idx])
+    d2 = np.abs(lb[2:] - 2 * lb[1:-1] + lb[:-2])
+    hit = np.flatnonzero(d2 > max(tol, 6 * 1.4826 * float(np.median(d2)))) + 1
+    for k in (-1, 0, 1):
+        out[idx[np.clip(hit + k, 0, idx.size - 1)]] = True
+    return out
+
+
+def fit_fixed(win: Windows, s_c, sign, hw, step: float, p1, good1, kappa, log_w,
+              curved: bool = False):
     """Pass 2, on windows re-centred on the pass-1 positions ``s_c``: κ and the blur held to
-    their trends, the position, λ, the levels and the falloff free.
+    their trends, the position, λ, the levels and the falloff free (``curved``: with the
+    falloff's curvature across the window too).
 
     Returns ``(p2, sigma_s0, rss, scale)``: parameters (E, 7) (levels normalised by
     ``scale`` (E, 1)), the 1σ of s0 and the residual sum of squares.
     """
     Zn, scale = _normalised(win)
     p0 = _start(win.s, Zn, win.w, sign, s_c, step)
+    if curved:
+        p0 = np.c_[p0, np.zeros(p0.shape[0])]
     p0[good1, :6] = p1[good1, :6]
     # (a start only: the shading slope refers to the old window centre)
     p0[:, 2] = log_w
     p0[:, 6] = kappa
     s_prev, s_next = _neighbours(s_c, sign)
     mult = (hw >= 4.0 * step).astype(float)
+    free = (0, 1, 3, 4, 5, 7) if curved else (0, 1, 3, 4, 5)
     p2, cov2, rss2, _dof2, ok2 = fit_steps(p0, win.s, win.t, Zn, win.w, s_c, hw, step,
-                                           s_prev, s_next, free=(0, 1, 3, 4, 5), mult=mult)
-    return p2, np.sqrt(np.abs(cov2[:, 0, 0])), rss2, scale, ok2
+                                           s_prev, s_next, free=free, mult=mult)
+    return p2[:, :7], np.sqrt(np.abs(cov2[:, 0, 0])), rss2, scale, ok2
 
 
 def _level_outliers(s0, lv_lo, lv_hi, cand):
@@ -596,9 +639,15 @@ def find_edges(plane, geometry: ImageGeometry, *, image: str = "mapping/m00.jpg"
 
     win = gather_windows(data, valid, plane, geometry, s_det, hw, hh, row_fraction)
     p1, good1, kappa, log_w = fit_free(win, s_det, sign, hw, step)
+    knee = falloff_knee(p1[:, 0], _bright_levels(win, p1), good1)
     s_c = np.where(good1, p1[:, 0], s_det)
     win = gather_windows(data, valid, plane, geometry, s_c, hw, hh, row_fraction)
     p2, sig, rss2, scale, ok2 = fit_fixed(win, s_c, sign, hw, step, p1, good1, kappa, log_w)
+    if knee.any():                 # the falloff bends across these windows: a curved shade
+        part = fit_fixed(Windows(*(a[knee] for a in win)), s_c[knee], sign[knee], hw[knee],
+                         step, p1[knee], good1[knee], kappa[knee], log_w[knee], curved=True)
+        for whole, piece in zip((p2, sig, rss2, scale, ok2), part, strict=True):
+            whole[knee] = piece
 
     s0 = p2[:, 0]
     wfit = np.exp(p2[:, 2])

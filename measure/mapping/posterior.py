@@ -93,13 +93,15 @@ CENTRE_PRIOR_PX = 10.0             # s_c ~ N(0, 10²): the origin is near the im
 #: the posterior alone covered the truth in 95 % intervals for 82 % (f) and 84 % (α) of
 #: them; edge positions on real pixels carry PSF-, JPEG- and footprint-dependent biases of
 #: a few thousandths of a pixel that the per-edge noise does not describe.
-#: The third term: the pupil offset's (mm), where it is sampled: on the rendered tape
-#: pictures of benchmarks/bench_pupil.py (35 fits: offsets −15…+15 mm, one picture or three
-#: pans) d's rms error was 0.29 mm (mean −0.2 mm) where the posterior alone gave ±0.14 mm:
-#: the rest, √(0.29² − 0.14²) = 0.25 mm, is this term. The stop's blur pulls the rim's
-#: last edges inward, which reads as a smaller offset. Like the others, set on the grid it
-#: is then checked on (not an independent check of itself).
-IMAGE_SYSTEMATIC = (4.9e-5, 2.3e-4, 0.25)
+#: The third term: the pupil offset's (mm), where it is sampled. On the rendered tape
+#: pictures of benchmarks/bench_pupil.py (seeds 0–2, offsets −15…+15 mm, 21 fits of three
+#: pans and 21 of one picture) d's rms error was 0.200 and 0.221 mm (mean −0.10 mm) where
+#: the posterior alone gave 0.107 and 0.185 mm: the rest, 0.169 and 0.121 mm, rounds to
+#: this 0.15 mm. (Before the edges took the falloff's knee into account
+#: (``edges.falloff_knee``) the rims' last edges sat up to 0.05 px inward, d's error was
+#: 0.26 mm rms, mean −0.19, and this term 0.25 mm.) Checked on cases it was not set on
+#: (seeds 3–5, offsets ±2.5, ±7.5, ±12.5 mm, 36 fits): α, f and d held in 94, 92 and 92 %.
+IMAGE_SYSTEMATIC = (4.9e-5, 2.3e-4, 0.15)
 
 
 # ----------------------------------------------------------------------------- public API

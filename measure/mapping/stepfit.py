@@ -2,7 +2,7 @@
 
 Each pixel of an edge's window is modelled as
 
-    I(s, t) = [a + b·B(s − s0 − λ·t − κ·t²; w, A)]·(1 + g·(s − s_c)/h_w)
+    I(s, t) = [a + b·B(s − s0 − λ·t − κ·t²; w, A)]·(1 + g·x + h·x²),   x = (s − s_c)/h_w
 
 where (s, t) are a pixel centre's coordinates along and across the tape line (sensor px),
 ``B(u; w, A) = (1/A)∫_{u−A/2}^{u+A/2} erf(v / (√2·w)) dv`` is a Gaussian-blurred unit step
@@ -10,7 +10,9 @@ integrated over the pixel's footprint A (the plane's step, sensor px) in closed 
 (:func:`step_model`), ``a, b`` are the levels and ``g`` the lens's falloff (multiplicative,
 linear) across the window of half-width ``h_w``, ``w`` the blur and ``s0`` the edge's
 crossing of the tape's mid-line; the neighbouring edges' blur tails are part of the model.
-The parameter vector per edge is (s0, λ, log w, a, b, g, κ).
+The parameter vector per edge is (s0, λ, log w, a, b, g, κ), and optionally an eighth, the
+falloff's curvature ``h`` across the window (0 when absent), for the windows a knee of the
+falloff bends (``measure.mapping.edges.falloff_knee``).
 
 The fits are small and independent: :func:`fit_steps` runs damped Gauss–Newton
 (Levenberg–Marquardt) steps on all edges of an image at once, as arrays (E, n) of pixels
@@ -134,6 +136,7 @@ def _model_and_columns(p, win: _Window, foot):
     contiguous over the pixels, as the normal equations J·Jᵀ read it (no strided copy),
     each written in place."""
     s0, lam, lw, a, b, g, kap = (p[:, k:k + 1] for k in range(7))
+    curved = p.shape[1] > N_PARAMS                   # the eighth parameter: h, the curvature
     w = np.exp(lw)
     bend = lam * win.t
     bend += kap * win.tt
@@ -151,14 +154,19 @@ def _model_and_columns(p, win: _Window, foot):
     # (windows narrower than 4 plane pixels cannot tell the falloff's product term from the
     # step, and take the additive slope: ``mult`` 0)
     m, x = win.m, win.x
-    jac = np.empty((p.shape[0], N_PARAMS, x.shape[1]))
+    jac = np.empty((p.shape[0], p.shape[1], x.shape[1]))
     shade = jac[:, 3]
     np.multiply(m * g, x, out=shade)
+    if curved:
+        xx = x * x
+        shade += (m * p[:, 7:8]) * xx
     shade += 1.0
     pattern = b * shape_
     pattern += a
     model = pattern * shade
     model += ((1.0 - m) * g) * x
+    if curved:
+        model += ((1.0 - m) * p[:, 7:8]) * xx
     np.multiply(-b * d0, shade, out=jac[:, 0])
     np.multiply(jac[:, 0], win.t, out=jac[:, 1])
     np.multiply(jac[:, 1], win.t, out=jac[:, 6])
@@ -167,6 +175,8 @@ def _model_and_columns(p, win: _Window, foot):
     pattern *= m
     pattern += 1.0 - m
     np.multiply(pattern, x, out=jac[:, 5])
+    if curved:
+        np.multiply(pattern, xx, out=jac[:, 7])
     return model, jac
 
 
@@ -276,7 +286,8 @@ def _lm_step(jac, wt, res, mu, free, hw):
     ``jac`` is (E, 7, n), as :func:`_model_and_columns` gives it."""
     n_par = len(free)
     eye = np.eye(n_par)
-    jw = (jac if n_par == N_PARAMS else jac[:, free]) * wt[:, None]
+    n_all = jac.shape[1]
+    jw = (jac if n_par == n_all else jac[:, free]) * wt[:, None]
     jtj = jw @ jw.transpose(0, 2, 1)
     jtr = (jw @ res[..., None])[..., 0]
     diag = np.einsum("epp->ep", jtj)
@@ -287,7 +298,7 @@ def _lm_step(jac, wt, res, mu, free, hw):
         dpf = np.zeros((jac.shape[0], n_par))
         for e in range(jac.shape[0]):
             dpf[e] = np.linalg.lstsq(a_mat[e], jtr[e], rcond=None)[0]
-    dp = np.zeros((jac.shape[0], N_PARAMS))
+    dp = np.zeros((jac.shape[0], n_all))
     dp[:, free] = dpf
     dp[:, 0] = np.clip(dp[:, 0], -0.5 * hw, 0.5 * hw)
     dp[:, 2] = np.clip(dp[:, 2], -1.0, 1.0)
