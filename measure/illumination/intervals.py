@@ -59,7 +59,7 @@ def _cluster_scores(fit: Fit, cl: dict, Z: np.ndarray) -> np.ndarray:
     wr = fit.weights * fit.resid
     both, n_both = cl["both"], cl["n_both"]
     if Z.shape[1] <= 8:
-        AZ = fit.normal.B @ Z                                   # shape (N, m)
+        AZ = fit.normal.dot(Z)                                  # shape (N, m)
         return np.stack([np.bincount(both, wr * AZ[:, j], minlength=n_both)
                          for j in range(Z.shape[1])], axis=1)
     C = sparse.csr_array((wr, (both, np.arange(wr.size))), shape=(n_both, wr.size))

@@ -101,7 +101,8 @@ class Normal:
         self.n_f, self.off_w, self.off_g = design.n_f, design.n_f, design.n_f + design.n_wcols
         self.n_g = design.n_g
         self.has_wall = rows.w_col is not None
-        self.B = _row_matrix(rows, self.p, self.has_wall)
+        self._parts = _row_parts(rows, self.p)
+        self._B = None
         self._lower = None
         if reuse is not None and self.has_wall == reuse.has_wall and reuse.n_g == self.n_g:
             self.order, self._wall = reuse.order, reuse._wall
@@ -112,6 +113,27 @@ class Normal:
                           else np.arange(n))
             self._wall = self._wall_groups(design) if self.has_wall else None
         self._falloff = self._falloff_groups()
+
+    @property
+    def B(self):
+        """The rows as one sparse (N, p) matrix (made on first use: the intervals' scores)."""
+        if self._B is None:
+            self._B = _row_matrix(self.rows, self.p, self.has_wall)
+        return self._B
+
+    def dot(self, beta: np.ndarray) -> np.ndarray:
+        """A·β (β shape (p,) or (p, m))."""
+        out = self._parts[0] @ beta
+        for part in self._parts[1:]:
+            out += part @ beta
+        return out
+
+    def tdot(self, v: np.ndarray) -> np.ndarray:
+        """Aᵀ·v (v shape (N,))."""
+        out = self._parts[0].T @ v
+        for part in self._parts[1:]:
+            out += part.T @ v
+        return out
 
     def _sorted(self, a: np.ndarray) -> np.ndarray:
         return np.ascontiguousarray(a[self.order])
@@ -187,6 +209,20 @@ class Normal:
                 L += gw + gw.T
         self._lower = (w.copy(), L)
         return L
+
+
+def _row_parts(rows: Rows, p: int) -> list:
+    """The falloff, wall and gain parts of the rows as sparse (N, p) matrices on the rows'
+    own arrays (no copy): A·β and Aᵀ·v as their sum."""
+    from scipy import sparse
+
+    n = rows.f_col.shape[0]
+    parts = [(rows.f_val, rows.f_col)]
+    if rows.w_col is not None:
+        parts.append((rows.w_val, rows.w_col))
+    parts.append((rows.g_val[:, None], rows.g_col[:, None]))
+    return [sparse.csr_array((v.ravel(), c.ravel(), np.arange(n + 1) * c.shape[1]),
+                             shape=(n, p)) for v, c in parts]
 
 
 def _row_matrix(rows: Rows, p: int, has_wall: bool):
@@ -277,8 +313,8 @@ def irls(s, design: Design, *, lam_f: float, lam_w: float, n_iter: int = 3,
         beta_prev = beta
         from scipy.linalg import cho_solve
 
-        beta = cho_solve(chol, normal.B.T @ (w * y))
-        r = y - normal.B @ beta
+        beta = cho_solve(chol, normal.tdot(w * y))
+        r = y - normal.dot(beta)
         if it == n_iter:
             break
         if (beta_prev is not None and it > cauchy_from

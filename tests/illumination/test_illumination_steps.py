@@ -50,8 +50,13 @@ def test_normal_matrix_is_the_dense_product(n_sides, has_wall):
     A = sparse.coo_array((v.ravel(), (np.repeat(np.arange(s.theta.size), c.shape[1]),
                                       c.ravel())), shape=(s.theta.size, d.n_params)).toarray()
     w = np.random.default_rng(1).uniform(0.1, 2.0, s.theta.size)
-    H = Normal(rows, d).matrix(w)
+    normal = Normal(rows, d)
+    H = normal.matrix(w)
     np.testing.assert_allclose(H, A.T @ (w[:, None] * A), rtol=1e-10, atol=1e-10)
+    b = np.arange(d.n_params) * 0.01
+    np.testing.assert_allclose(normal.dot(b), A @ b, atol=1e-12)
+    np.testing.assert_allclose(normal.tdot(w), A.T @ w, atol=1e-10)
+    np.testing.assert_allclose(normal.B.toarray(), A, atol=0)
     np.testing.assert_allclose(rows.dot(np.arange(d.n_params) * 0.01), A @ (np.arange(
         d.n_params) * 0.01), atol=1e-12)
     np.testing.assert_allclose(rows.tdot(w, d.n_params), A.T @ w, atol=1e-10)
