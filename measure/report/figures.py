@@ -426,6 +426,16 @@ def _channel_groups(edges):
     return out
 
 
+def _error_bars(ax, x, y, yerr, *, color) -> None:
+    """Points with vertical ±``yerr`` bars, the bars as one path (NaN-separated): an
+    errorbar's collection writes one SVG path per bar."""
+    n = len(x)
+    bx = np.column_stack([x, x, np.full(n, np.nan)]).ravel()
+    by = np.column_stack([y - yerr, y + yerr, np.full(n, np.nan)]).ravel()
+    ax.plot(bx, by, lw=0.5, color=color)
+    ax.plot(x, y, "o", ms=2.2, color=color, ls="none")
+
+
 @_styled
 def mapping_figure(edges, *, f_mm: float, alpha: float, pixel_pitch_mm: float,
                    f_samples=None, alpha_samples=None, channel: str | None = None) -> str:
@@ -475,8 +485,7 @@ def mapping_figure(edges, *, f_mm: float, alpha: float, pixel_pitch_mm: float,
         if res is not None:
             ok = sel & used
             if sig is not None:
-                axr.errorbar(th[ok], res[ok], yerr=sig[ok], fmt="o", ms=2.2, color=color,
-                             elinewidth=0.5, capsize=0)
+                _error_bars(axr, th[ok], res[ok], sig[ok], color=color)
             else:
                 axr.plot(th[ok], res[ok], "o", ms=2.2, color=color)
             if (sel & ~used).any():
