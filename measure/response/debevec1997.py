@@ -93,7 +93,7 @@ class _Design:
 
     An observation's row of the design depends only on its code and its frame: the spline
     increments' columns at the code, then −1 for the frame's time where free. So the rows
-    are held once per (distinct code, frame) *cell* (``Xc``, shape (U·P, nd + nf)) and each
+    are held once per (distinct code, frame) *cell* that occurs (``Xc``, (C, nd + nf)) and each
     observation names its cell (``cell``, shape (M, P)); the normal matrix is the cells'
     weighted sum plus the per-pixel centring. ``b`` the pinned log times; the
     second-difference penalty ``pen`` on c = T·[c0, d]."""
@@ -105,8 +105,8 @@ class _Design:
     u: np.ndarray           # (U,) the distinct clipped codes
     s_u: np.ndarray         # (U,) their warped codes
     inv: np.ndarray         # (M, P) index of each observation's code in u
-    cell: np.ndarray        # (M, P) its cell: inv·P + frame
-    Xc: np.ndarray          # (U·P, nd + nf) the design row of each cell
+    cell: np.ndarray        # (M, P) its cell's row in Xc
+    Xc: np.ndarray          # (C, nd + nf) the design row of each cell
     A3: np.ndarray          # (M, P, nd) the spline columns of each observation
     b: np.ndarray
     knots: np.ndarray
@@ -129,7 +129,8 @@ def _distinct(zc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(u, inv): the distinct values of ``zc`` and each entry's index in them (a table for
     integer codes, np.unique otherwise)."""
     lo = float(zc.min()) if zc.size else 0.0
-    if zc.size and np.all(zc == np.floor(zc)) and float(zc.max()) - lo < 2 ** 17:
+    if zc.size and np.all(zc == np.floor(zc)) and float(zc.max()) - lo < max(2 ** 17,
+                                                                           4 * zc.size):
         zi = (zc - lo).astype(np.int64)
         present = np.flatnonzero(np.bincount(zi.ravel()))
         index = np.zeros(int(zi.max()) + 1, dtype=np.int64)
@@ -160,11 +161,13 @@ def _design(samples: Samples, log_t, free, n_segments) -> _Design:
     B = basis(s_u, knots, 3)  # shape (U, K)
     A = np.cumsum(B[:, ::-1], axis=1)[:, ::-1][:, 1:]  # c_k = c0 + sum_{m<=k} d_m; drop c0
     nd = K - 1
-    Xc = np.zeros((u.size, P, nd + nf))
-    Xc[:, :, :nd] = A[:, None, :]
+    # the (code, frame) cells that occur (8-bit: ≤ 256·P; deeper codes: ≤ the observations)
+    occupied, cell = _distinct(inv * P + np.arange(P))
+    occupied = occupied.astype(np.int64)
+    Xc = np.zeros((occupied.size, nd + nf))
+    Xc[:, :nd] = A[occupied // P]
     for k, j in enumerate(fidx):
-        Xc[:, j, nd + k] = -1.0
-    jj = np.arange(P)
+        Xc[occupied % P == j, nd + k] = -1.0
     b = np.broadcast_to(np.where(free, 0.0, log_t), (M, P)).ravel().copy()  # shape (M·P,)
     # second-difference penalty on c = T [c0, d]  (c0 drops out of differences)
     D2 = np.diff(np.eye(K), 2, axis=0)
@@ -172,8 +175,8 @@ def _design(samples: Samples, log_t, free, n_segments) -> _Design:
     pen = np.hstack([D2 @ T, np.zeros((K - 2, nf))])
     lb = np.r_[np.zeros(nd), np.full(nf, -np.inf)]
     ub = np.full(nd + nf, np.inf)
-    return _Design(codes, valid, zc, s_u[inv], u, s_u, inv, inv * P + jj, Xc.reshape(-1, nd + nf),
-                   A[inv], b, knots, T, pen, lb, ub, fidx, nd, K, s_lo, s_hi)
+    return _Design(codes, valid, zc, s_u[inv], u, s_u, inv, cell, Xc, A[inv], b, knots, T, pen,
+                   lb, ub, fidx, nd, K, s_lo, s_hi)
 
 
 def _normal_equations(d: _Design, w, b2) -> tuple[np.ndarray, np.ndarray]:
