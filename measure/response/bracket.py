@@ -80,6 +80,9 @@ def check_inputs(frames, exposures_s, bits, names):
                     raise ResponseError(f"bracket: {names[i]} {c} plane holds {a.dtype} values "
                                         "that are not integer codes (linear data needs no "
                                         "response: use check_linearity)")
+            if np.issubdtype(a.dtype, np.unsignedinteger) and np.iinfo(a.dtype).max <= zmax:
+                arrs.append(a)  # every value of the type is a code: nothing to check
+                continue
             amax, amin = int(a.max()), int(a.min())
             if amax > zmax or amin < 0:
                 raise ResponseError(f"bracket: {names[i]} {c} codes span {amin}…{amax}, outside "
