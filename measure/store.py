@@ -6,6 +6,7 @@ handed to LibRaw), so that a cached run decides without decoding anything.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import threading
 from collections.abc import Sequence
@@ -43,10 +44,19 @@ class ImageStore:
             self._hashes[path] = file_sha256(path)
         return self._hashes[path]
 
-    def load(self, shots: Sequence, channels: tuple[str, ...], *, label: str) -> list:
+    def load(self, shots: Sequence, channels: tuple[str, ...], *, label: str,
+             keep: tuple[str, ...] | None = None) -> list:
+        """The images of ``shots`` with (at least) the planes ``channels``, each decoded once.
+
+        ``keep``: the planes held for later calls (default: all of ``channels``); the images
+        returned have every plane asked for, but a plane only this caller reads (a mapping
+        picture's colours and ``green_full`` at 24 MP: 0.17 GB an image) is released with
+        them. ``keep=()`` holds nothing but the hashes.
+        """
         from measure.ingest import decode as ingest
 
-        todo = [s for s in shots if self._held(s.path, channels) is None]
+        out = {s.path: self._held(s.path, channels) for s in shots}
+        todo = [s for s in shots if out[s.path] is None]
 
         def one(s):
             return ingest.read_image(s.path, name=s.file, channels=channels,
@@ -56,7 +66,8 @@ class ImageStore:
             bar = self.progress(total=len(todo), desc=f"decode {label}") if self.progress else None
             with ThreadPoolExecutor(max_workers=self.workers) as pool:
                 for s, img in zip(todo, pool.map(one, todo), strict=False):
-                    self._decoded[(s.path, channels)] = img
+                    out[s.path] = img
+                    self._hold(s.path, img, channels if keep is None else keep)
                     self.notes.extend(n for n in (getattr(img, "notes", ()) or ())
                                       if n not in self.notes)
                     self._hashes.setdefault(s.path, img.sha256)
@@ -65,7 +76,18 @@ class ImageStore:
                         bar.update(1)
             if bar is not None:
                 bar.close()
-        return [self._held(s.path, channels) for s in shots]
+        return [out[s.path] for s in shots]
+
+    def _hold(self, path: Path, img, keep: tuple[str, ...]) -> None:
+        """Hold ``img`` (of the shot's ``path``) with the planes ``keep`` only (nothing when
+        ``keep`` is empty)."""
+        keep = tuple(ch for ch in keep if ch in img.planes)
+        if not keep:
+            return
+        if len(keep) < len(img.planes):
+            img = dataclasses.replace(img, planes={ch: img.planes[ch] for ch in keep})
+        with self._lock:
+            self._decoded[(path, keep)] = img
 
     def read(self, shot, channels: tuple[str, ...]):
         """Decode one image with these planes, not kept (thread-safe; an image already held
