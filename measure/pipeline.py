@@ -386,6 +386,8 @@ def _mapping_stage(ctx) -> tuple[str, MappingOutcome | None]:
         _await_early(ctx)
     if s.mapping:
         key = _mapping_key(ctx, s)
+        if not _will_compute(ctx, "mapping"):  # a cached outcome unpickles the posterior's
+            ctx.warm.wait("posterior")         # classes: not while they are being imported
         hit, out = ctx.cache.load("mapping", key)
         if not hit:
             ctx.warm_figures()
