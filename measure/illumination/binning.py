@@ -443,15 +443,23 @@ def _prefix_bins(im: _Binned, z: dict, margin_px: float, r_stop: float | None):
     order and a bin's sums are differences of running sums (geometry's for the radius and
     azimuth, the picture's for the value).
     """
-    v = np.take(im.z_value, z["s_sel"]).astype(np.float64)
-    bad = np.take(im.z_bad, z["s_sel"])
-    r_bad = _first_bad(z, np.where(bad, z["s_r"], np.inf), r_stop)
+    sel, starts = z["s_sel"], z["sec_starts"]
+    ends = np.r_[starts[1:], sel.size]
+    # each sector's first bad pixel is its first in (sector, radius) order
+    bad_at = np.flatnonzero(np.take(im.z_bad, sel))
+    k = np.searchsorted(bad_at, starts)
+    first = bad_at[np.minimum(k, max(bad_at.size - 1, 0))] if bad_at.size else ends
+    r_bad = np.where((k < bad_at.size) & (first < ends),
+                     z["s_r"][np.minimum(first, sel.size - 1)], np.inf)
+    if r_stop is not None:             # the stop may meet the frame's edge inside a sector
+        np.minimum(r_bad, r_stop, out=r_bad)
     cut = np.searchsorted(z["s_key"], np.arange(z["n_sec"]) * z["key_span"]
                           + (r_bad - margin_px), side="right")
-    cut = np.clip(cut, z["sec_starts"], np.r_[z["sec_starts"][1:], v.size])
+    cut = np.clip(cut, starts, ends)
     s, e = z["bin_start"], np.minimum(z["bin_end"], cut[z["bin_sec"]])
     e = np.maximum(e, s)
-    cum_v = np.r_[0.0, np.cumsum(v)]             # (the values are 0 where not good)
+    # (the values are 0 where not good)
+    cum_v = np.r_[0.0, np.cumsum(np.take(im.z_value, sel), dtype=np.float64)]
     n_bins = z["n_sec"] * z["n_ring"]
 
     def per_bin(cum):
