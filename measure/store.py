@@ -25,7 +25,9 @@ class ImageStore:
 
     :meth:`load` keeps what it decodes (the stages that read an image more than once, or
     whose images the report shows); :meth:`read` decodes one image and keeps nothing but
-    its hash and notes, for a stage that streams its pictures (illumination).
+    its hash and notes, for a stage that streams its pictures (illumination). A file
+    hashed already (:meth:`sha256`, every file when a run starts) is not hashed again when
+    it is decoded.
     """
 
     def __init__(self, *, workers: int | None = None, progress=None,
@@ -60,7 +62,8 @@ class ImageStore:
 
         def one(s):
             return ingest.read_image(s.path, name=s.file, channels=channels,
-                                     exposure_s=s.exposure_s, f_number=self.f_number)
+                                     exposure_s=s.exposure_s, f_number=self.f_number,
+                                     sha256=self._hashes.get(s.path))
 
         if todo:
             bar = self.progress(total=len(todo), desc=f"decode {label}") if self.progress else None
@@ -98,7 +101,8 @@ class ImageStore:
         if img is not None:
             return img
         img = ingest.read_image(shot.path, name=shot.file, channels=channels,
-                                exposure_s=shot.exposure_s, f_number=self.f_number)
+                                exposure_s=shot.exposure_s, f_number=self.f_number,
+                                sha256=self._hashes.get(shot.path))
         with self._lock:
             self.notes.extend(n for n in (getattr(img, "notes", ()) or ())
                               if n not in self.notes)

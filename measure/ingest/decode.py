@@ -219,7 +219,8 @@ class Image:
 
 def read_image(path: str | Path, *, name: str | None = None,
                channels: Sequence[str] = ("green",),
-               exposure_s: float | None = None, f_number: float | None = None) -> Image:
+               exposure_s: float | None = None, f_number: float | None = None,
+               sha256: str | None = None) -> Image:
     """Decode one image file into an :class:`Image`.
 
     Parameters
@@ -237,6 +238,9 @@ def read_image(path: str | Path, *, name: str | None = None,
         where they disagree by more than 5 %).
     f_number : float, optional
         The manifest's f-number (``lens.f_number``); it wins over EXIF likewise.
+    sha256 : str, optional
+        The file's digest where the caller has just computed it (the image store hashes
+        every file when a run starts): not computed again (a 24 MP DNG: 48 MB).
 
     Returns
     -------
@@ -259,7 +263,8 @@ def read_image(path: str | Path, *, name: str | None = None,
         raise ImageError(f"{label}: not an image (unrecognised file signature "
                          f"{data[:8]!r})")
     # hashlib and the decoders release the GIL: hash while decoding (the decode floor)
-    hasher = _Sha256Thread(data) if len(data) > _THREAD_HASH_BYTES else None
+    hasher = (None if sha256 is not None
+              else _Sha256Thread(data) if len(data) > _THREAD_HASH_BYTES else None)
     try:
         if kind == "raw":
             fields = _decode_raw(data, label, wanted)
@@ -268,7 +273,8 @@ def read_image(path: str | Path, *, name: str | None = None,
         else:
             fields = _decode_cv2(data, label, wanted, kind)
     finally:
-        digest = hasher.result() if hasher is not None else hashlib.sha256(data).hexdigest()
+        digest = (sha256 if sha256 is not None else hasher.result() if hasher is not None
+                  else hashlib.sha256(data).hexdigest())
     exif = _exif_from_bytes(data, label)
     if kind == "raw":  # LibRaw's values where the EXIF (or exifread) has none
         libraw = fields.pop("_exif")

@@ -86,3 +86,18 @@ def test_green_full_in_bands_equals_the_whole_frame(sites, shape):
     full, bad = _green_full_whole_frame(vis, sites, black, white)
     assert np.array_equal(plane.data, full)
     assert np.array_equal(plane.valid_mask(), ~bad)
+
+
+def test_a_file_hashed_already_is_not_hashed_again_when_decoded(raw_shot, monkeypatch):
+    from measure.ingest import decode
+
+    store = ImageStore(workers=1)
+    digest = store.sha256(raw_shot.path)
+    calls = []
+    real = decode.hashlib.sha256
+    monkeypatch.setattr(decode.hashlib, "sha256", lambda *a: calls.append(1) or real(*a))
+    img = store.read(raw_shot, ("green",))
+    assert img.sha256 == digest and not calls
+    fresh = decode.read_image(raw_shot.path, channels=("green",))
+    assert fresh.sha256 == digest and calls          # without it: hashed while decoding
+    assert np.array_equal(fresh.planes["green"].data, img.planes["green"].data)
