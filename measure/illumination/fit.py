@@ -71,9 +71,10 @@ from measure.illumination.profile import (
 )
 from measure.illumination.solve import Fit, gains, irls
 
-__all__ = ["CORE_FIELD_DEG", "EXTRA_MARGIN_PX", "HORIZON_BAND_DEG", "MAX_EXTRAPOLATION_DEG",
-           "NONRAW_SYSTEMATIC", "STOP_TOLERANCE_DEG", "IlluminationProfile", "WallMap",
-           "camera_theta", "fit_illumination", "reference_cos4", "reference_ftheta"]
+__all__ = ["BIN_SCALE_FROM_F_PX", "CORE_FIELD_DEG", "EXTRA_MARGIN_PX", "HORIZON_BAND_DEG",
+           "MAX_EXTRAPOLATION_DEG", "NONRAW_SYSTEMATIC", "STOP_TOLERANCE_DEG",
+           "IlluminationProfile", "WallMap", "bin_scale", "camera_theta", "fit_illumination",
+           "reference_cos4", "reference_ftheta"]
 
 HORIZON_BAND_DEG = 10.0   # the reach is read within this elevation of the horizon
 _Z95 = 1.959964
@@ -99,6 +100,28 @@ def _validate(planes, rotations_rad, camera, angles_deg):
         raise IlluminationError(f"illumination: angles_deg must be positive field angles "
                                 f"(got {list(angles_deg)})")
     return rot, ang
+
+
+#: the focal length (px) up to which the bins keep their D1 sizes (16, 96, 48 px)
+BIN_SCALE_FROM_F_PX = 900.0
+
+
+def bin_scale(camera) -> float:
+    """The factor of the default block, tile and sector sizes: f_px / 900, not below 1.
+
+    The sizes were set on D1-sized frames (2000 px wide, where the paper's lenses have f of
+    500–900 px). Beyond that they grow with the focal length in pixels, so that they span
+    the same field angles on any sensor: the fit keeps its number of rows (its memory and
+    time stop growing with the pixels; a 24 MP frame's 3.9 GB became 1.4 GB at ×3) and the
+    intervals' clusters keep their size in the field, instead of shrinking with the pixel.
+
+    >>> from measure.model import CameraModel
+    >>> bin_scale(CameraModel(1000, 650, 0, 674.4, 0.46))
+    1.0
+    >>> round(bin_scale(CameraModel(3024, 2012, 0, 2040.0, 0.46)), 3)
+    2.267
+    """
+    return max(1.0, float(camera.f_px) / BIN_SCALE_FROM_F_PX)
 
 
 @dataclass(frozen=True)
@@ -130,13 +153,14 @@ class _Options:
 def fit_illumination(planes: Sequence, rotations_rad: Sequence[float], camera, *,
                      angles_deg: Sequence[float] = (80, 88, 90, 100),
                      allow_uncorrected: bool = False, seed: int = 0,
-                     bin_px: float = 16.0, band_deg: float = 35.0,
+                     bin_px: float | None = None, band_deg: float = 35.0,
                      dark_fraction: float = 0.1, margin_px: float | None = None,
-                     zone_deg: float = 7.0, ring_px: float = 0.5, sector_px: float = 48.0,
+                     zone_deg: float = 7.0, ring_px: float = 0.5,
+                     sector_px: float | None = None,
                      knot_falloff_deg: float = 4.0, knot_edge_deg: float = 0.25,
                      edge_zone_deg: float = 6.0, knot_wall_deg: float = 8.0,
                      smooth_falloff: float = 1.0, smooth_wall: float = 1.0,
-                     tile_px: float = 96.0, min_samples_at_reach: int = 20,
+                     tile_px: float | None = None, min_samples_at_reach: int = 20,
                      max_model_sd: float = 0.01, grid_step_deg: float = 0.5,
                      wall_cell_deg: float = 24.0, fit_halves: bool = True,
                      systematic: float = 0.0) -> IlluminationProfile:
@@ -162,11 +186,13 @@ def fit_illumination(planes: Sequence, rotations_rad: Sequence[float], camera, *
     seed : int
         Accepted for the pipeline's interface; the result is deterministic (the
         intervals are analytic), so it changes nothing.
-    bin_px : float
-        Block size (sensor pixels) over which pixels are averaged before the fit.
+    bin_px : float, optional
+        Block size (sensor pixels) over which pixels are averaged before the fit. Default
+        16 px, times :func:`bin_scale` of the camera (1 up to f = 900 px).
     zone_deg, ring_px, sector_px : float
         Within ``zone_deg`` of the field's edge pixels are averaged over polar bins
-        ``ring_px`` deep and ``sector_px`` long instead of square blocks.
+        ``ring_px`` deep (the stop's blur, in pixels: not scaled) and ``sector_px`` long
+        (default 48 px × :func:`bin_scale`) instead of square blocks.
     band_deg : float
         Only directions within ±band_deg of the horizon (the tape line) are used.
     dark_fraction : float
@@ -180,8 +206,9 @@ def fit_illumination(planes: Sequence, rotations_rad: Sequence[float], camera, *
         and of the wall spline (in ψ and e).
     smooth_falloff, smooth_wall : float
         Weights of the second-difference penalties (in units of one residual variance).
-    tile_px : float
-        Size of the image tiles that are the clusters of the robust covariance.
+    tile_px : float, optional
+        Size of the image tiles that are the clusters of the robust covariance (default
+        96 px × :func:`bin_scale`).
     min_samples_at_reach : int
         ``reach_deg`` is the field angle beyond which fewer blocks than this were measured.
     max_model_sd : float
@@ -221,6 +248,10 @@ def fit_illumination(planes: Sequence, rotations_rad: Sequence[float], camera, *
 
     t0 = time.perf_counter()
     rot, ang = _validate(planes, rotations_rad, camera, angles_deg)
+    k = bin_scale(camera)
+    bin_px = 16.0 * k if bin_px is None else bin_px
+    tile_px = 96.0 * k if tile_px is None else tile_px
+    sector_px = 48.0 * k if sector_px is None else sector_px
     opt = _Options(allow_uncorrected, knot_falloff_deg, knot_edge_deg, edge_zone_deg,
                    knot_wall_deg, smooth_falloff, smooth_wall, tile_px, min_samples_at_reach,
                    max_model_sd, grid_step_deg, wall_cell_deg, fit_halves, systematic)
