@@ -423,7 +423,9 @@ class TreeMemory:
     ``peak_pss_mb``: the largest sum of the processes' proportional set sizes (a page
     shared by k processes counts 1/k in each: what the tree holds); ``peak_rss_mb``: the
     largest sum of their resident sets (shared pages counted in each: an upper bound);
-    ``processes``: the most processes seen at once. Linux only (NaN elsewhere).
+    ``processes``: the most processes seen at once. Processes that were already running
+    when the block began (another test's worker, say) are not counted. Linux only (NaN
+    elsewhere).
     """
 
     def __init__(self, interval_s: float = 0.1):
@@ -432,12 +434,14 @@ class TreeMemory:
         self.interval_s = interval_s
         self.peak_pss_mb = self.peak_rss_mb = math.nan
         self.processes = 0
+        self._before: set[int] = set()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._sample, daemon=True)
 
     def __enter__(self) -> TreeMemory:
         if os.path.exists("/proc/self/smaps_rollup"):
             self.peak_pss_mb = self.peak_rss_mb = 0.0
+            self._before = set(_descendants(os.getpid()))
             self._thread.start()
         return self
 
@@ -449,7 +453,7 @@ class TreeMemory:
     def _sample(self) -> None:
         me = os.getpid()
         while not self._stop.wait(self.interval_s):
-            pids = _descendants(me)
+            pids = [p for p in _descendants(me) if p not in self._before]
             sizes = [_rollup_kb(pid) for pid in pids]
             self.processes = max(self.processes, len(pids))
             self.peak_pss_mb = max(self.peak_pss_mb, sum(s[0] for s in sizes) / 1024.0)

@@ -25,8 +25,15 @@ time.sleep(1.5); os.wait()
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
 def test_tree_memory_counts_the_forked_children():
-    with bench.TreeMemory(interval_s=0.05) as mem:
-        subprocess.run([sys.executable, "-c", _TREE], check=True)
+    # a child already running when the block begins (as another test's figure worker may
+    # be, in the whole suite) is not the measured run's
+    older = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(3)"])
+    try:
+        with bench.TreeMemory(interval_s=0.05) as mem:
+            subprocess.run([sys.executable, "-c", _TREE], check=True)
+    finally:
+        older.kill()
+        older.wait()
     assert mem.processes == 2
     # the grandchild's own 100 MB count once; the 150 MB it shares with its parent once
     # in PSS (split between them) and twice in RSS

@@ -15,7 +15,7 @@ Examples
 >>> t = np.r_[[0.0] * 3, np.linspace(0, 1, 5), [1.0] * 3]
 >>> spl = Spline(t, np.arange(7.0))
 >>> round(float(spl(0.5)), 6), round(float(spl.derivative()(0.5)), 6)
-(3.0, 6.0)
+(3.0, 4.0)
 """
 
 from __future__ import annotations
