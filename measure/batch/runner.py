@@ -115,8 +115,12 @@ class Progress:
 
             # a terminal that reports no width (some ptys) gets 80 columns, not an empty bar
             width = shutil.get_terminal_size((80, 24)).columns or 80
+            # the counts before the bar, and no rate: a narrow line shortens the bar, never
+            # the counts (tqdm cuts a line's end; a fast first update's rate ran to 17 chars)
             self.bar = tqdm(total=total, file=stream, unit="session", desc="batch",
-                            ncols=min(width, 120), leave=True)
+                            ncols=min(width, 120), leave=True,
+                            bar_format="{desc} {n_fmt}/{total_fmt}{postfix} |{bar}| "
+                                       "{elapsed}<{remaining}")
 
     def update(self, *, done: int, failed: int, running: int) -> None:
         if self.bar is None:
