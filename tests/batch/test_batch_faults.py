@@ -66,19 +66,22 @@ def test_a_worker_killed_mid_task_is_replaced_and_its_task_rerun(two_units, plai
         assert comparable(doc) == comparable(plain_run(session))
 
 
-def _wait_for(path: Path, timeout_s: float) -> None:
+def _wait_for_any(paths: list[Path], timeout_s: float) -> int:
+    """The index of the first of ``paths`` to appear."""
     deadline = time.monotonic() + timeout_s
-    while not path.is_file():
+    while not any(p.is_file() for p in paths):
         if time.monotonic() > deadline:
-            raise TimeoutError(f"{path} did not appear in {timeout_s:.0f} s")
+            raise TimeoutError(f"none of {paths} appeared in {timeout_s:.0f} s")
         time.sleep(0.2)
+    return next(i for i, p in enumerate(paths) if p.is_file())
 
 
 def test_ctrl_c_keeps_every_finished_session_whole(two_units, bad_session, sessions_dir,
                                                   plain_run, tmp_path):
     """One worker, three sessions: Ctrl-C (SIGINT to the whole process group, as a terminal
-    sends it) once the first has finished. Exit 130, the finished session's outputs whole,
-    the tables written with the others "interrupted"."""
+    sends it) once the first good one has finished (Dask's order: either of the two). Exit
+    130, the finished session's outputs whole, the tables written with the other
+    "interrupted"."""
     out = tmp_path / "batch"
     a, b = two_units
     cmd = [sys.executable, "-m", "measure.cli", "batch", str(a), str(bad_session), str(b),
@@ -86,8 +89,9 @@ def test_ctrl_c_keeps_every_finished_session_whole(two_units, bad_session, sessi
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)
     try:
-        _wait_for(out / a.name / "results.json", 600)
-        time.sleep(1.0)  # the third is running now
+        first = _wait_for_any([out / a.name / "results.json", out / b.name / "results.json"],
+                              600)
+        time.sleep(1.0)  # the other good one is running now
         os.killpg(proc.pid, signal.SIGINT)
         _, err = proc.communicate(timeout=120)
     finally:
@@ -98,10 +102,12 @@ def test_ctrl_c_keeps_every_finished_session_whole(two_units, bad_session, sessi
     assert err.strip().splitlines()[-1] == "measure: interrupted"
     table = pd.read_csv(out / "batch.csv")
     assert list(table["name"]) == [a.name, "broken", b.name]
-    assert table["status"].iloc[0] == "ok"
-    assert table["status"].iloc[1] in ("bad session", "interrupted")  # run order is Dask's
-    assert table["status"].iloc[2] == "interrupted"
-    doc = json.loads((out / a.name / "results.json").read_text())
-    assert comparable(doc) == comparable(plain_run(a))
-    assert (out / a.name / "report.html").stat().st_size > 10_000
-    assert not list((out / a.name).glob(".*.tmp"))
+    done, other = (a, b) if first == 0 else (b, a)
+    status = dict(zip(table["name"], table["status"], strict=True))
+    assert status[done.name] == "ok"
+    assert status["broken"] in ("bad session", "interrupted")  # run order is Dask's
+    assert status[other.name] == "interrupted"
+    doc = json.loads((out / done.name / "results.json").read_text())
+    assert comparable(doc) == comparable(plain_run(done))
+    assert (out / done.name / "report.html").stat().st_size > 10_000
+    assert not list((out / done.name).glob(".*.tmp"))
