@@ -124,6 +124,14 @@ def bin_scale(camera) -> float:
     return max(1.0, float(camera.f_px) / BIN_SCALE_FROM_F_PX)
 
 
+def _bin_sizes(camera, bin_px, tile_px, sector_px) -> tuple[float, float, float]:
+    """The block, tile and sector sizes (px): those given, else the D1 defaults (16, 96,
+    48 px) × :func:`bin_scale`."""
+    k = bin_scale(camera)
+    return tuple(v if v is not None else d * k
+                 for v, d in ((bin_px, 16.0), (tile_px, 96.0), (sector_px, 48.0)))
+
+
 @dataclass(frozen=True)
 class _Options:
     """The knobs of the fit after binning (see :func:`fit_illumination`)."""
@@ -248,10 +256,7 @@ def fit_illumination(planes: Sequence, rotations_rad: Sequence[float], camera, *
 
     t0 = time.perf_counter()
     rot, ang = _validate(planes, rotations_rad, camera, angles_deg)
-    k = bin_scale(camera)
-    bin_px = 16.0 * k if bin_px is None else bin_px
-    tile_px = 96.0 * k if tile_px is None else tile_px
-    sector_px = 48.0 * k if sector_px is None else sector_px
+    bin_px, tile_px, sector_px = _bin_sizes(camera, bin_px, tile_px, sector_px)
     opt = _Options(allow_uncorrected, knot_falloff_deg, knot_edge_deg, edge_zone_deg,
                    knot_wall_deg, smooth_falloff, smooth_wall, tile_px, min_samples_at_reach,
                    max_model_sd, grid_step_deg, wall_cell_deg, fit_halves, systematic)
