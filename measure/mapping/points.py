@@ -492,7 +492,7 @@ def fit_points(table: pd.DataFrame, *, pixel_pitch_mm: float, width_px: int | No
     StageError
         No least-squares start converged.
     """
-    import emcee
+    from measure.mapping._emcee import emcee
 
     if not (isinstance(pixel_pitch_mm, (int, float)) and math.isfinite(pixel_pitch_mm)
             and pixel_pitch_mm > 0):

@@ -11,10 +11,10 @@ from __future__ import annotations
 
 import math
 
-import emcee
 import numpy as np
 
 from measure.errors import StageError
+from measure.mapping._emcee import emcee
 from measure.mapping.likelihood import EdgeLikelihood
 
 __all__ = ["MIN_TAU_MULTIPLE", "run_sampler"]

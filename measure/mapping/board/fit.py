@@ -611,7 +611,7 @@ def sample_posterior(data: BoardData, fit: BoardFit, *, seed: int = 0, n_walkers
     -------
     BoardPosterior
     """
-    import emcee
+    from measure.mapping._emcee import emcee
 
     rng = np.random.default_rng(seed)
     prof, p_map = _profile(data, fit)
