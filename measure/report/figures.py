@@ -1,31 +1,25 @@
-"""Figures of the lab report: matplotlib drawings returned as inline SVG text.
+"""Figures of the lab report: drawn with :mod:`measure.report.svg`, returned as inline SVG.
 
 Every function takes plain arrays (degrees at this edge, as the report shows them) and
 returns one ``<svg>`` element as a string, ready to be pasted into an HTML page: no XML
-prolog, no DOCTYPE, ids prefixed so that several figures can share one page, glyphs drawn
-as paths (no font is needed or fetched), raster parts (photographs, the wall map) embedded
-as base64 PNG inside the SVG.
+prolog, no DOCTYPE, ids prefixed so that several figures can share one page, text as
+SVG ``<text>`` in the browser's sans-serif face, raster parts (photographs, the wall map,
+the dense walker traces) embedded as base64 PNG inside the SVG. No matplotlib: a figure
+costs milliseconds, and nothing heavy is imported.
 
 The module never imports the pipeline or the stages except :mod:`measure.model`.
 """
 
 from __future__ import annotations
 
-import functools
-import io
-import itertools
-import re
 from collections.abc import Mapping, Sequence
 
-import matplotlib
 import numpy as np
-from matplotlib import ticker
-from matplotlib.collections import LineCollection
-from matplotlib.figure import Figure
-from matplotlib.patches import Rectangle
 
 from measure.model import radius
+from measure.report import svg
 from measure.report.inputs import ReportImage
+from measure.report.svg import Figure, colormap, to_uint8
 
 __all__ = [
     "CHANNEL_COLORS",
@@ -54,252 +48,46 @@ _ACCENT = "#1f4e79"
 _MUTED = "#9aa5b1"
 _WIDTH_IN = 7.2  # full text width of the report, inches (≈ 690 px at 96 dpi)
 
-_STYLE = {
-    "svg.fonttype": "path",
-    "svg.hashsalt": "measure-report",  # deterministic ids: identical input, identical page
-    "font.size": 8.5,
-    "axes.titlesize": 9,
-    "axes.titley": 1.0,  # titles where they are: no search for overlaps (a drawing pass)
-    "axes.labelsize": 8.5,
-    "legend.fontsize": 7.5,
-    "xtick.labelsize": 7.5,
-    "ytick.labelsize": 7.5,
-    "axes.grid": True,
-    "grid.color": "#e3e7eb",
-    "grid.linewidth": 0.6,
-    "axes.spines.top": False,
-    "axes.spines.right": False,
-    "lines.linewidth": 1.3,
-    "figure.dpi": 96,
-    "savefig.dpi": 96,
-}
-
-#: margins of a figure, inches: (left, right, bottom, top); fixed, so that a figure is
-#: laid out without the extra drawing passes a constrained or tight layout costs
+#: margins of a figure, inches: (left, right, bottom, top)
 _MARGINS_IN = (0.62, 0.12, 0.42, 0.27)
 
-_counter = itertools.count(1)
+#: points per walker in a trace: about what a screen shows across the report's width
+_TRACE_POINTS = 700
 
 
 # --------------------------------------------------------------------------- plumbing
-_ID_RE = re.compile(r'(id="|url\(#|(?:xlink:)?href="#)([^")]+)')
-
-
-def to_svg(fig, *, dpi: float = 96, tight: bool = False) -> str:
-    """Serialise a matplotlib figure as an inline ``<svg>`` element.
-
-    Figures come laid out with fixed margins (:func:`_figure`); ``tight=True`` crops to
-    the drawn area instead (a second drawing pass: slower). Ids are prefixed with a
-    page-unique tag (``f3-``) so that clip paths and glyph definitions of different
-    figures never collide in one HTML document.
-    """
-    buf = io.StringIO()
-    _flat_ticks(fig)
-    fig.savefig(buf, format="svg", bbox_inches="tight" if tight else None, pad_inches=0.04,
-                dpi=dpi, metadata={"Date": None, "Creator": None})
-    text = buf.getvalue()
-    text = text[text.find("<svg"):]
-    tag = f"f{next(_counter)}-"
-    text = _ID_RE.sub(lambda m: m.group(1) + tag + m.group(2), text)
-    # let CSS size the figure: keep the viewBox, drop the fixed width/height (pt units)
-    text = re.sub(r'<svg([^>]*?) width="[^"]*" height="[^"]*"', r'<svg\1', text, count=1)
-    text = text.replace("<svg", '<svg role="img" class="figure-svg"', 1)
-    return text.strip()
-
-
-def _side_params(axis, kw: dict, name: str) -> dict:
-    """What an axis draws at one side ("bottom"/"top" of x, "left"/"right" of y): ticks,
-    labels, their size, pad, rotation (its tick parameters, else the rc defaults)."""
-    rc = matplotlib.rcParams
-    ax_name = axis.axis_name
-    first = name in ("bottom", "left")
-    return {"ticks": kw.get(name, rc[f"{ax_name}tick.{name}"]),
-            "labels": kw.get("label" + name, rc[f"{ax_name}tick.label{name}"]),
-            "size_pt": kw.get("length", rc[f"{ax_name}tick.major.size"]),
-            "width_pt": kw.get("width", rc[f"{ax_name}tick.major.width"]),
-            "pad_pt": kw.get("pad", rc[f"{ax_name}tick.major.pad"]),
-            "fontsize": kw.get("labelsize", rc[f"{ax_name}tick.labelsize"]),
-            "rotation": kw.get("rotation", 0.0), "sign": -1.0 if first else 1.0,
-            "at": 0.0 if first else 1.0}
-
-
-def _tick_text_size_pt(text: str, fontsize, rotation: float) -> tuple[float, float]:
-    """(width, height) in points of a tick label's box (rotated as drawn)."""
-    from matplotlib.font_manager import FontProperties
-    from matplotlib.textpath import text_to_path
-
-    prop = FontProperties(size=fontsize)
-    w, _, _ = text_to_path.get_text_width_height_descent(text or "0", prop, ismath=False)
-    h = float(matplotlib.font_manager.FontProperties(size=fontsize).get_size_in_points()) * 1.16
-    if rotation:
-        c, s = abs(np.cos(np.radians(rotation))), abs(np.sin(np.radians(rotation)))
-        return w * c + h * s, w * s + h * c
-    return w, h
-
-
-def _flat_axis(ax, axis, locs) -> None:
-    """Draw ``axis``'s ticks, grid and labels as a few plain artists (a line of tick marks,
-    one grid collection, one text per label) instead of five artists per tick, and put
-    the axis label where matplotlib would (outside the labels)."""
-    from matplotlib.lines import Line2D
-    from matplotlib.markers import TICKDOWN, TICKLEFT, TICKRIGHT, TICKUP
-    from matplotlib.transforms import ScaledTranslation
-
-    rc = matplotlib.rcParams
-    kw = axis.get_tick_params(which="major")
-    is_x = axis.axis_name == "x"
-    trans = ax.get_xaxis_transform() if is_x else ax.get_yaxis_transform()
-    fmt = axis.get_major_formatter()
-    labels = fmt.format_ticks(list(locs)) if len(locs) else []
-    if kw.get("gridOn", rc["axes.grid"]) and len(locs):
-        seg = [((v, 0), (v, 1)) if is_x else ((0, v), (1, v)) for v in locs]
-        ax.add_collection(LineCollection(seg, transform=trans, colors=rc["grid.color"],
-                                         linewidths=rc["grid.linewidth"], zorder=1.5),
-                          autolim=False)
-    extent = 0.0
-    for side in (("bottom", "top") if is_x else ("left", "right")):
-        sp = _side_params(axis, kw, side)
-        if sp["ticks"] and len(locs):
-            marker = {"bottom": TICKDOWN, "top": TICKUP, "left": TICKLEFT,
-                      "right": TICKRIGHT}[side]
-            xy = (locs, np.full(len(locs), sp["at"])) if is_x else (np.full(len(locs),
-                                                                             sp["at"]), locs)
-            ax.add_line(Line2D(*xy, transform=trans, ls="none", marker=marker,
-                               ms=sp["size_pt"], mew=sp["width_pt"], color="k", zorder=1.5,
-                               clip_on=False))
-        if not sp["labels"]:
-            continue
-        off = sp["sign"] * (sp["size_pt"] * bool(sp["ticks"]) + sp["pad_pt"]) / 72
-        shift = ScaledTranslation(0, off, ax.figure.dpi_scale_trans) if is_x else \
-            ScaledTranslation(off, 0, ax.figure.dpi_scale_trans)
-        for v, text in zip(locs, labels, strict=True):
-            if not text:
-                continue
-            pos = (v, sp["at"]) if is_x else (sp["at"], v)
-            ha = "center" if is_x else ("right" if sp["sign"] < 0 else "left")
-            va = ("top" if sp["sign"] < 0 else "bottom") if is_x else "center_baseline"
-            ax.text(*pos, text, transform=trans + shift, ha=ha, va=va, clip_on=False,
-                    fontsize=sp["fontsize"], rotation=sp["rotation"])
-            w, h = _tick_text_size_pt(text, sp["fontsize"], sp["rotation"])
-            extent = max(extent, (h if is_x else w) + abs(off) * 72)
-    _place_axis_label(ax, axis, extent)
-    _offset_text(ax, axis, fmt, is_x)
-
-
-def _place_axis_label(ax, axis, extent_pt: float) -> None:
-    """The axis label outside its tick labels (unless placed by hand)."""
-    from matplotlib.transforms import ScaledTranslation
-
-    if not getattr(axis, "_autolabelpos", True):
-        return
-    gap = (extent_pt + axis.labelpad) / 72
-    if axis.axis_name == "x":
-        down = axis.get_label_position() == "bottom"
-        axis.set_label_coords(0.5, 0.0 if down else 1.0, transform=ax.transAxes
-                              + ScaledTranslation(0, -gap if down else gap,
-                                                  ax.figure.dpi_scale_trans))
-    else:
-        left = axis.get_label_position() == "left"
-        axis.set_label_coords(0.0 if left else 1.0, 0.5, transform=ax.transAxes
-                              + ScaledTranslation(-gap if left else gap, 0,
-                                                  ax.figure.dpi_scale_trans))
-
-
-def _offset_text(ax, axis, fmt, is_x: bool) -> None:
-    """The formatter's offset or scale ("1e−5", "+7.958"), where matplotlib draws it."""
-    off = fmt.get_offset() if hasattr(fmt, "get_offset") else ""
-    if not off:
-        return
-    size = matplotlib.rcParams[f"{axis.axis_name}tick.labelsize"]
-    if is_x:
-        ax.annotate(off, (1, 0), xycoords="axes fraction", xytext=(0, -22),
-                    textcoords="offset points", ha="right", va="top", fontsize=size)
-    else:
-        ax.annotate(off, (0, 1), xycoords="axes fraction", xytext=(0, 4),
-                    textcoords="offset points", ha="left", va="bottom", fontsize=size)
-
-
-def _flat_ticks(fig) -> None:
-    """Every visible axis of ``fig`` drawn without Tick objects (:func:`_flat_axis`);
-    the tick positions of all axes are read first (shared axes share one locator)."""
-    todo = []
-    for ax in fig.axes:
-        if not ax.get_visible() or not ax.axison:
-            continue
-        for axis in (ax.xaxis, ax.yaxis):
-            lo, hi = sorted(axis.get_view_interval())
-            locs = np.asarray(axis.get_majorticklocs(), float)
-            tol = 1e-10 * max(abs(lo), abs(hi), hi - lo, 1e-300)
-            todo.append((ax, axis, locs[(locs >= lo - tol) & (locs <= hi + tol)]))
-    for ax, axis, locs in todo:
-        _flat_axis(ax, axis, locs)
-    for _ax, axis, _ in todo:
-        axis.set_major_locator(ticker.NullLocator())
-        axis.set_minor_locator(ticker.NullLocator())
+def to_svg(fig: Figure) -> str:
+    """A canvas as an inline ``<svg>`` element (ids tagged page-unique: ``f3-``)."""
+    return fig.to_svg()
 
 
 def _figure(height_in: float, *, ncols: int = 1, nrows: int = 1, width_in: float = _WIDTH_IN,
             margins_in: tuple[float, float, float, float] = _MARGINS_IN,
-            gap_in: tuple[float, float] = (0.14, 0.55), **kwargs):
-    """A figure (no pyplot: nothing global) and its axes, with fixed margins.
-
-    ``margins_in`` (left, right, bottom, top) and ``gap_in`` (between rows, between
-    columns) are inches, turned into the fractions ``subplots_adjust`` takes.
-    """
-    fig = Figure(figsize=(width_in, height_in), dpi=96)
-    axes = fig.subplots(nrows, ncols, **kwargs)
-    left, right, bottom, top = margins_in
-    h_ax = (height_in - bottom - top - (nrows - 1) * gap_in[0]) / nrows
-    w_ax = (width_in - left - right - (ncols - 1) * gap_in[1]) / ncols
-    fig.subplots_adjust(left=left / width_in, right=1 - right / width_in,
-                        bottom=bottom / height_in, top=1 - top / height_in,
-                        hspace=gap_in[0] / h_ax, wspace=gap_in[1] / w_ax)
+            gap_in: tuple[float, float] = (0.14, 0.55), height_ratios=None,
+            width_ratios=None, sharex: bool = False):
+    """A canvas and its grid of panels (shape (nrows, ncols)), sizes in inches."""
+    fig = Figure(svg.inches(width_in), svg.inches(height_in))
+    axes = fig.subplots(nrows, ncols, margins_px=tuple(map(svg.inches, margins_in)),
+                        gap_px=tuple(map(svg.inches, gap_in)), height_ratios=height_ratios,
+                        width_ratios=width_ratios, sharex=sharex)
     return fig, axes
 
 
-def _styled(func):
-    """Run a drawing function under the report's rc style (picklable by name: the report
-    draws its figures in worker processes)."""
-    @functools.wraps(func)
-    def wrapper(*args, **kwargs):
-        with matplotlib.rc_context(_STYLE):
-            return func(*args, **kwargs)
-    return wrapper
-
-
 def ready() -> bool:
-    """A no-op for a worker process: calling it imports this module (matplotlib)."""
+    """A no-op that imports this module (kept for a pool worker's warm-up)."""
     return True
 
 
 def draw_numbered(number: int, make, args, kwargs) -> str:
     """Draw one figure with its SVG ids tagged from ``number`` (unique per page), so that
     figures drawn in different processes never share an id."""
-    global _counter
-    _counter = itertools.count(number * 1000 + 1)
+    svg.number_figures(number * 1000 + 1)
     return make(*args, **kwargs)
 
 
-_SUPERSCRIPT = str.maketrans("-0123456789", "⁻⁰¹²³⁴⁵⁶⁷⁸⁹")
-
-
 def _decade_label(value: float, _pos=None) -> str:
-    """"10⁻³" at a decade, nothing between (plain text: no mathtext parser to load)."""
-    if not value > 0:
-        return ""
-    e = float(np.log10(value))
-    return "10" + str(round(e)).translate(_SUPERSCRIPT) if abs(e - round(e)) < 1e-6 else ""
-
-
-def _log_y(ax) -> None:
-    """A logarithmic y axis labelled at its decades."""
-    ax.set_yscale("log")
-    ax.yaxis.set_major_formatter(ticker.FuncFormatter(_decade_label))
-    ax.yaxis.set_minor_locator(ticker.NullLocator())  # the decades' grid is enough
-
-
-#: points per walker in a trace: about what a screen shows across the report's width
-_TRACE_POINTS = 700
+    """"10⁻³" at a decade, nothing between (plain text)."""
+    return svg.decade_label(value)
 
 
 def _padded(values, pad: float = 0.04) -> tuple[float, float]:
@@ -307,14 +95,6 @@ def _padded(values, pad: float = 0.04) -> tuple[float, float]:
     lo, hi = float(np.nanmin(values)), float(np.nanmax(values))
     d = (hi - lo) * pad or abs(lo) * 1e-9 or 1e-9
     return lo - d, hi + d
-
-
-def _no_offset(ax) -> None:
-    """Plain tick labels: "+1.003e3" offsets confuse readers."""
-    for axis in (ax.xaxis, ax.yaxis):
-        fmt = axis.get_major_formatter()
-        if hasattr(fmt, "set_useOffset"):
-            fmt.set_useOffset(False)
 
 
 def _columns(table) -> dict[str, np.ndarray]:
@@ -326,6 +106,51 @@ def _columns(table) -> dict[str, np.ndarray]:
 def _rows(cols: Mapping[str, np.ndarray], keep) -> dict[str, np.ndarray]:
     """The rows of ``cols`` where ``keep`` (bool, shape (N,)) is true."""
     return {k: v[keep] for k, v in cols.items()}
+
+
+def _gray_range(data) -> tuple[float, float]:
+    """The range a gray picture is stretched over (its own minimum to maximum)."""
+    a = np.asarray(data)
+    return float(np.nanmin(a)), float(np.nanmax(a))
+
+
+def _pixels(data, vrange=None) -> np.ndarray:
+    """uint8 pixels of a picture: gray (H, W) stretched over ``vrange`` (default its own
+    range, black to white), RGB as it is (uint8, or floats in [0, 1])."""
+    a = np.asarray(data)
+    if a.ndim == 2:
+        lo, hi = vrange or _gray_range(a)
+        return colormap(a, cmap="gray", vmin=lo, vmax=hi)[..., 0]
+    return to_uint8(a)
+
+
+def _picture(data, *, max_px: float | None = None) -> np.ndarray:
+    """A report picture as uint8 RGB or gray, reduced (area average) to at most
+    ``max_px`` columns: twice a panel's width is all a screen shows."""
+    a = _pixels(data)
+    if max_px and a.shape[1] > max_px:
+        import cv2
+
+        k = max_px / a.shape[1]
+        a = cv2.resize(a, (round(a.shape[1] * k), max(1, round(a.shape[0] * k))),
+                       interpolation=cv2.INTER_AREA)
+    return a
+
+
+def _crop(image: ReportImage, xlim, ylim):
+    """The part of ``image`` inside the view (x, y limits in sensor px), as (uint8
+    pixels, extent): a zoom embeds only what it shows."""
+    d = image.data
+    h, w = d.shape[:2]
+    s = image.step_px
+    j0 = int(np.clip(np.floor((min(xlim) - image.x0_px) / s + 0.5) - 1, 0, w - 1))
+    j1 = int(np.clip(np.ceil((max(xlim) - image.x0_px) / s + 0.5) + 1, j0 + 1, w))
+    i0 = int(np.clip(np.floor((min(ylim) - image.y0_px) / s + 0.5) - 1, 0, h - 1))
+    i1 = int(np.clip(np.ceil((max(ylim) - image.y0_px) / s + 0.5) + 1, i0 + 1, h))
+    ext = (image.x0_px + s * (j0 - 0.5), image.x0_px + s * (j1 - 0.5),
+           image.y0_px + s * (i1 - 0.5), image.y0_px + s * (i0 - 0.5))
+    vrange = _gray_range(d) if d.ndim == 2 else None
+    return _pixels(d[i0:i1, j0:j1], vrange), ext
 
 
 def cos4_reference(theta_deg):
@@ -342,7 +167,6 @@ def ftheta_reference(theta_deg):
 
 
 # --------------------------------------------------------------------------- response
-@_styled
 def response_figure(codes, curves: Mapping[str, np.ndarray], *, residual_codes=None,
                     residuals=None, residual_label: str = "residual (log₂ exposure)",
                     residual_rms=None) -> str:
@@ -361,36 +185,35 @@ def response_figure(codes, curves: Mapping[str, np.ndarray], *, residual_codes=N
     codes = np.asarray(codes, dtype=float)
     has_res = residual_codes is not None and residuals is not None and len(residuals) > 0
     fig, axes = _figure(3.9 if has_res else 2.8, nrows=2 if has_res else 1, sharex=True,
-                        gridspec_kw={"height_ratios": [2.2, 1]} if has_res else None)
-    ax = axes[0] if has_res else axes
+                        height_ratios=[2.2, 1] if has_res else None)
+    ax = axes[0, 0]
+    ax.ys.log = True
     for ch, curve in curves.items():
         y = np.asarray(curve, dtype=float)
         ok = np.isfinite(y) & (y > 0)
         if ok.any():
-            ax.plot(codes[ok], y[ok] / np.nanmax(y[ok]), color=CHANNEL_COLORS.get(ch),
+            ax.plot(codes[ok], y[ok] / np.nanmax(y[ok]), color=CHANNEL_COLORS.get(ch, _ACCENT),
                     label=ch)
-    _log_y(ax)
     ax.set_ylabel("relative exposure (max = 1)")
-    ax.legend(loc="lower right", frameon=False)
+    ax.legend(loc="lower right")
     ax.set_title("Camera response: exposure that gives each code")
     if has_res:
+        axr = axes[1, 0]
         rc = np.asarray(residual_codes, dtype=float)
         rr = np.asarray(residuals, dtype=float)
         if residual_rms is not None:
             rms = np.asarray(residual_rms, dtype=float)
-            axes[1].fill_between(rc, rr - rms, rr + rms, color=_ACCENT, alpha=0.2, lw=0,
-                                 label="± rms")
-            axes[1].plot(rc, rr, color=_ACCENT, lw=1.0, label="median")
-            axes[1].legend(loc="upper right", frameon=False, ncols=2)
+            axr.fill_between(rc, rr - rms, rr + rms, color=_ACCENT, alpha=0.2, label="± rms")
+            axr.plot(rc, rr, color=_ACCENT, lw=1.0, label="median")
+            axr.legend(loc="upper right", ncols=2)
         else:
             if rr.size > 6000:  # keep the SVG small: a fixed, seeded subsample
                 pick = np.random.default_rng(0).choice(rr.size, 6000, replace=False)
                 rc, rr = rc[pick], rr[pick]
-            axes[1].plot(rc, rr, ".", ms=1.5, color=_ACCENT, alpha=0.35,
-                         rasterized=rr.size > 2000)
-        axes[1].axhline(0, color="k", lw=0.7)
-        axes[1].set_ylabel(residual_label)
-        axes[1].set_xlabel("pixel code")
+            axr.markers(rc, rr, marker=".", ms=1.5, color=_ACCENT, alpha=0.35)
+        axr.axhline(0, color="k", lw=0.7)
+        axr.set_ylabel(residual_label)
+        axr.set_xlabel("pixel code")
     else:
         ax.set_xlabel("pixel code")
     return to_svg(fig)
@@ -418,7 +241,7 @@ def _fitted_channel(edges, channel: str | None = None):
 def _channel_groups(edges):
     chans = edges["channel"].astype(str) if "channel" in edges else None
     if chans is None:
-        return [("edges", np.ones(len(edges), bool), _ACCENT)]
+        return [("edges", np.ones(len(edges["theta_deg"]), bool), _ACCENT)]
     out = []
     for ch in sorted(np.unique(chans), key=lambda c: ("green", "red", "blue").index(c)
                      if c in ("green", "red", "blue") else 9):
@@ -426,17 +249,14 @@ def _channel_groups(edges):
     return out
 
 
-def _error_bars(ax, x, y, yerr, *, color) -> None:
-    """Points with vertical ±``yerr`` bars, the bars as one path (NaN-separated): an
-    errorbar's collection writes one SVG path per bar."""
-    n = len(x)
-    bx = np.column_stack([x, x, np.full(n, np.nan)]).ravel()
-    by = np.column_stack([y - yerr, y + yerr, np.full(n, np.nan)]).ravel()
-    ax.plot(bx, by, lw=0.5, color=color)
-    ax.plot(x, y, "o", ms=2.2, color=color, ls="none")
+def _edge_columns(edges, channel):
+    edges, _ = _fitted_channel(_columns(edges), channel)
+    th = np.abs(edges["theta_deg"].astype(float))
+    r = np.abs(edges["r_px"].astype(float))
+    used = edges["used"].astype(bool) if "used" in edges else np.ones(len(th), bool)
+    return edges, th, r, used
 
 
-@_styled
 def mapping_figure(edges, *, f_mm: float, alpha: float, pixel_pitch_mm: float,
                    f_samples=None, alpha_samples=None, channel: str | None = None) -> str:
     """r(θ) of the tape edges with the fitted model, and the residuals against θ.
@@ -456,45 +276,40 @@ def mapping_figure(edges, *, f_mm: float, alpha: float, pixel_pitch_mm: float,
         The channel the fit used (default green); other channels are left to the
         lateral-colour figure.
     """
-    edges, _ = _fitted_channel(_columns(edges), channel)
-    th = np.abs(edges["theta_deg"].astype(float))
-    r = np.abs(edges["r_px"].astype(float))
-    used = edges["used"].astype(bool) if "used" in edges else np.ones(len(th), bool)
+    edges, th, r, used = _edge_columns(edges, channel)
     res = edges["residual_px"].astype(float) if "residual_px" in edges else None
     sig = edges["sigma_px"].astype(float) if "sigma_px" in edges else None
-    fig, (ax, axr) = _figure(4.6, nrows=2, sharex=True, gridspec_kw={"height_ratios": [2, 1.2]})
+    fig, axes = _figure(4.6, nrows=2, sharex=True, height_ratios=[2, 1.2])
+    ax, axr = axes[0, 0], axes[1, 0]
     tmax = max(float(np.nanmax(th)) if th.size else 90.0, 1.0) * 1.03
     grid_deg = np.linspace(0, tmax, 400)
     grid = np.radians(grid_deg)
     if f_samples is not None and alpha_samples is not None and len(f_samples) > 1:
         lo, _, hi = _model_band(grid, np.asarray(f_samples), np.asarray(alpha_samples),
                                 pixel_pitch_mm)
-        ax.fill_between(grid_deg, lo, hi, color=_ACCENT, alpha=0.18, lw=0,
-                        label="model, 95 % band")
-    model = radius(grid, f_mm / pixel_pitch_mm, alpha)
-    ax.plot(grid_deg, model, color=_ACCENT, lw=1.2,
+        ax.fill_between(grid_deg, lo, hi, color=_ACCENT, alpha=0.18, label="model, 95 % band")
+    ax.plot(grid_deg, radius(grid, f_mm / pixel_pitch_mm, alpha), color=_ACCENT, lw=1.2,
             label=f"r = f·sin(αθ)/α, f = {f_mm:.3f} mm, α = {alpha:.3f}")
     ax.plot(grid_deg, f_mm / pixel_pitch_mm * grid, color="#888", lw=0.9, ls="--",
             label="f-theta, r = f·θ")
     for name, sel, color in _channel_groups(edges):
-        ax.plot(th[sel & used], r[sel & used], "o", ms=2.6, color=color,
-                label=f"edges ({name})")
+        ax.markers(th[sel & used], r[sel & used], ms=2.6, color=color, label=f"edges ({name})")
         if (sel & ~used).any():
-            ax.plot(th[sel & ~used], r[sel & ~used], "x", ms=3.5, color=_MUTED,
-                    label="edges not used")
+            ax.markers(th[sel & ~used], r[sel & ~used], marker="x", ms=3.5, color=_MUTED,
+                       label="edges not used")
         if res is not None:
             ok = sel & used
             if sig is not None:
-                _error_bars(axr, th[ok], res[ok], sig[ok], color=color)
+                axr.errorbars(th[ok], res[ok], sig[ok], color=color)
             else:
-                axr.plot(th[ok], res[ok], "o", ms=2.2, color=color)
+                axr.markers(th[ok], res[ok], ms=2.2, color=color)
             if (sel & ~used).any():
-                axr.plot(th[sel & ~used], res[sel & ~used], "x", ms=3.5, color=_MUTED)
+                axr.markers(th[sel & ~used], res[sel & ~used], marker="x", ms=3.5, color=_MUTED)
     ax.set_ylabel("image radius r (px)")
     ax.set_title("Radial mapping: edge radius against field angle")
-    ax.legend(loc="upper left", frameon=False)
+    ax.legend(loc="upper left")
     ax.set_xlim(0, tmax)
-    ax.set_ylim(bottom=0)
+    ax.set_ylim(0, None)
     axr.axhline(0, color="k", lw=0.7)
     axr.set_xlabel("field angle θ (°)")
     axr.set_ylabel("residual (px)")
@@ -507,7 +322,6 @@ def mapping_figure(edges, *, f_mm: float, alpha: float, pixel_pitch_mm: float,
     return to_svg(fig)
 
 
-@_styled
 def departure_figure(edges, *, f_mm: float, alpha: float, pixel_pitch_mm: float,
                      f_samples=None, alpha_samples=None, channel: str | None = None) -> str:
     """Departure from f-theta in percent, 100·(r − f·θ)/(f·θ) (the paper's §2.2.2 plot).
@@ -516,12 +330,10 @@ def departure_figure(edges, *, f_mm: float, alpha: float, pixel_pitch_mm: float,
     a sin-type fisheye (α > 0) falls below zero toward the rim. Parameters as
     :func:`mapping_figure`.
     """
-    edges, _ = _fitted_channel(_columns(edges), channel)
-    th = np.abs(edges["theta_deg"].astype(float))
-    r = np.abs(edges["r_px"].astype(float))
-    used = edges["used"].astype(bool) if "used" in edges else np.ones(len(th), bool)
+    _, th, r, used = _edge_columns(edges, channel)
     f_px = f_mm / pixel_pitch_mm
-    fig, ax = _figure(2.9)
+    fig, axes = _figure(2.9)
+    ax = axes[0, 0]
     tmax = max(float(np.nanmax(th)) if th.size else 90.0, 1.0) * 1.03
     grid_deg = np.linspace(0.5, tmax, 400)
     grid = np.radians(grid_deg)
@@ -531,20 +343,19 @@ def departure_figure(edges, *, f_mm: float, alpha: float, pixel_pitch_mm: float,
         pick = rng.choice(len(fs), min(300, len(fs)), replace=False)
         d = np.stack([100 * (radius(grid, 1.0, al[i]) - grid) / grid for i in pick])
         lo, hi = np.quantile(d, [0.025, 0.975], axis=0)
-        ax.fill_between(grid_deg, lo, hi, color=_ACCENT, alpha=0.18, lw=0,
-                        label="model, 95 % band")
+        ax.fill_between(grid_deg, lo, hi, color=_ACCENT, alpha=0.18, label="model, 95 % band")
     ax.plot(grid_deg, 100 * (radius(grid, 1.0, alpha) - grid) / grid, color=_ACCENT,
             label="fitted model")
     ok = used & (th > 2.0)  # near the axis the ratio is noise over a tiny f·θ
     thr = np.radians(th[ok])
-    ax.plot(th[ok], 100 * (r[ok] - f_px * thr) / (f_px * thr), "o", ms=2.4, color="#333",
-            label="edges (r − f·θ)/(f·θ)")
+    ax.markers(th[ok], 100 * (r[ok] - f_px * thr) / (f_px * thr), ms=2.4, color="#333",
+               label="edges (r − f·θ)/(f·θ)")
     ax.axhline(0, color="k", lw=0.7)
     ax.set_xlim(0, tmax)
     ax.set_xlabel("field angle θ (°)")
     ax.set_ylabel("departure from f-theta (%)")
     ax.set_title("Departure from f-theta mapping (paper §2.2.2)")
-    ax.legend(loc="best", frameon=True, framealpha=0.9, edgecolor="none")
+    ax.legend(loc="best", frame=True)
     return to_svg(fig)
 
 
@@ -584,30 +395,17 @@ def _padded_hist2d(x, y, rng_x, rng_y, bins: int = _CORNER_BINS):
 
 
 def _corner_pair(ax, x, y, rng_x, rng_y) -> None:
-    """Filled 1σ/2σ contours of the samples' density, and their outlines (one panel):
-    the polygons straight from ``contourpy`` as two collections (a ContourSet per panel
-    costs several times more)."""
+    """Filled 1σ/2σ contours of the samples' density (polygons from ``contourpy``), and
+    their outlines (one panel)."""
     import contourpy
-    from matplotlib.collections import PathCollection
-    from matplotlib.path import Path
 
     xc, yc, ht, h = _padded_hist2d(x, y, rng_x, rng_y)
     v = _density_levels(h)
-    gen = contourpy.contour_generator(xc, yc, ht, fill_type="OuterCode",
-                                      line_type="SeparateCode")
-    rgb = matplotlib.colors.to_rgb(_ACCENT)
-    bands = ((v[0], v[1], (*rgb, 1 / 3)), (v[1], h.max() * (1 + 1e-4), (*rgb, 1.0)))
-    for lo, hi, color in bands:
-        pts, codes = gen.filled(lo, hi)
-        if pts:
-            ax.add_collection(PathCollection([Path(p, c) for p, c in zip(pts, codes,
-                                                                        strict=True)],
-                                             facecolors=[color], edgecolors="none",
-                                             linewidths=0, antialiaseds=False),
-                              autolim=False)
-    lines = [seg for level in v for seg in gen.lines(level)[0]]
-    if lines:
-        ax.add_collection(LineCollection(lines, colors=_ACCENT, linewidths=1.0), autolim=False)
+    gen = contourpy.contour_generator(xc, yc, ht, fill_type="OuterOffset",
+                                      line_type="Separate")
+    for lo, hi, alpha in ((v[0], v[1], 1 / 3), (v[1], h.max() * (1 + 1e-4), 1.0)):
+        ax.contour_filled(gen.filled(lo, hi), color=_ACCENT, alpha=alpha)
+    ax.contour_lines([seg for level in v for seg in gen.lines(level)], color=_ACCENT, lw=1.0)
     ax.set_xlim(*rng_x)
     ax.set_ylim(*rng_y)
 
@@ -617,41 +415,40 @@ def _corner_marginal(ax, x, rng, name: str) -> None:
     n, edges = np.histogram(x, bins=np.linspace(*rng, _CORNER_BINS + 1))
     ax.stairs(n, edges, color=_ACCENT, lw=1.0)
     q16, q50, q84 = np.quantile(x, [0.16, 0.5, 0.84])
-    ax.vlines([q16, q50, q84], 0, 1, transform=ax.get_xaxis_transform(), colors=_ACCENT,
-              linestyles="--", lw=1.0)
+    ax.vlines([q16, q50, q84], color=_ACCENT, ls="--", lw=1.0)
     ax.set_xlim(*rng)
     ax.set_ylim(0, 1.1 * max(n.max(), 1))
-    ax.yaxis.set_major_locator(ticker.NullLocator())
+    ax.yticks.show = False
     half = max((q84 - q16) / 2, 1e-300)
     d = int(max(0, min(10, 1 - np.floor(np.log10(half)))))  # 2 significant digits
-    ax.set_title(f"{name}\n{q50:.{d}f} ± {half:.{d}f}", fontsize=7.5)
+    ax.set_title(f"{name}\n{q50:.{d}f} ± {half:.{d}f}", size=7.5)
 
 
-def _corner_ticks(ax, i: int, j: int, p: int, names) -> None:
+#: tick steps of the corner plot (matplotlib's MaxNLocator's: two ticks fit a panel)
+_CORNER_STEPS = (1.0, 1.5, 2.0, 2.5, 3.0, 4.0, 5.0, 6.0, 8.0, 10.0)
+
+
+def _corner_ticks(ax, i: int, j: int, p: int, names, panel_px) -> None:
     """Two ticks per axis; labels on the outer panels only (rotated, as corner does)."""
-    ax.tick_params(labelsize=7, labelbottom=i == p - 1, labelleft=j == 0 and i > 0)
-    ax.xaxis.set_major_locator(ticker.MaxNLocator(2, prune="lower"))
-    if i != j:
-        ax.yaxis.set_major_locator(ticker.MaxNLocator(2, prune="lower"))
-    _no_offset(ax)
+    for spec in (ax.xticks, ax.yticks):
+        spec.nbins, spec.prune_lower, spec.size, spec.steps = 2, True, 7.0, _CORNER_STEPS
+    ax.xticks.labels = i == p - 1
+    ax.yticks.labels = j == 0 and i > 0
     if i == p - 1:
-        ax.tick_params(axis="x", labelrotation=45)
-        ax.set_xlabel(names[j], fontsize=9)
-        ax.xaxis.set_label_coords(0.5, -0.48)
+        ax.xticks.rotation = 45
+        ax.set_xlabel(names[j], size=9, at_px=0.48 * panel_px[1])
     if j == 0 and i > 0:
-        ax.tick_params(axis="y", labelrotation=45)
-        ax.set_ylabel(names[i], fontsize=9)
-        ax.yaxis.set_label_coords(-0.48, 0.5)
+        ax.yticks.rotation = 45
+        ax.set_ylabel(names[i], size=9, at_px=0.48 * panel_px[0])
 
 
-@_styled
 def corner_figure(samples, param_names: Sequence[str], *, truths=None,
                   max_samples: int = 8000) -> str:
     """The posterior corner plot: marginals and pairwise 1σ/2σ contours.
 
-    Drawn here as the ``corner`` package draws it (20-bin histograms, the 16/50/84 %
-    quantiles dashed, filled contours holding 39.3 % and 86.5 % of the samples), with
-    only the lower triangle's panels made and their numbers on the outer ones.
+    Drawn as the ``corner`` package draws it (20-bin histograms, the 16/50/84 %
+    quantiles dashed, filled contours holding 39.3 % and 86.5 % of the samples), only the
+    lower triangle's panels, their numbers on the outer ones.
 
     Parameters
     ----------
@@ -672,20 +469,21 @@ def corner_figure(samples, param_names: Sequence[str], *, truths=None,
     for j in np.flatnonzero(np.ptp(s, axis=0) == 0):
         s[:, j] = s[:, j] + np.linspace(-1e-9, 1e-9, len(s)) * max(1.0, abs(s[0, j]))
     ranges = [(float(s[:, j].min()), float(s[:, j].max())) for j in range(p)]
-    size = min(_WIDTH_IN, 1.25 * p + 1.2)
-    matplotlib.rcParams["axes.grid"] = False  # (inside the figure's rc context)
-    fig = Figure(figsize=(size, size), dpi=96)
-    gs = fig.add_gridspec(p, p, left=0.13, bottom=0.13, right=0.98, top=0.93,
-                          wspace=0.05, hspace=0.05)
+    size = svg.inches(min(_WIDTH_IN, 1.25 * p + 1.2))
+    fig = Figure(size, size)
+    pw = size * (0.98 - 0.13) / (p + 0.05 * (p - 1))  # a panel's width and height, px
+    ph = size * (0.93 - 0.13) / (p + 0.05 * (p - 1))
     for i in range(p):
         for j in range(i + 1):
-            ax = fig.add_subplot(gs[i, j])
+            ax = fig.add_axes((size * 0.13 + j * 1.05 * pw, size * 0.07 + i * 1.05 * ph,
+                               pw, ph))
+            ax.grid = False
             if i == j:
                 _corner_marginal(ax, s[:, j], ranges[j], param_names[j])
             else:
                 _corner_pair(ax, s[:, j], s[:, i], ranges[j], ranges[i])
             _corner_truths(ax, truths, i, j)
-            _corner_ticks(ax, i, j, p, param_names)
+            _corner_ticks(ax, i, j, p, param_names, (pw, ph))
     return to_svg(fig)
 
 
@@ -700,7 +498,6 @@ def _corner_truths(ax, truths, i: int, j: int) -> None:
         ax.axhline(ty, color="#c0392b", lw=1.0)
 
 
-@_styled
 def trace_figure(param_names: Sequence[str], *, chain=None, samples=None,
                  tau=None, burn_in: int | None = None) -> str:
     """Convergence: the chain of each parameter against step (walkers overlaid).
@@ -709,7 +506,8 @@ def trace_figure(param_names: Sequence[str], *, chain=None, samples=None,
     ----------
     param_names : sequence of str, length p
     chain : array_like, shape (n_steps, n_walkers, p), optional
-        The full chain (emcee ``get_chain()``); preferred.
+        The full chain (emcee ``get_chain()``); preferred. The walkers (32 at most) are
+        drawn as one antialiased PNG layer per panel.
     samples : array_like, shape (n, p), optional
         Flattened samples, drawn in order when no chain is given.
     tau : float or array_like (p,), optional
@@ -718,41 +516,46 @@ def trace_figure(param_names: Sequence[str], *, chain=None, samples=None,
         Steps discarded before the samples were kept (a dashed line).
     """
     p = len(param_names)
-    fig, axes = _figure(1.05 * p + 0.6, nrows=p, sharex=True, squeeze=False,
+    fig, axes = _figure(1.05 * p + 0.6, nrows=p, sharex=True,
                         margins_in=(0.75, 0.12, 0.42, 0.42), gap_in=(0.3, 0.0))
     taus = np.broadcast_to(np.asarray(tau, dtype=float), (p,)) if tau is not None else None
+    c = np.asarray(chain, dtype=float) if chain is not None else None
     for j in range(p):
         ax = axes[j, 0]
-        if chain is not None:
-            c = np.asarray(chain, dtype=float)
+        if c is not None:
             keep = np.arange(0, c.shape[0], max(1, c.shape[0] // _TRACE_POINTS))
-            lines = np.stack([np.broadcast_to(keep, (min(c.shape[1], 32), keep.size)),
-                              c[keep, :32, j].T], axis=-1)
-            # one collection of every walker, rasterised: a PNG inside the SVG
-            ax.add_collection(LineCollection(lines, lw=0.4, alpha=0.45, color=_ACCENT,
-                                             rasterized=True))
+            walkers = c[keep, :32, j].T
+            ax.raster_lines([np.column_stack([keep, w]) for w in walkers], color=_ACCENT,
+                            lw=0.4, alpha=0.45)
             ax.set_xlim(0, c.shape[0])
-            ax.set_ylim(*_padded(c[keep, :32, j]))
+            ax.set_ylim(*_padded(walkers))
         elif samples is not None:
             s = np.asarray(samples, dtype=float)[:, j]
             step = max(1, len(s) // (4 * _TRACE_POINTS))
-            # one line of at most 2800 points: as a vector path it costs less than the
-            # raster layer (a figure-sized bitmap and a PNG per panel)
-            ax.plot(np.arange(0, len(s), step), s[::step], lw=0.4, color=_ACCENT,
-                    rasterized=len(s) // step > 4 * _TRACE_POINTS)
+            ax.plot(np.arange(0, len(s), step), s[::step], lw=0.4, color=_ACCENT)
         if burn_in:
             ax.axvline(burn_in, color="#c0392b", ls="--", lw=0.8)
         title = param_names[j]
         if taus is not None and np.isfinite(taus[j]):
             title += f"   (τ = {taus[j]:.1f} steps)"
-        ax.set_title(title, loc="left", fontsize=8)
-        _no_offset(ax)
+        ax.set_title(title, loc="left", size=8)
     axes[-1, 0].set_xlabel("step" if chain is not None else "sample (flattened chain)")
-    fig.suptitle("Convergence: chain traces", x=0.02, ha="left", fontsize=9)
-    return to_svg(fig, dpi=120)
+    fig.text(0.02 * fig.width_px, 6, "Convergence: chain traces", size=9, va="top")
+    return to_svg(fig)
 
 
-@_styled
+def _rim_point(x, y, used, centre_xy_px, ext):
+    """The outermost used edge (the rim, where the mapping matters most): the zoom's
+    centre."""
+    if not x.size:
+        return (ext[0] + ext[1]) / 2, (ext[2] + ext[3]) / 2
+    cx, cy = centre_xy_px if centre_xy_px is not None else (np.nanmean(x), np.nanmean(y))
+    d = np.hypot(x - cx, y - cy)
+    d_used = np.where(used, d, -np.inf)
+    k = int(np.argmax(d_used)) if np.isfinite(d_used).any() else int(np.argmax(d))
+    return x[k], y[k]
+
+
 def edges_image_figure(image: ReportImage, *, x_px, y_px, used=None, centre_xy_px=None,
                        zoom: ReportImage | None = None, zoom_half_px: float | None = None) -> str:
     """The mapping image with its edges drawn, beside a zoom on the rim.
@@ -775,56 +578,48 @@ def edges_image_figure(image: ReportImage, *, x_px, y_px, used=None, centre_xy_p
     x = np.asarray(x_px, dtype=float)
     y = np.asarray(y_px, dtype=float)
     used = np.ones(x.shape, bool) if used is None else np.asarray(used, bool)
-    gray = image.data.ndim == 2
-    fig, (ax, az) = _figure(3.6, ncols=2, gridspec_kw={"width_ratios": [1.6, 1]},
-                            margins_in=(0.55, 0.1, 0.42, 0.25), gap_in=(0.0, 0.5))
+    fig, axes = _figure(3.6, ncols=2, width_ratios=[1.6, 1],
+                        margins_in=(0.55, 0.1, 0.42, 0.25), gap_in=(0.0, 0.5))
+    ax, az = axes[0, 0], axes[0, 1]
     ext = image.extent()
-    ax.imshow(image.data, cmap="gray" if gray else None, extent=ext, interpolation="antialiased")
-    ax.plot(x[used], y[used], "o", ms=2.2, mfc="none", mec="#ff9f1c", mew=0.8)
+    ax.image(_picture(image.data, max_px=2 * ax.box[2]), extent=ext, smooth=True)
+    ax.markers(x[used], y[used], ms=2.2, face="none", color="#ff9f1c", mew=0.8)
     if (~used).any():
-        ax.plot(x[~used], y[~used], "x", ms=3, color="#e63946", mew=0.8)
+        ax.markers(x[~used], y[~used], marker="x", ms=3, color="#e63946", mew=0.8)
     if centre_xy_px is not None:
-        ax.plot(*centre_xy_px, "+", ms=9, color="#4cc9f0", mew=1.1)
-    ax.set_title(image.caption or "mapping image with the edges found", fontsize=8)
-    ax.grid(False)
+        ax.markers([centre_xy_px[0]], [centre_xy_px[1]], marker="+", ms=9, color="#4cc9f0",
+                   mew=1.1)
+    ax.set_title(image.caption or "mapping image with the edges found", size=8)
     ax.set_xlim(ext[0], ext[1])
     ax.set_ylim(ext[2], ext[3])
-    # zoom on the outermost used edge (the rim, where the mapping matters most)
-    if x.size:
-        cx, cy = centre_xy_px if centre_xy_px is not None else (np.nanmean(x), np.nanmean(y))
-        d = np.hypot(x - cx, y - cy)
-        d_used = np.where(used, d, -np.inf)
-        k = int(np.argmax(d_used)) if np.isfinite(d_used).any() else int(np.argmax(d))
-        zx, zy = x[k], y[k]
-    else:
-        zx, zy = (ext[0] + ext[1]) / 2, (ext[2] + ext[3]) / 2
+    zx, zy = _rim_point(x, y, used, centre_xy_px, ext)
     half = zoom_half_px or 0.06 * (ext[1] - ext[0])
     src = zoom if zoom is not None else image
-    az.imshow(src.data, cmap="gray" if src.data.ndim == 2 else None, extent=src.extent(),
-              interpolation="nearest")
     near = (np.abs(x - zx) < half) & (np.abs(y - zy) < half)
-    az.plot(x[near & used], y[near & used], "o", ms=5, mfc="none", mec="#ff9f1c", mew=1.0)
+    az.markers(x[near & used], y[near & used], ms=5, face="none", color="#ff9f1c", mew=1.0)
     if (near & ~used).any():
-        az.plot(x[near & ~used], y[near & ~used], "x", ms=5, color="#e63946", mew=1.0)
+        az.markers(x[near & ~used], y[near & ~used], marker="x", ms=5, color="#e63946", mew=1.0)
     # keep the window on the picture: shift it inside, and cut it where the picture ends
     zl, zr, zb, zt = src.extent()
     zx = min(max(zx, zl + half), zr - half) if zr - zl > 2 * half else zx
     zy = min(max(zy, zt + half), zb - half) if zb - zt > 2 * half else zy
-    az.set_xlim(max(zx - half, zl), min(zx + half, zr))
-    az.set_ylim(min(zy + half, zb), max(zy - half, zt))
+    xlim = (max(zx - half, zl), min(zx + half, zr))
+    ylim = (min(zy + half, zb), max(zy - half, zt))
+    pix, zext = _crop(src, xlim, ylim)
+    az.image(pix, extent=zext)
+    az.set_xlim(*xlim)
+    az.set_ylim(*ylim)
     az.set_title("zoom on the rim" + (" (full resolution)" if zoom is not None else ""),
-                 fontsize=8)
-    az.grid(False)
-    ax.add_patch(Rectangle((zx - half, zy - half), 2 * half, 2 * half, fill=False,
-                               ec="#4cc9f0", lw=0.9))
+                 size=8)
+    ax.rect(zx - half, zy - half, 2 * half, 2 * half, color="#4cc9f0", lw=0.9)
     for a in (ax, az):
+        a.grid, a.aspect_equal = False, True
+        a.xticks.size = a.yticks.size = 6.5
         a.set_xlabel("x (sensor px)")
-        a.tick_params(labelsize=6.5)
     ax.set_ylabel("y (sensor px)")
     return to_svg(fig)
 
 
-@_styled
 def lateral_color_figure(curves: Mapping[str, tuple[np.ndarray, np.ndarray, np.ndarray | None]]
                          ) -> str:
     """Lateral colour: radius of each colour channel minus green's against θ.
@@ -834,23 +629,23 @@ def lateral_color_figure(curves: Mapping[str, tuple[np.ndarray, np.ndarray, np.n
     curves : mapping channel → (theta_deg (K,), delta_um (K,), sigma_um (K,) or None)
         Difference of image radius to the green channel, micrometres.
     """
-    fig, ax = _figure(2.7)
+    fig, axes = _figure(2.7)
+    ax = axes[0, 0]
     for ch, (t, d, s) in curves.items():
         t, d = np.asarray(t, float), np.asarray(d, float)
         color = CHANNEL_COLORS.get(ch.split()[0], _ACCENT)
         ax.plot(t, d, color=color, marker="o", ms=2.5, lw=1.0, label=ch)
         if s is not None:
             s = np.asarray(s, float)
-            ax.fill_between(t, d - s, d + s, color=color, alpha=0.15, lw=0)
+            ax.fill_between(t, d - s, d + s, color=color, alpha=0.15)
     ax.axhline(0, color="k", lw=0.7)
     ax.set_xlabel("field angle θ (°)")
     ax.set_ylabel("radius difference (µm)")
     ax.set_title("Lateral colour")
-    ax.legend(loc="lower left", frameon=False)
+    ax.legend(loc="lower left")
     return to_svg(fig)
 
 
-@_styled
 def illumination_figure(table, *, angles_deg: Sequence[float] = ()) -> str:
     """Relative illumination with its 68 / 95 % band, both halves, and two references.
 
@@ -868,47 +663,41 @@ def illumination_figure(table, *, angles_deg: Sequence[float] = ()) -> str:
     has_lr = {"left", "right"} <= set(table) and np.isfinite(
         table["left"] - table["right"]).any()
     fig, axes = _figure(5.0 if has_lr else 4.0, nrows=2 if has_lr else 1, sharex=True,
-                        gridspec_kw={"height_ratios": [3, 1]} if has_lr else None,
+                        height_ratios=[3, 1] if has_lr else None,
                         margins_in=(0.72, 0.12, 0.42, 0.27))
-    ax = axes[0] if has_lr else axes
-    if {"ci95_lo", "ci95_hi"} <= set(table):
-        ax.fill_between(t, 100 * table["ci95_lo"], 100 * table["ci95_hi"], color=_ACCENT,
-                        alpha=0.15, lw=0, label="95 % interval")
-    if {"ci68_lo", "ci68_hi"} <= set(table):
-        ax.fill_between(t, 100 * table["ci68_lo"], 100 * table["ci68_hi"], color=_ACCENT,
-                        alpha=0.28, lw=0, label="68 % interval")
+    ax = axes[0, 0]
+    for q, alpha in (("95", 0.15), ("68", 0.28)):
+        if {f"ci{q}_lo", f"ci{q}_hi"} <= set(table):
+            ax.fill_between(t, 100 * table[f"ci{q}_lo"], 100 * table[f"ci{q}_hi"],
+                            color=_ACCENT, alpha=alpha, label=f"{q} % interval")
     ax.plot(t, 100 * v, color=_ACCENT, lw=1.5, label="relative illumination (both halves)")
     for col, style, lab in (("left", (0, (4, 2)), "left half of the picture"),
                             ("right", (0, (1, 1.5)), "right half")):
         if col in table and np.isfinite(table[col]).any():
-            ax.plot(t, 100 * table[col], color="#c77d14", ls=style, lw=1.1,
-                    label=lab)
+            ax.plot(t, 100 * table[col], color="#c77d14", ls=style, lw=1.1, label=lab)
     grid = np.linspace(0, max(float(np.nanmax(t)), 1.0), 300)
     ax.plot(grid, 100 * cos4_reference(grid), color="#777", lw=0.9, ls="-.", label="cos⁴θ")
     ax.plot(grid, 100 * ftheta_reference(grid), color="#444", lw=0.9, ls=":",
             label="ideal f-theta, cosθ·sinθ/θ")
-    for a in angles_deg:
-        if a <= grid[-1] * 1.02:
-            ax.axvline(a, color="#bbb", lw=0.6)
+    ax.vlines([a for a in angles_deg if a <= grid[-1] * 1.02], color="#bbb", lw=0.6)
     ax.set_xlim(0, grid[-1] * 1.01)
     ax.set_ylim(0, max(105.0, float(np.nanmax(100 * v)) + 5))
     ax.set_ylabel("relative illumination (% of axis)")
     ax.set_title("Relative illumination (green channel, wall unevenness removed)")
-    ax.legend(loc="lower left", frameon=True, framealpha=0.92, edgecolor="none", ncols=2)
+    ax.legend(loc="lower left", frame=True, framealpha=0.92, ncols=2)
     last = ax
     if has_lr:
         d = 100 * (table["left"] - table["right"])
-        axes[1].plot(t, d, color="#c77d14", lw=1.1)
-        axes[1].axhline(0, color="k", lw=0.7)
-        axes[1].set_ylabel("left − right\n(points)")
+        last = axes[1, 0]
+        last.plot(t, d, color="#c77d14", lw=1.1)
+        last.axhline(0, color="k", lw=0.7)
+        last.set_ylabel("left − right\n(points)")
         lim = max(1.0, float(np.nanmax(np.abs(d))) * 1.3)
-        axes[1].set_ylim(-lim, lim)
-        last = axes[1]
+        last.set_ylim(-lim, lim)
     last.set_xlabel("field angle θ (°)")
     return to_svg(fig)
 
 
-@_styled
 def wall_figure(wall, *, extent_deg: tuple[float, float, float, float],
                 x_label: str = "wall azimuth ψ (°)", y_label: str = "elevation (°)") -> str:
     """The wall's estimated radiance map, in percent of its mean.
@@ -922,17 +711,12 @@ def wall_figure(wall, *, extent_deg: tuple[float, float, float, float],
     """
     w = np.asarray(wall, dtype=float)
     w = 100 * w / np.nanmean(w)
-    fig, ax = _figure(2.9, margins_in=(0.55, 0.9, 0.42, 0.27))
+    fig, axes = _figure(2.9, margins_in=(0.55, 0.9, 0.42, 0.27))
+    ax = axes[0, 0]
     lo, hi = np.nanpercentile(w, [1, 99])
-    cmap = matplotlib.colormaps["cividis"].with_extremes(bad="#e4e7eb")  # NaN: not seen
-    im = ax.imshow(w, extent=extent_deg, aspect="auto", cmap=cmap, vmin=lo, vmax=hi,
-                   interpolation="nearest")
-    ax.grid(False)
-    box = ax.get_position()
-    cax = fig.add_axes((box.x1 + 0.1 / _WIDTH_IN, box.y0, 0.14 / _WIDTH_IN, box.height))
-    cax.grid(False)
-    cb = fig.colorbar(im, cax=cax)
-    cb.set_label("% of the mean")
+    ax.image(colormap(w, cmap="cividis", vmin=lo, vmax=hi), extent=extent_deg)  # NaN: gray
+    ax.grid = False
+    fig.colorbar(ax, vmin=lo, vmax=hi, cmap="cividis", label="% of the mean")
     ax.set_xlabel(x_label)
     ax.set_ylabel(y_label)
     ax.set_title(f"The wall's own unevenness (estimated): {lo:.0f}–{hi:.0f} % of its mean "
@@ -940,7 +724,6 @@ def wall_figure(wall, *, extent_deg: tuple[float, float, float, float],
     return to_svg(fig)
 
 
-@_styled
 def points_figure(table, *, image: ReportImage | None = None) -> str:
     """Points at known angles (stars): residuals against θ, and where they are."""
     table = _columns(table)
@@ -949,24 +732,27 @@ def points_figure(table, *, image: ReportImage | None = None) -> str:
     used = table["used"].astype(bool) if "used" in table else np.ones(len(th), bool)
     has_img = image is not None and {"x_px", "y_px"} <= set(table)
     fig, axes = _figure(3.2, ncols=2 if has_img else 1,
-                        gridspec_kw={"width_ratios": [1.4, 1]} if has_img else None)
-    ax = axes[0] if has_img else axes
-    ax.plot(th[used], res[used], "o", ms=2.5, color=_ACCENT, label="used")
+                        width_ratios=[1.4, 1] if has_img else None)
+    ax = axes[0, 0]
+    ax.markers(th[used], res[used], ms=2.5, color=_ACCENT, label="used")
     if (~used).any():
-        ax.plot(th[~used], res[~used], "x", ms=3.5, color=_MUTED, label="rejected")
+        ax.markers(th[~used], res[~used], marker="x", ms=3.5, color=_MUTED, label="rejected")
     ax.axhline(0, color="k", lw=0.7)
     ax.set_xlabel("field angle θ (°)")
     ax.set_ylabel("residual (px)")
     ax.set_title("Points at known angles: residuals")
-    ax.legend(frameon=False)
+    ax.legend()
     if has_img:
-        az = axes[1]
-        az.imshow(image.data, cmap="gray" if image.data.ndim == 2 else None,
-                  extent=image.extent())
-        az.plot(table["x_px"][used], table["y_px"][used], "o", ms=3, mfc="none", mec="#ff9f1c")
-        az.grid(False)
-        az.set_title(image.caption or "points on the image", fontsize=8)
-        az.tick_params(labelsize=6.5)
+        az = axes[0, 1]
+        ext = image.extent()
+        az.image(_picture(image.data, max_px=2 * az.box[2]), extent=ext, smooth=True)
+        az.markers(table["x_px"][used].astype(float), table["y_px"][used].astype(float),
+                   ms=3, face="none", color="#ff9f1c")
+        az.set_xlim(ext[0], ext[1])
+        az.set_ylim(ext[2], ext[3])
+        az.grid, az.aspect_equal = False, True
+        az.set_title(image.caption or "points on the image", size=8)
+        az.xticks.size = az.yticks.size = 6.5
     return to_svg(fig)
 
 
@@ -986,7 +772,6 @@ def board_arrow_scale(residual_px, extent_px: float) -> float:
     return _nice_scale(0.08 * extent_px / p95) if p95 > 0 and extent_px > 0 else 1.0
 
 
-@_styled
 def board_residuals_figure(table, *, scale: float | None = None, max_views: int = 30) -> str:
     """The fit's residual of every corner as an arrow on its view, one panel per view.
 
@@ -1015,18 +800,18 @@ def board_residuals_figure(table, *, scale: float | None = None, max_views: int 
     nrows = -(-len(views) // ncols)
     panel_w = (_WIDTH_IN - 0.2) / ncols
     fig, axes = _figure(nrows * (panel_w * 0.8 + 0.4) + 0.35, nrows=nrows, ncols=ncols,
-                        squeeze=False, margins_in=(0.1, 0.1, 0.05, 0.55), gap_in=(0.4, 0.08))
+                        margins_in=(0.1, 0.1, 0.05, 0.55), gap_in=(0.4, 0.08))
     for ax, view in zip(axes.ravel(), views, strict=False):
         sel = names == view
         _board_panel(ax, xy[sel], res[sel] * k, out[sel])
         rms = float(np.sqrt(np.nanmean(np.sum(res[sel] ** 2, axis=1))))
         stem = view.rsplit("/", 1)[-1].rsplit(".", 1)[0]
-        ax.set_title(f"{stem}\nrms {rms:.3g} px", fontsize=6.5, pad=2, linespacing=1.1)
+        ax.set_title(f"{stem}\nrms {rms:.3g} px", size=6.5, pad=2)
     for ax in axes.ravel()[len(views):]:
-        ax.set_visible(False)
-    fig.suptitle(f"Residual of every corner, model − measured, arrows × {k:g} "
-                 f"({len(views)} views, {len(names)} corners; red: flagged outliers)",
-                 x=0.02, ha="left", fontsize=9)
+        fig.axes.remove(ax)
+    fig.text(0.02 * fig.width_px, 8, f"Residual of every corner, model − measured, arrows × "
+             f"{k:g} ({len(views)} views, {len(names)} corners; red: flagged outliers)",
+             size=9, va="top")
     return to_svg(fig)
 
 
@@ -1037,21 +822,15 @@ def _board_panel(ax, xy, d, outlier) -> None:
     pad = 0.08 * float((hi - lo).max()) + 1.0
     ax.set_xlim(lo[0] - pad, hi[0] + pad)
     ax.set_ylim(hi[1] + pad, lo[1] - pad)  # y down, as in the picture
-    ax.set_aspect("equal")
-    ax.grid(False)
-    ax.xaxis.set_major_locator(ticker.NullLocator())
-    ax.yaxis.set_major_locator(ticker.NullLocator())
-    for side in ("top", "right"):
-        ax.spines[side].set_visible(True)
-    for a in ax.spines.values():
-        a.set_color(_MUTED)
-    ax.plot(xy[:, 0], xy[:, 1], ".", ms=1.0, color="#888888")
-    ax.quiver(xy[:, 0], xy[:, 1], d[:, 0], d[:, 1], color=np.where(outlier, "#c0392b", _ACCENT),
-              angles="xy", scale_units="xy", scale=1, width=0.007, headwidth=3.5,
-              headlength=4, headaxislength=3.5, minlength=0.3)
+    ax.aspect_equal, ax.grid = True, False
+    ax.xticks.show = ax.yticks.show = False
+    ax.spines, ax.spine_color = ("left", "bottom", "right", "top"), _MUTED
+    ax.markers(xy[:, 0], xy[:, 1], marker=".", ms=1.0, color="#888888")
+    width = 0.007 * ax.box[2]
+    ax.quiver(xy[:, 0], xy[:, 1], d[:, 0], d[:, 1],
+              colors=np.where(outlier, "#c0392b", _ACCENT), width_px=width, head_px=4 * width)
 
 
-@_styled
 def board_radius_figure(radius_px, residuals: Mapping[str, np.ndarray], *,
                         bins: int = 10) -> str:
     """Held-out residual of each corner against its image radius, for each model.
@@ -1067,7 +846,8 @@ def board_radius_figure(radius_px, residuals: Mapping[str, np.ndarray], *,
         Radius bins for the rms lines (equal counts of corners).
     """
     r = np.asarray(radius_px, float)
-    fig, ax = _figure(3.1)
+    fig, axes = _figure(3.1)
+    ax = axes[0, 0]
     colors = (_ACCENT, "#c77d14", "#6c3483")
     top = 0.0
     for (label, vals), color in zip(residuals.items(), colors, strict=False):
@@ -1080,16 +860,16 @@ def board_radius_figure(radius_px, residuals: Mapping[str, np.ndarray], *,
         cnt = np.bincount(idx, minlength=len(edges) - 1)
         rms = np.sqrt(np.bincount(idx, v[ok] ** 2, len(edges) - 1) / np.maximum(cnt, 1))
         mid = np.bincount(idx, r[ok], len(edges) - 1) / np.maximum(cnt, 1)
-        ax.plot(r[ok], v[ok], ".", ms=2.0, color=color, alpha=0.35, rasterized=ok.sum() > 3000)
+        ax.markers(r[ok], v[ok], marker=".", ms=2.0, color=color, alpha=0.35)
         total = float(np.sqrt(np.mean(v[ok] ** 2)))
-        ax.plot(mid[cnt > 0], rms[cnt > 0], "-o", ms=3.2, lw=1.4, color=color,
+        ax.plot(mid[cnt > 0], rms[cnt > 0], marker="o", ms=3.2, lw=1.4, color=color,
                 label=f"{label}: held-out rms {total:.3g} px")
         top = max(top, float(np.nanpercentile(v[ok], 99)) * 1.15, float(rms.max()) * 1.3)
     ax.set_ylim(0, top or 1.0)
-    ax.set_xlim(left=0)
+    ax.set_xlim(0, None)
     ax.set_xlabel("image radius of the corner, from the fitted centre (px)")
     ax.set_ylabel("held-out residual (px)")
     ax.set_title("Residual against radius, leave one view out (dots: corners; lines: rms "
                  "per radius bin)")
-    ax.legend(loc="upper left", frameon=True, framealpha=0.9, edgecolor="none")
+    ax.legend(loc="upper left", frame=True)
     return to_svg(fig)

@@ -48,10 +48,19 @@ BLOCK = {"focal_length_mm": {"value": 0.79, "ci68": [0.789, 0.791], "ci95": [0.7
                    "corners": "board.csv"}}
 
 
-def _groups(svg: str, kind: str) -> list[str]:
-    """The bodies of the SVG groups matplotlib names ``kind_N`` (ids page-prefixed)."""
-    return [m.group(1) for m in re.finditer(rf'<g id="f\d+-{kind}_\d+"[^>]*>(.*?)</g>', svg,
-                                            re.S)]
+def _panels(svg: str) -> int:
+    """How many panels (axes) a figure has."""
+    return svg.count('<g class="axes">')
+
+
+def _arrows(svg: str) -> list[str]:
+    """The bodies of the arrow groups (one per panel: one ``<path>`` per arrow)."""
+    return re.findall(r'<g class="arrows">(.*?)</g>', svg, re.S)
+
+
+def _markers(svg: str) -> list[int]:
+    """Markers drawn by each marker path (one subpath each)."""
+    return [d.count("M") for d in re.findall(r'<path class="markers" d="([^"]*)"', svg)]
 
 
 def _figures(page: str) -> list[str]:
@@ -82,8 +91,8 @@ def test_residual_arrows_one_panel_per_view_one_arrow_per_corner(board_page):
     assert len(svgs) == 2
     arrows = svgs[0]
     per_view = t.groupby("view", sort=False).size().tolist()
-    assert len(_groups(arrows, "axes")) == len(per_view) == 3
-    quivers = _groups(arrows, "Quiver")
+    assert _panels(arrows) == len(per_view) == 3
+    quivers = _arrows(arrows)
     assert [q.count("<path") for q in quivers] == per_view
     assert sum(q.count(RED) for q in quivers) == int(t["outlier"].sum())  # the outlier
     assert "3 views, 36 corners." in page
@@ -92,7 +101,7 @@ def test_residual_arrows_one_panel_per_view_one_arrow_per_corner(board_page):
 def test_residual_against_radius_has_every_corner_of_each_model(board_page):
     t, page = board_page
     radius = _figures(page)[1]
-    dots = [g.count("<use") for g in _groups(radius, "line2d")]
+    dots = _markers(radius)
     # ours and OpenCV: every corner a dot, then each model's rms line over 10 bins
     assert dots.count(len(t)) == 2, dots
     assert dots.count(10) == 2, dots
@@ -102,7 +111,7 @@ def test_without_opencv_columns_only_ours_is_drawn():
     t = _corners().drop(columns=["opencv_heldout_x_px", "opencv_heldout_y_px"])
     page = R.render_report({"mapping": BLOCK}, R.ReportInputs(
         board=R.BoardInputs(table=t, centre_xy_px=(320.0, 240.0))))
-    dots = [g.count("<use") for g in _groups(_figures(page)[1], "line2d")]
+    dots = _markers(_figures(page)[1])
     assert dots.count(len(t)) == 1
 
 
@@ -143,7 +152,7 @@ def test_a_rendered_board_session_report(tmp_path):
     assert len(svgs) == 2
     per_view = t.groupby("view", sort=False).size().tolist()
     assert len(per_view) == res.results["mapping"]["board"]["views_used"]
-    assert [q.count("<path") for q in _groups(svgs[0], "Quiver")] == per_view
-    assert [g.count("<use") for g in _groups(svgs[1], "line2d")].count(len(t)) == 2
+    assert [q.count("<path") for q in _arrows(svgs[0])] == per_view
+    assert _markers(svgs[1]).count(len(t)) == 2
     held = res.results["mapping"]["board"]["heldout_rms_px"]
     assert f"{held:.3g} px" in page
