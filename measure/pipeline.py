@@ -206,6 +206,7 @@ class MappingOutcome:
     cameras: tuple  # CameraModel per mapping image
     posterior: Any = None
     source: str = "tape"
+    frame_px: tuple[int, int] | None = None  # (width, height) of the pictures measured
 
     @property
     def edges(self):
@@ -392,6 +393,7 @@ def _mapping_stage(ctx) -> tuple[str, MappingOutcome | None]:
         if not hit:
             ctx.warm_figures()
             out = _fit_tape(ctx, s, ctx.response)
+            out = dataclasses.replace(out, frame_px=ctx.images.frame_size_px)
             ctx.cache.store("mapping", key, out)
         return ("cached" if hit else "ran"), out
     if getattr(s, "board", ()):
@@ -994,9 +996,18 @@ def _session_block(s, ctx) -> dict:
     return {"name": s.name, "lens": s.lens_model, "camera": s.camera_model,
             "f_number": s.f_number, "pixel_pitch_mm": s.pixel_pitch_mm,
             "camera_kind": s.camera_kind, "protocol": s.protocol.name,
-            "pupil_offset_mm": s.pupil_offset_mm, "files": files,
+            "pupil_offset_mm": s.pupil_offset_mm, "files": files, **_frame_keys(ctx),
             "measure_version": __version__,
             "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")}
+
+
+def _frame_keys(ctx) -> dict:
+    """``image_width_px``/``image_height_px``: the frame the mapping describes (what an
+    export needs without the session folder), where known: from the mapping stage (also
+    when it was cached) or from any picture this run decoded."""
+    size = getattr(ctx.mapping, "frame_px", None) or ctx.images.frame_size_px
+    return {} if size is None else {"image_width_px": int(size[0]),
+                                    "image_height_px": int(size[1])}
 
 
 def _write_tables(out_dir: Path, ctx, prof, results) -> None:

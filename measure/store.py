@@ -41,6 +41,12 @@ class ImageStore:
         self.progress = progress
         self._lock = threading.Lock()
 
+    @property
+    def frame_size_px(self) -> tuple[int, int] | None:
+        """(width, height) of the session's images, once any has been decoded (they all
+        have one size: :meth:`_check_size`), else None."""
+        return None if self._size is None else self._size[:2]
+
     def sha256(self, path: Path) -> str:
         if path not in self._hashes:
             self._hashes[path] = file_sha256(path)

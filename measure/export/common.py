@@ -4,12 +4,12 @@ The mapping r(θ) = f·sin(αθ)/α (f, α, the image centre) comes from ``resul
 ``mapping`` block, the relative illumination from ``illumination.csv`` (the curve with
 its 95 % interval, up to ``illumination.reach_deg``), the pixel pitch from ``session``.
 
-The frame size is not in ``results.json`` (schema ``measure.results/1``). It is taken, in
-this order, from an explicit ``image_size`` (``--image-size W H``), from keys
-``session.image_width_px`` / ``session.image_height_px`` where a later pipeline writes
-them, or from the session's first mapping image (``session=`` / ``--session DIR``; given
-automatically by ``measure run --export``), whose sha256 must be the one results.json
-records. Without any of them the export refuses in one line.
+The frame size is taken, in this order, from an explicit ``image_size``
+(``--image-size W H``), from the keys ``session.image_width_px`` /
+``session.image_height_px`` of results.json (``measure run`` writes them; results of
+earlier versions lack them), or from the session's first mapping image (``session=`` /
+``--session DIR``; given automatically by ``measure run --export``), whose sha256 must be
+the one results.json records. Without any of them the export refuses in one line.
 """
 
 from __future__ import annotations

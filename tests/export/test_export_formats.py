@@ -291,8 +291,10 @@ def test_refusals_are_one_line(measured_a):
         prepare(sinh, "mrcal", image_size=(WIDTH, HEIGHT))
     made = prepare(sinh, "all", image_size=(WIDTH, HEIGHT))
     assert [r.split(":")[0] for r in made.refused] == ["mrcal"]
+    sizeless = json.loads(json.dumps(doc))
+    del sizeless["session"]["image_width_px"]   # a results.json of an earlier version
     with pytest.raises(ExportError, match="--image-size"):
-        prepare(measured_a[1], "opencv")
+        prepare(sizeless, "opencv")
 
 
 def test_cli_export_and_run_export(measured_a, run_a, tmp_path, capsys):
@@ -302,7 +304,24 @@ def test_cli_export_and_run_export(measured_a, run_a, tmp_path, capsys):
     assert main(["export", str(out), "--to", "ros", "--out", str(tmp_path / "e"),
                  "--session", str(sess)]) == 0
     assert (tmp_path / "e" / "coastal-4.88-f5.2.ros.yaml").is_file()
-    assert main(["export", str(out), "--to", "lensfun"]) == 2
+    # results.json carries the frame size: no --session needed
+    import json
+
+    doc = json.loads((out / "results.json").read_text())
+    w, h = doc["session"]["image_width_px"], doc["session"]["image_height_px"]
+    from measure.ingest.decode import read_image
+
+    first = read_image(sess / doc["session"]["files"][0]["file"])
+    assert (w, h) == (first.width_px, first.height_px)
+    assert main(["export", str(out), "--to", "lensfun", "--out", str(tmp_path / "l")]) == 0
+    # results of an older version, without the size: one line asking for it
+    old = tmp_path / "old"
+    old.mkdir()
+    for k in ("image_width_px", "image_height_px"):
+        del doc["session"][k]
+    (old / "results.json").write_text(json.dumps(doc))
+    capsys.readouterr()
+    assert main(["export", str(old), "--to", "lensfun"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--image-size" in err[0]
     # measure run --export: the cached run, then the export into OUT/export/
