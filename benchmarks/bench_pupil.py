@@ -9,6 +9,8 @@ protocol's priors: offset sd 20 mm, tape scale 0.3 %, table 2 mm; the Type-B ter
     python benchmarks/bench_pupil.py --unpanned --seeds 3    # one picture, offset unknown
     python benchmarks/bench_pupil.py --rig-errors --seeds 3  # tape +0.5 %, table +2 mm
     python benchmarks/bench_pupil.py --advice                # which pans pin d and α (model)
+    python benchmarks/bench_pupil.py --walks 0 3 6 10 --seeds 2 --offsets -12 4 12
+                                            # the pupil's walk: kept or not, and coverage
 
 Prints one line per case (errors, 95 % coverage, widths) and a summary. Renders are cached
 in ``--cache`` (pickles), so a refit after a model change costs only the fits.
@@ -73,6 +75,63 @@ def run_cases(cases, cache: Path, title: str, *, known_pans: bool = True,
     return rows
 
 
+def run_walks(walks, offsets, seeds, cache: Path) -> list[dict]:
+    """Three panned pictures of a pupil that walks by w·(1 − cos θ): whether the walk is
+    kept (the evidence), the errors and 95 % coverage of α, f, d and w, and the widths."""
+    from pupil_support import errors, fit_unknown_offset
+
+    print(f"\n== the pupil's walk, three pans (−30°, 0°, +30°), offset not in the manifest: "
+          f"walks {list(walks)} mm, offsets {list(offsets)} mm, seeds {list(seeds)}")
+    print(f"{'w mm':>5} {'d mm':>6} {'seed':>4} {'lnB_u':>7} {'kept':>4} {'dα':>9} {'df %':>8} "
+          f"{'dd mm':>7} {'dw mm':>6} {'cov αfdw':>8} {'wα':>8} {'wf %':>7} {'wd mm':>6} "
+          f"{'ww mm':>6} {'fit s':>5}")
+    rows = []
+    for walk in walks:
+        for d in offsets:
+            for seed in seeds:
+                kw = dict(pupil_mm=d, pans_deg=PANS_3, seed=seed)
+                if walk:           # (walk 0: the renders of --panned, cached under their name)
+                    kw["pupil_walk_mm"] = walk
+                sets, ext, (lens, cam, scene) = _sets(cache, **kw)
+                t0 = time.process_time()
+                post = fit_unknown_offset(sets, ext, PANS_3, cam, seed=seed)
+                dt = time.process_time() - t0
+                rows.append(_walk_row(post, errors(post, lens, scene), lens, walk, d, seed, dt))
+                _print_walk_row(rows[-1])
+    for walk in walks:
+        sub = [r for r in rows if r["w"] == walk]
+        print(f"-- walk {walk:g} mm: kept {sum(r['kept'] for r in sub)}/{len(sub)}")
+        _summary(sub)
+        k = sum(r["w_cov"] for r in sub)
+        ww = [r["w_w"] for r in sub if r["kept"]]
+        print(f"95 % coverage walk: {k}/{len(sub)} = {100 * k / len(sub):.0f} %; median 95 % "
+              f"width of the walk where kept: {np.median(ww) if ww else float('nan'):.2f} mm")
+    return rows
+
+
+def _walk_row(post, e, lens, walk, d, seed, dt) -> dict:
+    b = post.block
+    sel, w = b["pupil_walk_selected"], b["pupil_walk_mm"]
+    w_val = w["value"] if w else 0.0
+    w_cov = (w["ci95"][0] <= walk <= w["ci95"][1]) if w else walk == 0
+    return dict(w=walk, d=d, seed=seed, kept=bool(sel["kept"]),
+                lnb=sel.get("log_bayes_factor_typeb", float("nan")), a_err=e["alpha"]["err"],
+                f_rel=e["focal_length_mm"]["err"] / lens.f_mm, d_err=e["pupil_offset_mm"]["err"],
+                w_err=w_val - walk, a_cov=e["alpha"]["covers"],
+                f_cov=e["focal_length_mm"]["covers"], d_cov=e["pupil_offset_mm"]["covers"],
+                w_cov=bool(w_cov), a_w=e["alpha"]["width"],
+                f_w=e["focal_length_mm"]["width"] / lens.f_mm, d_w=e["pupil_offset_mm"]["width"],
+                w_w=(w["ci95"][1] - w["ci95"][0]) if w else 0.0, fit_s=dt, conv=post.converged)
+
+
+def _print_walk_row(r) -> None:
+    cov = "".join(str(int(r[k])) for k in ("a_cov", "f_cov", "d_cov", "w_cov"))
+    print(f"{r['w']:5.1f} {r['d']:6.1f} {r['seed']:4d} {r['lnb']:7.2f} {int(r['kept']):4d} "
+          f"{r['a_err']:9.2e} {100 * r['f_rel']:8.4f} {r['d_err']:7.3f} {r['w_err']:6.2f} "
+          f"{cov:>8} {r['a_w']:8.2e} {100 * r['f_w']:7.4f} {r['d_w']:6.2f} {r['w_w']:6.2f} "
+          f"{r['fit_s']:5.2f}", flush=True)
+
+
 def _summary(rows):
     a = np.array([abs(r["a_err"]) for r in rows])
     f = np.array([abs(r["f_rel"]) for r in rows])
@@ -121,6 +180,8 @@ def main(argv=None) -> None:
     ap.add_argument("--unpanned", action="store_true")
     ap.add_argument("--rig-errors", action="store_true")
     ap.add_argument("--advice", action="store_true")
+    ap.add_argument("--walks", type=float, nargs="*", default=None,
+                    help="the pupil's walk (mm) of three-pan renders: kept where it should be?")
     ap.add_argument("--seeds", type=int, default=3, help="seeds per offset")
     ap.add_argument("--first-seed", type=int, default=0,
                     help="the first seed (a check on cases the Type-B terms were not set on)")
@@ -148,6 +209,8 @@ def main(argv=None) -> None:
                   "tape +0.5 %, table +2 mm, offset: none in the manifest; one picture")
     if a.advice:
         advice()
+    if a.walks is not None:
+        run_walks(a.walks or [0.0, 3.0, 6.0, 10.0], a.offsets, seeds, a.cache)
 
 
 if __name__ == "__main__":

@@ -7,7 +7,10 @@ signed field angle is
 
     θ = atan2(R·sin φ, R·cos φ − d)
 
-and its position along the tape line (``EdgeSet.s_px``, + toward (cos roll, sin roll)) is
+(with the pupil's walk w of a non-central fisheye, the ray at field angle θ leaves from
+d + w·(1 − cos θ) ahead of the centre, and θ solves that equation with d + w·(1 − cos θ)
+for d: :func:`signed_theta`), and its position along the tape line (``EdgeSet.s_px``,
++ toward (cos roll, sin roll)) is
 
     s = s_c,i − r_px(θ),      r_px(θ) = f_px·g(θ; α) = (f_mm / pitch)·radius(θ, 1, α),
 
@@ -24,8 +27,8 @@ import numpy as np
 
 from measure.model import radius
 
-__all__ = ["ALPHA_BOUNDS", "Geometry", "SyntheticEdgeSet", "edge_positions_px", "signed_theta",
-           "synthetic_edge_sets"]
+__all__ = ["ALPHA_BOUNDS", "WALK_ITERATIONS", "Geometry", "SyntheticEdgeSet", "edge_positions_px",
+           "signed_theta", "synthetic_edge_sets"]
 
 ALPHA_BOUNDS = (-1.0, 1.2)        # prior support of α (uniform)
 
@@ -59,23 +62,43 @@ class SyntheticEdgeSet:
     contrast: np.ndarray    # shape (N,)
 
 
-def signed_theta(phi_rad, table_radius_mm, pupil_offset_mm):
+#: Fixed-point steps of the walk's field angle: each step shrinks the error by about
+#: |w|·sin θ·sin φ / R (0.02 at w = 10 mm on a 525 mm table), so five leave < 1e-9 rad
+#: for |w| ≤ 20 mm and < 1e-6 rad at the walk's support bound (0.1 R).
+WALK_ITERATIONS = 5
+
+
+def signed_theta(phi_rad, table_radius_mm, pupil_offset_mm, pupil_walk_mm=0.0):
     """Signed field angle (rad) of rim azimuth φ seen from the pupil d ahead of the centre.
 
-    Broadcasts: ``pupil_offset_mm`` may be an array (one offset per walker, shape (W, 1)).
+    With a walk w ≠ 0 the ray at field angle θ leaves from d + w·(1 − cos θ) ahead of the
+    centre (the renderer's convention, ``measure.synth.Scene.pupil_walk_mm``): θ solves
+    θ = atan2(R sin φ, R cos φ − d − w·(1 − cos θ)), iterated from the walk-free angle
+    (:data:`WALK_ITERATIONS` steps, a contraction).
+
+    Broadcasts: ``pupil_offset_mm`` and ``pupil_walk_mm`` may be arrays (one per walker,
+    shape (W, 1)).
 
     Examples
     --------
     >>> round(float(signed_theta(math.pi / 2, 525.0, 10.0)), 6)    # atan2(R, −d) > 90°
     1.589842
+    >>> round(float(signed_theta(math.pi / 2, 525.0, 10.0, 5.0)), 6)   # d + w·(1 − cos θ)
+    1.599634
     """
-    return np.arctan2(table_radius_mm * np.sin(phi_rad),
-                      table_radius_mm * np.cos(phi_rad) - pupil_offset_mm)
+    s = table_radius_mm * np.sin(phi_rad)
+    c = table_radius_mm * np.cos(phi_rad) - pupil_offset_mm
+    theta = np.arctan2(s, c)
+    if np.ndim(pupil_walk_mm) == 0 and float(pupil_walk_mm) == 0.0:
+        return theta
+    for _ in range(WALK_ITERATIONS):
+        theta = np.arctan2(s, c - pupil_walk_mm * (1.0 - np.cos(theta)))
+    return theta
 
 
 def edge_positions_px(k, *, phase_rad: float, f_px: float, alpha: float, s_c_px: float,
                       square_rad: float, table_radius_mm: float,
-                      pupil_offset_mm: float = 0.0) -> np.ndarray:
+                      pupil_offset_mm: float = 0.0, pupil_walk_mm: float = 0.0) -> np.ndarray:
     """Position s (px) along the tape line of edges ``k`` in one image.
 
     Parameters
@@ -90,6 +113,8 @@ def edge_positions_px(k, *, phase_rad: float, f_px: float, alpha: float, s_c_px:
         Image centre along the line, px from the EdgeSet's origin.
     square_rad, table_radius_mm, pupil_offset_mm : float
         Square size (rad), table radius (mm), entrance pupil ahead of the centre (mm).
+    pupil_walk_mm : float
+        The pupil's walk with field angle: rays at θ leave from d + w·(1 − cos θ) (mm).
 
     Returns
     -------
@@ -103,7 +128,7 @@ def edge_positions_px(k, *, phase_rad: float, f_px: float, alpha: float, s_c_px:
     [20.453, 3.0, -14.453]
     """
     phi = phase_rad + square_rad * np.asarray(k, dtype=np.float64)
-    theta = signed_theta(phi, table_radius_mm, pupil_offset_mm)
+    theta = signed_theta(phi, table_radius_mm, pupil_offset_mm, pupil_walk_mm)
     return s_c_px - np.asarray(radius(theta, f_px, alpha))
 
 
@@ -117,7 +142,8 @@ def predict(k, x, geo: Geometry):
 
 def synthetic_edge_sets(*, f_mm: float, alpha: float, pixel_pitch_mm: float,
                         table_radius_mm: float = 525.0, square_deg: float = 2.0,
-                        pupil_offset_mm: float = 0.0, phi0_deg: float = 0.37,
+                        pupil_offset_mm: float = 0.0, pupil_walk_mm: float = 0.0,
+                        phi0_deg: float = 0.37,
                         pans_deg: Sequence[float] = (0.0,),
                         centre_s_px: Sequence[float] | None = None,
                         roll_deg: Sequence[float] | None = None, noise_px: float = 0.02,
@@ -145,7 +171,7 @@ def synthetic_edge_sets(*, f_mm: float, alpha: float, pixel_pitch_mm: float,
         phase = math.radians(phi0_deg - pan)
         kmax = math.ceil((math.radians(max_theta_deg) + abs(phase)) / sq) + 3
         k = np.arange(-kmax, kmax + 1)
-        theta = signed_theta(phase + sq * k, table_radius_mm, pupil_offset_mm)
+        theta = signed_theta(phase + sq * k, table_radius_mm, pupil_offset_mm, pupil_walk_mm)
         ok = np.abs(theta) <= math.radians(max_theta_deg) + 1e-12
         if alpha > 0:
             ok &= alpha * np.abs(theta) < 0.98 * math.pi / 2
@@ -153,7 +179,7 @@ def synthetic_edge_sets(*, f_mm: float, alpha: float, pixel_pitch_mm: float,
         s_true = edge_positions_px(k, phase_rad=phase, f_px=f_px, alpha=alpha,
                                    s_c_px=centre_s_px[i], square_rad=sq,
                                    table_radius_mm=table_radius_mm,
-                                   pupil_offset_mm=pupil_offset_mm)
+                                   pupil_offset_mm=pupil_offset_mm, pupil_walk_mm=pupil_walk_mm)
         if s_range_px is not None:
             keep = (s_true >= s_range_px[0]) & (s_true <= s_range_px[1])
             k, s_true = k[keep], s_true[keep]

@@ -7,7 +7,8 @@ non-linear parameters (α, the phases, the rig's nuisances, log λ) the model is
 afterwards from their exact Gaussian conditional (:meth:`EdgeLikelihood.draw_linear`).
 
 Sampled vector x (one row per walker): α, the phases (:class:`~measure.mapping.indexing.
-PhaseLayout`), the pupil offset d (mm, when it is not taken as exact), the square's
+PhaseLayout`), the pupil offset d (mm, when it is not taken as exact), the pupil's walk
+w (mm, where it is kept: the ray at field angle θ leaves from d + w·(1 − cos θ)), the square's
 scale s (Δ_true = Δ·(1 + s), when the rig's squares are not taken as exact), log λ.
 """
 
@@ -34,6 +35,7 @@ _N_EM = 0                          # EM refinements of the outlier weights per e
 #: it) their σ gets this floor, fading over the scale from the end.
 STOP_FLOOR_PX = 0.03
 STOP_FLOOR_SCALE_PX = 15.0
+WALK_BOUND_RADII = 0.1             # the walk's support: |w| < 0.1 R (52 mm on the paper's table)
 
 
 @dataclass(frozen=True)
@@ -44,16 +46,20 @@ class Nuisances:
     ----------
     pupil_prior_mm : (float, float) or None
         (centre, sd) of the pupil offset d, mm; None: d is exact (``Geometry``'s value).
+    walk_prior_mm : (float, float) or None
+        (centre, sd) of the pupil's walk w with field angle, mm; None: no walk (w = 0).
     scale_sd : float or None
         sd of the square's relative scale s (tape print and table diameter); None: exact.
     """
 
     pupil_prior_mm: tuple[float, float] | None = None
     scale_sd: float | None = None
+    walk_prior_mm: tuple[float, float] | None = None
 
     @property
     def names(self) -> tuple[str, ...]:
         return ((("pupil_offset_mm",) if self.pupil_prior_mm is not None else ())
+                + (("pupil_walk_mm",) if self.walk_prior_mm is not None else ())
                 + (("square_scale",) if self.scale_sd is not None else ()))
 
 
@@ -120,6 +126,8 @@ class EdgeLikelihood:
         j = 1 + self.n_phase
         self.i_d = j if self.nuis.pupil_prior_mm is not None else None
         j += self.i_d is not None
+        self.i_w = j if self.nuis.walk_prior_mm is not None else None
+        j += self.i_w is not None
         self.i_s = j if self.nuis.scale_sd is not None else None
         j += self.i_s is not None
         self.ndim = j + 1
@@ -135,7 +143,7 @@ class EdgeLikelihood:
         self._log_sigma = np.log(self.sigma)
         self._out_density = np.exp(self.log_out)
         self._theta_fixed = None
-        if self.n_phase == 0 and self.i_d is None and self.i_s is None:
+        if self.n_phase == 0 and self.i_d is None and self.i_s is None and self.i_w is None:
             self._theta_fixed = self.theta(np.zeros((1, self.ndim)))[0]
 
     def phases(self, x):
@@ -150,10 +158,12 @@ class EdgeLikelihood:
             return np.broadcast_to(self._theta_fixed, (x.shape[0], self.y.size))
         d = (self.geo.pupil_offset_mm if self.i_d is None
              else x[:, self.i_d:self.i_d + 1])
-        if self.i_s is not None:
-            sq = self.geo.square_rad * (1.0 + x[:, self.i_s:self.i_s + 1])
+        walk = 0.0 if self.i_w is None else x[:, self.i_w:self.i_w + 1]
+        if self.i_s is not None or self.i_w is not None:
+            sq = self.geo.square_rad * (1.0 + (0.0 if self.i_s is None
+                                               else x[:, self.i_s:self.i_s + 1]))
             phi = self.phases(x)[:, self.img] + sq * self.k
-            return signed_theta(phi, self.geo.table_radius_mm, d)
+            return signed_theta(phi, self.geo.table_radius_mm, d, walk)
         # sin and cos of φ = phase + Δ·k from those of the phase and of Δ·k (the same angle
         # as signed_theta's to rounding, with the trig of (W, n_img) values, not (W, N))
         ph = self.phases(x)
@@ -200,6 +210,8 @@ class EdgeLikelihood:
                          < self.geo.square_rad, axis=1)
         if self.i_d is not None:
             ok &= np.abs(x[:, self.i_d]) < 0.5 * self.geo.table_radius_mm
+        if self.i_w is not None:
+            ok &= np.abs(x[:, self.i_w]) < WALK_BOUND_RADII * self.geo.table_radius_mm
         if self.i_s is not None:
             ok &= np.abs(x[:, self.i_s]) < 0.2
         return ok
@@ -209,6 +221,9 @@ class EdgeLikelihood:
         if self.i_d is not None:
             c, sd = self.nuis.pupil_prior_mm
             lp = lp - 0.5 * ((xs[:, self.i_d] - c) / sd) ** 2
+        if self.i_w is not None:
+            c, sd = self.nuis.walk_prior_mm
+            lp = lp - 0.5 * ((xs[:, self.i_w] - c) / sd) ** 2
         if self.i_s is not None:
             lp = lp - 0.5 * (xs[:, self.i_s] / self.nuis.scale_sd) ** 2
         return lp

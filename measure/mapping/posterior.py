@@ -64,7 +64,7 @@ from measure.mapping.likelihood import (
 )
 from measure.mapping.rig import RigPriors, nuisances
 from measure.mapping.sampler import MIN_TAU_MULTIPLE, run_sampler
-from measure.mapping.start import least_squares_start, stray_widths
+from measure.mapping.start import least_squares_start, stray_widths, walk_evidence
 from measure.mapping.summary import (
     MAX_RMS_SQUARES,
     MappingPosterior,
@@ -85,6 +85,10 @@ __all__ = ["ALPHA_BOUNDS", "CENTRE_PRIOR_PX", "IMAGE_SYSTEMATIC", "LOG_NOISE_PRI
            "synthetic_edge_sets"]
 
 CENTRE_PRIOR_PX = 10.0             # s_c ~ N(0, 10²): the origin is near the image centre
+#: The pupil's walk is kept where the Laplace evidence favours it by more than this
+#: (ln B; :func:`measure.mapping.start.walk_evidence`). 0: by the evidence alone (equal
+#: prior odds).
+WALK_MIN_LOG_BAYES = 0.0
 
 #: Type-B standard uncertainties of a mapping measured on pictures: (relative in f, in α).
 #: The rms errors of the pipeline on the rendered sessions of benchmarks/sweep_sessions.py
@@ -101,7 +105,12 @@ CENTRE_PRIOR_PX = 10.0             # s_c ~ N(0, 10²): the origin is near the im
 #: (``edges.falloff_knee``) the rims' last edges sat up to 0.05 px inward, d's error was
 #: 0.26 mm rms, mean −0.19, and this term 0.25 mm.) Checked on cases it was not set on
 #: (seeds 3–5, offsets ±2.5, ±7.5, ±12.5 mm, 36 fits): α, f and d held in 94, 92 and 92 %.
-IMAGE_SYSTEMATIC = (4.9e-5, 2.3e-4, 0.15)
+#: The fourth: the pupil walk's (mm), where it is considered. On the same renders with no
+#: walk (seeds 0–2, 21 fits of three pans) the walk's Laplace estimate was −0.73 mm on
+#: average, 0.82 mm rms, at a stated sd of 0.33 mm: the rest, 0.75 mm, is the bias the
+#: rim's last edges put on it. It enters the walk's evidence (``start.walk_evidence``)
+#: and, where the walk is kept, its draws (carried into d, α and f).
+IMAGE_SYSTEMATIC = (4.9e-5, 2.3e-4, 0.15, 0.75)
 
 
 # ----------------------------------------------------------------------------- public API
@@ -136,6 +145,33 @@ def _stack(per, extents=None):
     return y, sig, kk, img
 
 
+def _choose_walk(per, data, lay, nuis, start, geo, rig_p: RigPriors, *, n_panned: int,
+                 mode: str, centre_prior_px, pupil_offset_mm: float, systematic_mm: float):
+    """The pupil's walk: considered where the offset is sampled and two or more known pans
+    measure its field-angle dependence; kept where the evidence supports it (``mode``
+    "auto"), always ("on") or never ("off"). Returns (nuisances, start, record)."""
+    if mode not in ("auto", "on", "off"):
+        raise ManifestError(f"fit_mapping pupil_walk must be 'auto', 'on' or 'off' (got {mode!r})")
+    why = ("the walk is off" if mode == "off" or rig_p.pupil_walk_sd_mm <= 0 else
+           "the pupil offset is taken as exact" if nuis.pupil_prior_mm is None else
+           "fewer than two known pans: not fitted (one picture measures the walk, but with "
+           "it the offset only to ±2.5–3 mm, and its rim bias is not calibrated there)"
+           if n_panned < 2 else None)
+    if why is not None:
+        return nuis, start, {"kept": False, "considered": False, "reason": why}
+    nuis_w = nuisances(rig_p, pupil_offset_mm, geo.table_radius_mm, sample_scale=n_panned >= 2,
+                       walk=True)
+    start_w = least_squares_start(per, data, lay, nuis_w, geo, centre_prior_px=centre_prior_px)
+    ev = walk_evidence(start, start_w, data, lay, nuis, nuis_w, geo,
+                       centre_prior_px=centre_prior_px, systematic_mm=systematic_mm)
+    kept = mode == "on" or ev["log_bayes_factor_typeb"] > WALK_MIN_LOG_BAYES
+    record = {"kept": bool(kept), "considered": True, "criterion": "laplace_evidence",
+              "threshold_log_bayes": WALK_MIN_LOG_BAYES, "mode": mode,
+              "prior_sd_mm": float(rig_p.pupil_walk_sd_mm),
+              **{k: (int(v) if k == "edges" else float(v)) for k, v in ev.items()}}
+    return (nuis_w, start_w, record) if kept else (nuis, start, record)
+
+
 def fit_mapping(edge_sets: Sequence[Any], *, pixel_pitch_mm: float, table_radius_mm: float,
                 square_deg: float, pupil_offset_mm: float = 0.0,
                 rotations_deg: Sequence[float | None] | None = None, seed: int = 0,
@@ -147,7 +183,7 @@ def fit_mapping(edge_sets: Sequence[Any], *, pixel_pitch_mm: float, table_radius
                 picture_extent_px: Sequence[tuple[float, float] | None] | None = None,
                 require_converged: bool = False,
                 systematic: tuple[float, float] = (0.0, 0.0),
-                rig: RigPriors | None = None) -> MappingPosterior:
+                rig: RigPriors | None = None, pupil_walk: str = "auto") -> MappingPosterior:
     """The posterior of (f, α) from the checker-tape edges of one or more images.
 
     Parameters
@@ -206,6 +242,13 @@ def fit_mapping(edge_sets: Sequence[Any], *, pixel_pitch_mm: float, table_radius
         ``pupil_offset_mm``) and the squares' scale are then sampled with their priors and
         α, f marginalised over them; the block gains ``pupil_offset_mm``,
         ``square_scale``, ``rig`` and the error ``budget``. None: the rig is exact (v1).
+    pupil_walk : {"auto", "on", "off"}
+        The pupil's walk with field angle w (offset d + w·(1 − cos θ), prior
+        N(0, ``rig.pupil_walk_sd_mm``²)): considered where the offset is sampled and two
+        or more known pans are given; "auto" keeps it where the Laplace evidence of the
+        edges favours it (ln B > :data:`WALK_MIN_LOG_BAYES`), "on" always, "off" never.
+        The block gains ``pupil_walk_mm`` (estimate or None) and ``pupil_walk_selected``
+        (the decision and the evidence's figures).
 
     Returns
     -------
@@ -248,6 +291,12 @@ def fit_mapping(edge_sets: Sequence[Any], *, pixel_pitch_mm: float, table_radius
         data = _stack(per, extents=[picture_extent_px[p["i"]] for p in per])
     # 2. the least-squares start, 3. the posterior, 4. the sampler
     start = least_squares_start(per, data, lay, nuis, geo, centre_prior_px=centre_prior_px)
+    nuis, start, walk_record = _choose_walk(per, data, lay, nuis, start, geo, rig_p,
+                                            n_panned=n_panned, mode=pupil_walk,
+                                            centre_prior_px=centre_prior_px,
+                                            pupil_offset_mm=pupil_offset_mm,
+                                            systematic_mm=(float(systematic[3])
+                                                           if len(systematic) > 3 else 0.0))
     problem = EdgeLikelihood(*data[:2], data[3], data[2], start.kept.astype(float),
                              stray_widths(start, data, lay, nuis, geo), geo, len(per),
                              lay.phase_map, lay.phase_off, lay.centre,
@@ -263,6 +312,9 @@ def fit_mapping(edge_sets: Sequence[Any], *, pixel_pitch_mm: float, table_radius
                       pixel_pitch_mm=pixel_pitch_mm, phase_names=lay.names)
     if problem.i_d is not None and len(systematic) > 2:
         dr = convolve_pupil_systematic(dr, problem.i_d, float(systematic[2]), seed=seed)
+    if problem.i_w is not None and len(systematic) > 3:
+        dr = convolve_pupil_systematic(dr, problem.i_w, float(systematic[3]), seed=seed + 1,
+                                       name="pupil_walk_mm", carry=problem.i_d)
     scale_draws = None
     if nuis.scale_sd is None and rig_p.square_scale_sd(table_radius_mm) > 0:
         dr, scale_draws = convolve_scale(dr, rig_p.square_scale_sd(table_radius_mm), seed=seed)
@@ -279,9 +331,10 @@ def fit_mapping(edge_sets: Sequence[Any], *, pixel_pitch_mm: float, table_radius
                           angles_deg=angles_deg, converged=converged, tau=tau, total=total,
                           images_block=images_block, notes=notes)
     rig_summary(block, dr, problem, rig_p, used, seed=seed, notes=notes, n_panned=n_panned,
-                scale_prior_draws=scale_draws)
+                scale_prior_draws=scale_draws, walk_record=walk_record)
     setup = dict(pixel_pitch_mm=float(pixel_pitch_mm), table_radius_mm=float(table_radius_mm),
                  square_deg=float(square_deg), pupil_offset_mm=float(med["d"]),
+                 pupil_walk_mm=float(med["w"]),
                  square_scale=float(med["sq"] / geo.square_rad - 1.0),
                  rotations_deg=rotations, images=[p["name"] for p in per],
                  phases_rad=[float(v) for v in med["ph"]], s_c_px=[float(v) for v in med["sc"]],

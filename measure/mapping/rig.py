@@ -14,6 +14,11 @@ marginalised over what the pictures do not measure:
   pictures measure it; for one picture it is exactly the direction (f, α) → (f, α)·(1 + s)
   of the mapping family, so the prior alone bounds it.
 - **table diameter** also scales d (the geometry depends on d/R only).
+- **pupil walk** w (non-central fisheyes: the ray at field angle θ leaves from
+  d + w·(1 − cos θ) ahead of the centre): considered only where d is sampled and two or
+  more known pans measure the field-angle dependence; kept only where the evidence of the
+  edges supports it (:func:`measure.mapping.start.walk_evidence`), prior N(0, 5²) mm
+  (:data:`PUPIL_WALK_PRIOR_MM`).
 - **tilt** τ off horizontal: the tape then crosses the picture off the centre; the edges'
   positions along the line move by order τ², so it is not sampled: its effect is computed
   (:func:`tilt_effect`) and stated in the error budget.
@@ -29,7 +34,16 @@ import numpy as np
 from measure.mapping.likelihood import Nuisances
 from measure.model import radius, radius_derivative
 
-__all__ = ["RigPriors", "budget_rows", "nuisances", "tilt_effect", "tilted_positions"]
+__all__ = ["PUPIL_WALK_PRIOR_MM", "RigPriors", "budget_rows", "nuisances", "tilt_effect",
+           "tilted_positions"]
+
+#: sd (mm) of the walk's prior, centred 0 (protocols/kumler-bauer-2000.toml, docs/method.md):
+#: a fisheye's entrance pupil moves forward by a few mm between the axis and 90° (the
+#: caustic of a non-central lens; published fisheye designs and the paper's lenses show
+#: walks of 0–10 mm), so 5 mm puts ±10 mm at 2σ without excluding a backward walk. The
+#: prior's width enters the evidence as the Occam factor ln(σ/s): a wider prior asks the
+#: data for a larger Δχ² before the term is kept.
+PUPIL_WALK_PRIOR_MM = 5.0
 
 
 @dataclass(frozen=True)
@@ -49,6 +63,9 @@ class RigPriors:
         The camera's tilt off horizontal, degrees (budget only).
     pupil_offset_given : bool
         False where the manifest gives no offset (the report then says so).
+    pupil_walk_sd_mm : float
+        sd of the walk's prior about 0 (0: never fitted). Considered only where the offset
+        is sampled and two or more known pans are given; kept where the evidence says so.
     """
 
     pupil_offset_sd_mm: float = 0.0
@@ -56,6 +73,7 @@ class RigPriors:
     table_diameter_sd_mm: float = 0.0
     tilt_sd_deg: float = 0.0
     pupil_offset_given: bool = True
+    pupil_walk_sd_mm: float = PUPIL_WALK_PRIOR_MM
 
     def square_scale_sd(self, table_radius_mm: float) -> float:
         """sd of the square's relative scale: print scale and table diameter together."""
@@ -66,18 +84,21 @@ class RigPriors:
                 "pupil_offset_given": self.pupil_offset_given,
                 "tape_scale_sd": self.tape_scale_sd,
                 "table_diameter_sd_mm": self.table_diameter_sd_mm,
-                "tilt_sd_deg": self.tilt_sd_deg}
+                "tilt_sd_deg": self.tilt_sd_deg, "pupil_walk_sd_mm": self.pupil_walk_sd_mm}
 
 
 def nuisances(rig: RigPriors, pupil_offset_mm: float, table_radius_mm: float, *,
-              sample_scale: bool = True) -> Nuisances:
+              sample_scale: bool = True, walk: bool = False) -> Nuisances:
     """The sampled nuisances the priors call for (none for an exact rig); the scale only
-    where ``sample_scale`` (pictures of two or more known pans measure it)."""
+    where ``sample_scale`` (pictures of two or more known pans measure it), the pupil's
+    walk only where ``walk`` (and its prior and the offset's are not 0)."""
     sd_s = rig.square_scale_sd(table_radius_mm) if sample_scale else 0.0
+    pupil = ((float(pupil_offset_mm), float(rig.pupil_offset_sd_mm))
+             if rig.pupil_offset_sd_mm > 0 else None)
     return Nuisances(
-        pupil_prior_mm=((float(pupil_offset_mm), float(rig.pupil_offset_sd_mm))
-                        if rig.pupil_offset_sd_mm > 0 else None),
-        scale_sd=sd_s if sd_s > 0 else None)
+        pupil_prior_mm=pupil, scale_sd=sd_s if sd_s > 0 else None,
+        walk_prior_mm=((0.0, float(rig.pupil_walk_sd_mm))
+                       if walk and pupil is not None and rig.pupil_walk_sd_mm > 0 else None))
 
 
 def tilted_positions(theta_h, f_px, alpha, tilt_rad):
@@ -135,15 +156,20 @@ def _explained_sd(y, x) -> float:
 
 
 def budget_rows(*, alpha, f_mm, pupil, scale, rig: RigPriors, table_radius_mm: float,
-                tilt: tuple[float, float]) -> list[dict]:
+                tilt: tuple[float, float], walk=None) -> list[dict]:
     """The error budget: each rig source, its prior and posterior size, its share of the
-    posterior sd of α and f (relative). ``pupil``/``scale``: their draws or None (exact)."""
+    posterior sd of α and f (relative). ``pupil``/``scale``/``walk``: their draws or None
+    (exact, or for the walk: not kept)."""
     rows = []
     f_rel = f_mm / float(np.median(f_mm))
     if pupil is not None:
         rows.append(dict(source="pupil offset", unit="mm", prior_sd=rig.pupil_offset_sd_mm,
                          posterior_sd=float(np.std(pupil)), alpha=_explained_sd(alpha, pupil),
                          f_rel=_explained_sd(f_rel, pupil)))
+    if walk is not None:
+        rows.append(dict(source="pupil walk with field angle", unit="mm",
+                         prior_sd=rig.pupil_walk_sd_mm, posterior_sd=float(np.std(walk)),
+                         alpha=_explained_sd(alpha, walk), f_rel=_explained_sd(f_rel, walk)))
     if scale is not None:
         sd_tot = rig.square_scale_sd(table_radius_mm)
         a_s, f_s = _explained_sd(alpha, scale), _explained_sd(f_rel, scale)

@@ -16,10 +16,10 @@ from scipy import optimize
 
 from measure.mapping.forward import ALPHA_BOUNDS, Geometry, signed_theta
 from measure.mapping.indexing import PhaseLayout
-from measure.mapping.likelihood import OUTLIER_WIDTH_SQUARES, Nuisances
+from measure.mapping.likelihood import OUTLIER_WIDTH_SQUARES, WALK_BOUND_RADII, Nuisances
 from measure.model import radius
 
-__all__ = ["Start", "least_squares_start", "stray_widths"]
+__all__ = ["Start", "least_squares_start", "rig_values", "stray_widths", "walk_evidence"]
 
 
 @dataclass(frozen=True)
@@ -44,20 +44,28 @@ class Start:
     kept: np.ndarray
 
 
+def rig_values(v, lay: PhaseLayout, nuis: Nuisances, geo: Geometry):
+    """(d, w, square) of the vector v = (f_px, α, phases, nuisances, s_c): the pupil offset
+    (mm), its walk (mm, 0 without one) and the square (rad)."""
+    j = 2 + lay.n_phase
+    d, walk, sq = geo.pupil_offset_mm, 0.0, geo.square_rad
+    if nuis.pupil_prior_mm is not None:
+        d, j = v[j], j + 1
+    if nuis.walk_prior_mm is not None:
+        walk, j = v[j], j + 1
+    if nuis.scale_sd is not None:
+        sq = sq * (1.0 + v[j])
+    return d, walk, sq
+
+
 def _pred_all(v, data, lay: PhaseLayout, nuis: Nuisances, geo: Geometry):
     _y, _sig, kk, img = data
     n_phase, n_nu = lay.n_phase, len(nuis.names)
     f_px, alpha = v[0], v[1]
     ph = lay.phase_map @ v[2:2 + n_phase] + lay.phase_off
-    j = 2 + n_phase
-    d = geo.pupil_offset_mm
-    if nuis.pupil_prior_mm is not None:
-        d, j = v[j], j + 1
-    sq = geo.square_rad
-    if nuis.scale_sd is not None:
-        sq = sq * (1.0 + v[j])
+    d, walk, sq = rig_values(v, lay, nuis, geo)
     sc = v[2 + n_phase + n_nu:]
-    th = signed_theta(ph[img] + sq * kk, geo.table_radius_mm, d)
+    th = signed_theta(ph[img] + sq * kk, geo.table_radius_mm, d, walk)
     return sc[img] - np.asarray(radius(th, f_px, alpha))
 
 
@@ -66,6 +74,10 @@ def _prior_residuals(v, lay: PhaseLayout, nuis: Nuisances, centre_prior_px, lam)
     out = []
     if nuis.pupil_prior_mm is not None:
         c, sd = nuis.pupil_prior_mm
+        out.append((v[j] - c) / sd * lam)
+        j += 1
+    if nuis.walk_prior_mm is not None:
+        c, sd = nuis.walk_prior_mm
         out.append((v[j] - c) / sd * lam)
         j += 1
     if nuis.scale_sd is not None:
@@ -87,6 +99,10 @@ def _bounds(f0, a0, lay: PhaseLayout, nuis: Nuisances, geo: Geometry, n_img: int
         v0.append(nuis.pupil_prior_mm[0])
         lo.append(-0.5 * geo.table_radius_mm)
         hi.append(0.5 * geo.table_radius_mm)
+    if nuis.walk_prior_mm is not None:
+        v0.append(nuis.walk_prior_mm[0])
+        lo.append(-WALK_BOUND_RADII * geo.table_radius_mm)
+        hi.append(WALK_BOUND_RADII * geo.table_radius_mm)
     if nuis.scale_sd is not None:
         v0.append(0.0)
         lo.append(-0.2)
@@ -137,6 +153,7 @@ def least_squares_start(per, data, lay: PhaseLayout, nuis: Nuisances, geo: Geome
     cov_nl[: p - 1, : p - 1] = cov_v[np.ix_(sel, sel)]
     cov_nl[-1, -1] = 1.0 / (2 * max(dof, 1))
     nu_sd = ([nuis.pupil_prior_mm[1]] if nuis.pupil_prior_mm is not None else []) + (
+        [nuis.walk_prior_mm[1]] if nuis.walk_prior_mm is not None else []) + (
         [nuis.scale_sd] if nuis.scale_sd is not None else [])
     prior_sd = np.array([0.3] + [geo.square_rad / 2] * n_phase + nu_sd + [0.5])
     d = np.sqrt(np.clip(np.diag(cov_nl), 0, None))
@@ -151,14 +168,99 @@ def stray_widths(start: Start, data, lay: PhaseLayout, nuis: Nuisances, geo: Geo
     """±0.3 of the local square width (px) at every edge: the stray-edge density's support."""
     v0, kk, img = start.v, data[2], data[3]
     n_phase = lay.n_phase
-    j = 2 + n_phase
-    d = geo.pupil_offset_mm
-    if nuis.pupil_prior_mm is not None:
-        d, j = v0[j], j + 1
-    sq = geo.square_rad * (1.0 + v0[j]) if nuis.scale_sd is not None else geo.square_rad
+    d, walk, sq = rig_values(v0, lay, nuis, geo)
     f_px0 = v0[0]
     ph0 = (lay.phase_map @ v0[2:2 + n_phase] + lay.phase_off)[img] + sq * kk
-    th0 = signed_theta(ph0, geo.table_radius_mm, d)
-    th1 = signed_theta(ph0 + sq, geo.table_radius_mm, d)
+    th0 = signed_theta(ph0, geo.table_radius_mm, d, walk)
+    th1 = signed_theta(ph0 + sq, geo.table_radius_mm, d, walk)
     width = np.abs(np.asarray(radius(th1, f_px0, v0[1])) - np.asarray(radius(th0, f_px0, v0[1])))
     return np.maximum(width * OUTLIER_WIDTH_SQUARES, 1e-3)
+
+
+def _laplace(start: Start, data, lay: PhaseLayout, nuis: Nuisances, geo: Geometry, *,
+             kept, lam: float, centre_prior_px: float | None) -> dict:
+    """The Laplace log-evidence of one model at its optimum, the edges ``kept`` and the
+    noise scale ``lam`` held fixed (the flat priors of f, α, the phases, common to the
+    models compared, are left out; the Gaussian priors are normalised)."""
+    y, sig = data[0], data[1]
+    n_img = int(np.max(data[3])) + 1
+    _v0, lo, hi = _bounds(start.v[0], start.v[1], lay, nuis, geo, n_img, start.v[-n_img:])
+
+    def res(v):
+        r = ((y - _pred_all(v, data, lay, nuis, geo)) / (sig * lam))[kept]
+        return np.concatenate([r, *_prior_residuals(v, lay, nuis, centre_prior_px, 1.0)])
+
+    v_start = np.clip(start.v, lo + 1e-12, hi - 1e-12)
+    sol = optimize.least_squares(res, v_start, bounds=(lo, hi), x_scale="jac", max_nfev=200)
+    r = sol.fun
+    h = sol.jac.T @ sol.jac
+    _sign, logdet = np.linalg.slogdet(h)
+    prior_sd = [sd for sd in ((nuis.pupil_prior_mm or (0, None))[1],
+                              (nuis.walk_prior_mm or (0, None))[1], nuis.scale_sd) if sd]
+    prior_sd += [centre_prior_px] * n_img if centre_prior_px else []
+    log_norm = -float(np.sum(np.log(prior_sd))) - 0.5 * len(prior_sd) * math.log(2 * math.pi)
+    chi2 = float(np.sum(r[: int(np.sum(kept))] ** 2))
+    log_z = (-0.5 * float(r @ r) + log_norm + 0.5 * sol.x.size * math.log(2 * math.pi)
+             - 0.5 * float(logdet))
+    return dict(v=sol.x, log_z=log_z, chi2=chi2, cov=np.linalg.pinv(h))
+
+
+def walk_evidence(without: Start, with_walk: Start, data, lay: PhaseLayout,
+                  nuis_without: Nuisances, nuis_with: Nuisances, geo: Geometry, *,
+                  centre_prior_px: float | None, systematic_mm: float = 0.0) -> dict:
+    """Does the pupil's walk earn its place? The Laplace (Gauss–Newton) evidence of the
+    model with the walk against the one without, on the same edges and noise scale.
+
+    Both models are refitted on the edges the walk-free start kept, with its noise scale
+    λ̂; ln B = ln Z_walk − ln Z_none, each ln Z = −½·χ²_penalised + ln(normalised priors)
+    + ½·p·ln 2π − ½·ln det(JᵀJ). For a nested term with a Gaussian prior N(0, σ²) this is
+    the Savage–Dickey ratio ½·(ŵ/s)² − ln(σ/s) to the Laplace accuracy (s: ŵ's posterior
+    sd): the term must lower χ² by more than its Occam factor 2·ln(σ/s).
+
+    The edges of real pictures carry biases their noise does not state, and a smooth
+    term such as the walk takes them up (rendered pictures with no walk give ŵ of −0.4 to
+    −1.4 mm at a stated sd of 0.3 mm: the rim's last edges). With ``systematic_mm`` = u
+    the decision uses the same ratio for an estimate that carries it: the data's own
+    estimate ŵ_d ± s_d (the prior taken out of the Laplace posterior) then has variance
+    v = s_d² + u², and ln B_u = ln N(ŵ_d; 0, σ² + v) − ln N(ŵ_d; 0, v) (= the Laplace ln B
+    at u = 0 in the linear case).
+
+    Returns
+    -------
+    dict
+        ``log_bayes_factor`` (the Laplace ln B, u = 0), ``log_bayes_factor_typeb`` (ln B_u,
+        the one the decision uses), ``chi2_drop`` (χ² without minus with, in units of λ̂σ),
+        ``walk_mm`` and ``walk_sd_mm`` (the Laplace optimum and sd), ``z`` (= walk/sd),
+        ``occam`` (ln(σ/s)), ``systematic_mm`` (u), ``noise_scale`` (λ̂), ``edges``.
+    """
+    kept = without.kept
+    lam = float(math.exp(without.x0[-1]))
+    kw = dict(kept=kept, lam=lam, centre_prior_px=centre_prior_px)
+    m0 = _laplace(without, data, lay, nuis_without, geo, **kw)
+    m1 = _laplace(with_walk, data, lay, nuis_with, geo, **kw)
+    i_w = 2 + lay.n_phase + (nuis_with.pupil_prior_mm is not None)
+    w, sd = float(m1["v"][i_w]), float(math.sqrt(max(m1["cov"][i_w, i_w], 1e-30)))
+    sigma = float(nuis_with.walk_prior_mm[1])
+    return dict(log_bayes_factor=m1["log_z"] - m0["log_z"],
+                log_bayes_factor_typeb=_typeb_log_bayes(w, sd, sigma, systematic_mm),
+                chi2_drop=m0["chi2"] - m1["chi2"], walk_mm=w, walk_sd_mm=sd, z=w / sd,
+                occam=math.log(sigma / sd), systematic_mm=float(systematic_mm),
+                noise_scale=lam, edges=int(np.sum(kept)))
+
+
+def _typeb_log_bayes(w: float, sd: float, sigma: float, u: float) -> float:
+    """ln N(ŵ_d; 0, σ² + v) − ln N(ŵ_d; 0, v), v = s_d² + u²: the Savage–Dickey ratio of
+    a walk whose data estimate ŵ_d ± s_d (the posterior ŵ ± sd with the prior N(0, σ²)
+    taken out) carries the Type-B term u.
+
+    Examples
+    --------
+    >>> round(_typeb_log_bayes(0.0, 0.5, 5.0, 0.0), 3)     # no walk seen: ln(s/σ) < 0
+    -2.303
+    """
+    prec_d = max(1.0 / sd**2 - 1.0 / sigma**2, 1e-12)
+    s_d2 = 1.0 / prec_d
+    w_d = w * (sigma**2 + s_d2) / sigma**2
+    v = s_d2 + u**2
+    return float(-0.5 * w_d**2 / (sigma**2 + v) - 0.5 * math.log(sigma**2 + v)
+                 + 0.5 * w_d**2 / v + 0.5 * math.log(v))

@@ -134,10 +134,14 @@ def convolve_scale(dr: Draws, sd: float, *, seed: int) -> tuple[Draws, np.ndarra
                                samples=samples), s
 
 
-def convolve_pupil_systematic(dr: Draws, i_d: int, u_mm: float, *, seed: int) -> Draws:
+def convolve_pupil_systematic(dr: Draws, i_d: int, u_mm: float, *, seed: int,
+                              name: str = "pupil_offset_mm", carry: int | None = None) -> Draws:
     """A Type-B term of the pupil offset (what the edges of real pictures carry beyond
     their noise, e.g. the stop's blur on the rim's last squares), convolved into the draws
-    of d and carried into α and f along their posterior regression on d."""
+    of d and carried into α and f along their posterior regression on d.
+
+    The same for the walk (``i_d`` its column, ``name`` "pupil_walk_mm"), whose bias moves
+    the offset too: ``carry`` is then the offset's column, moved along its regression."""
     d = dr.flat[:, i_d]
     var = float(np.var(d))
     if not (u_mm > 0 and var > 0):
@@ -146,13 +150,17 @@ def convolve_pupil_systematic(dr: Draws, i_d: int, u_mm: float, *, seed: int) ->
     b_a = float(np.cov(dr.alpha, d)[0, 1]) / var
     b_f = float(np.cov(np.log(dr.f_px), d)[0, 1]) / var
     flat = dr.flat.copy()
+    if carry is not None:
+        flat[:, carry] += float(np.cov(dr.flat[:, carry], d)[0, 1]) / var * delta
     flat[:, i_d] += delta
     g = np.exp(b_f * delta)
     alpha = dr.alpha + b_a * delta
     samples = dr.samples.copy()
     samples[:, 0] *= g
     samples[:, 1] = alpha
-    samples[:, list(dr.names).index("pupil_offset_mm")] = flat[:, i_d]
+    samples[:, list(dr.names).index(name)] = flat[:, i_d]
+    if carry is not None:
+        samples[:, 2 + carry] = flat[:, carry]   # (flat column j is samples column 2 + j)
     return dataclasses.replace(dr, flat=flat, f_px=dr.f_px * g, alpha=alpha, f_mm=dr.f_mm * g,
                                samples=samples)
 
@@ -162,8 +170,10 @@ def _medians(problem: EdgeLikelihood, dr: Draws) -> dict[str, Any]:
     d = (problem.geo.pupil_offset_mm if problem.i_d is None else float(x_med[problem.i_d]))
     sq = problem.geo.square_rad * (1.0 + (0.0 if problem.i_s is None
                                           else float(x_med[problem.i_s])))
+    w = 0.0 if problem.i_w is None else float(x_med[problem.i_w])
     return dict(x=x_med, f=float(np.median(dr.f_px)), a=float(np.median(dr.alpha)),
-                sc=np.median(dr.s_c_px, axis=0), ph=problem.phases(x_med[None])[0], d=d, sq=sq)
+                sc=np.median(dr.s_c_px, axis=0), ph=problem.phases(x_med[None])[0], d=d, sq=sq,
+                w=w)
 
 
 def edges_table(per, problem: EdgeLikelihood, dr: Draws, kept):
@@ -193,7 +203,7 @@ def edges_table(per, problem: EdgeLikelihood, dr: Draws, kept):
                    "theta_deg": np.nan, "r_px": np.nan, "residual_px": np.nan, "used": False}
             if ok[e]:
                 phi = ph_med[j] + m["sq"] * p["k"][e]
-                th = float(signed_theta(phi, R, m["d"]))
+                th = float(signed_theta(phi, R, m["d"], m["w"]))
                 s_pred = sc_med[j] - float(radius(th, f_med, a_med))
                 az = phi + (math.radians(p["pan"]) if p["pan"] is not None else 0.0)
                 row.update(k=int(p["k"][e]), azimuth_deg=math.degrees(az),
@@ -303,13 +313,16 @@ def results_block(dr: Draws, *, sq, rms, n_used, reach, angles_deg, converged, t
 
 def rig_summary(block: dict[str, Any], dr: Draws, problem: EdgeLikelihood, rig, used, *,
                 seed: int, n_panned: int, notes: list[str],
-                scale_prior_draws: np.ndarray | None = None) -> None:
+                scale_prior_draws: np.ndarray | None = None,
+                walk_record: dict[str, Any] | None = None) -> None:
     """Add the rig's estimates and the error budget to ``block`` (in place).
 
     ``pupil_offset_mm`` (an estimate: exact values get zero-width intervals),
-    ``square_scale`` (estimate or None where taken as exact), ``rig`` (the priors) and
-    ``budget`` (:func:`measure.mapping.rig.budget_rows`); a note where the offset is
-    unknown and no panned pictures measure it.
+    ``pupil_walk_mm`` (an estimate where the walk was kept, else None),
+    ``pupil_walk_selected`` (``walk_record``: whether the walk was considered and kept, and
+    the evidence's figures), ``square_scale`` (estimate or None where taken as exact),
+    ``rig`` (the priors) and ``budget`` (:func:`measure.mapping.rig.budget_rows`); a note
+    where the offset is unknown and no panned pictures measure it.
     """
     from measure.mapping.rig import budget_rows, tilt_effect
 
@@ -326,6 +339,9 @@ def rig_summary(block: dict[str, Any], dr: Draws, problem: EdgeLikelihood, rig, 
         scale = scale_prior_draws
     d_const = problem.geo.pupil_offset_mm
     block["pupil_offset_mm"] = estimate(pupil if pupil is not None else np.full(2, d_const))
+    walk = dr.flat[:, problem.i_w] if problem.i_w is not None else None
+    block["pupil_walk_mm"] = estimate(walk) if walk is not None else None
+    block["pupil_walk_selected"] = dict(walk_record or {"kept": False, "considered": False})
     block["square_scale"] = estimate(scale) if scale is not None else None
     block["rig"] = rig.as_block()
     x_med = np.median(dr.flat, axis=0)
@@ -333,7 +349,7 @@ def rig_summary(block: dict[str, Any], dr: Draws, problem: EdgeLikelihood, rig, 
     tilt = tilt_effect(th[used], problem.img[used], problem.sigma[used],
                        float(np.median(dr.f_px)), float(np.median(dr.alpha)), rig.tilt_sd_deg)
     block["budget"] = budget_rows(alpha=dr.alpha, f_mm=dr.f_mm, pupil=pupil, scale=scale,
-                                  rig=rig, table_radius_mm=R, tilt=tilt)
+                                  rig=rig, table_radius_mm=R, tilt=tilt, walk=walk)
     if pupil is not None and not rig.pupil_offset_given and n_panned < 2:
         from measure.mapping.rig import PANS_FOR_1MM
 
