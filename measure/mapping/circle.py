@@ -15,9 +15,8 @@ final fit (:func:`refine_rim`).
 from __future__ import annotations
 
 import numpy as np
-from scipy import ndimage
 
-from measure.mapping.planes import block_mean, plane_arrays
+from measure.mapping.planes import bilinear, block_mean, gaussian_filter, plane_arrays
 
 __all__ = ["coarse_circle", "find_image_circle", "fit_circle", "refine_rim", "rim_level",
            "rim_points"]
@@ -108,8 +107,7 @@ def rim_points(img: np.ndarray, level: float, cx: float, cy: float):
     xs = cx + dist * ca[:, None]
     ys = cy + dist * sa[:, None]
     inside = dist >= 0
-    vals = ndimage.map_coordinates(np.nan_to_num(img, nan=0.0), [np.clip(ys, 0, h - 1),
-                                   np.clip(xs, 0, w - 1)], order=1, mode="nearest")
+    vals = bilinear(np.nan_to_num(img, nan=0.0).astype(np.float32), ys, xs)
     vals = np.where(inside, vals, -np.inf)
     bright = vals > level
     # require three consecutive bright samples (noise, hot pixels)
@@ -151,8 +149,9 @@ def refine_rim(data: np.ndarray, cx: float, cy: float, r: float, *, half: float)
     if full.sum() < 0.15 * _N_RAYS:
         return None
     xs, ys, ang = xs[full], ys[full], ang[full]
-    v = ndimage.map_coordinates(data, [ys, xs], order=1, mode="nearest")
-    v = ndimage.uniform_filter1d(v, 3, axis=1)
+    v = bilinear(data, ys, xs).astype(float)
+    vp = np.pad(v, ((0, 0), (1, 1)), mode="edge")      # uniform_filter1d(v, 3), "reflect"
+    v = (vp[:, :-2] + vp[:, 1:-1] + vp[:, 2:]) / 3.0
     k = max(3, v.shape[1] // 8)
     lo = np.median(v[:, -k:], axis=1)                    # outside (dark)
     hi = np.median(v[:, :k], axis=1)                     # inside (bright)
@@ -266,7 +265,7 @@ def find_circle(data, valid, plane, small=None, q=None, data_f=None):
     if small is None:
         q = max(1, round(max(h, w) / 500))
         small = block_mean(data, q)
-    small = ndimage.gaussian_filter(np.nan_to_num(small, nan=0.0), 1.0)
+    small = gaussian_filter(np.nan_to_num(small, nan=0.0), 1.0)
     level = rim_level(small)
     found = None if level is None else coarse_circle(small, level)
     if found is None:

@@ -45,16 +45,16 @@ from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import numpy as np
-from scipy import ndimage
 
 from measure.errors import TapeNotFound
 from measure.mapping.geometry import ImageGeometry, plane_arrays, resample_line_frame
-from measure.mapping.planes import zeroed
+from measure.mapping.planes import gaussian_filter1d, zeroed
+from measure.mapping.stepfit import N_PARAMS as N_STEP_PARAMS
 from measure.mapping.stepfit import fit_steps, step_model
 
-__all__ = ["EdgeSet", "Windows", "detect_transitions", "edge_windows", "find_edges",
-           "find_peaks", "fit_fixed", "fit_free", "gather_windows", "k_hints", "screen_edges",
-           "step_model"]
+__all__ = ["EdgeSeed", "EdgeSet", "Windows", "detect_transitions", "edge_windows",
+           "find_edges", "find_peaks", "fit_fixed", "fit_free", "fit_seeded", "gather_windows",
+           "k_hints", "screen_edges", "step_model", "trace_edges"]
 
 _ROW_FRACTION = 0.8        # rows used: |t| ≤ this × the tape's half-height (away from borders)
 _PROFILE_FRACTION = 0.6    # rows averaged for detection
@@ -199,7 +199,7 @@ def _detect(prof, prof_a, prof_b, ds, step):
     def dlog(p):
         lp = np.log(np.maximum(np.nan_to_num(p, nan=0.0), 0) + eps)
         lp = np.interp(idx, idx[good], lp[good])    # invalid stretches give no edges
-        out = ndimage.gaussian_filter1d(lp, sig, order=1) / ds   # per sensor px
+        out = gaussian_filter1d(lp, sig, order=1) / ds   # per sensor px
         out[~good] = 0
         return out
 
@@ -458,26 +458,7 @@ def fit_free(win: Windows, s_det, sign, hw, step: float):
     """
     Zn, _scale = _normalised(win)
     p0 = _start(win.s, Zn, win.w, sign, s_det, step)
-    s_prev, s_next = _neighbours(s_det, sign)
-    mult = (hw >= 4.0 * step).astype(float)
-    p1, cov1, _rss1, _dof1, ok1 = fit_steps(p0, win.s, win.t, Zn, win.w, s_det, hw, step,
-                                            s_prev, s_next, free=range(7), mult=mult)
-    sig_k = np.sqrt(np.abs(cov1[:, 6, 6]))
-    sig_w = np.sqrt(np.abs(cov1[:, 2, 2]))
-    good1 = ok1 & (win.frac >= 0.8) & (np.abs(p1[:, 0] - s_det) < 0.5 * hw) & \
-        np.isfinite(sig_k) & (sig_k > 0) & np.isfinite(sig_w) & (sig_w > 0) & \
-        (p1[:, 2] > np.log(0.05)) & (p1[:, 2] < np.log(hw))
-    kap_all = np.zeros(s_det.size)
-    lw_all = np.full(s_det.size, np.log(max(0.8, 0.4 * step)))
-    if good1.sum() >= 8:
-        deg = min(5, max(1, int(good1.sum()) // 8))
-        sg = p1[good1, 0]
-        o = np.argsort(sg)
-        kap = _robust_trend(sg, p1[good1, 6], 1.0 / sig_k[good1] ** 2, deg=deg)
-        lwt = _robust_trend(sg, p1[good1, 2], 1.0 / sig_w[good1] ** 2, deg=deg)
-        kap_all = np.interp(s_det, sg[o], kap[o])
-        lw_all = np.interp(s_det, sg[o], lwt[o])
-    return p1, good1, kap_all, lw_all
+    return _pass_one(win, Zn, p0, s_det, sign, hw, step)
 
 
 def falloff_knee(s, bright, good, tol: float = _KNEE_TOL):
@@ -591,8 +572,100 @@ def k_hints(s_out) -> np.ndarray:
     return np.concatenate([[0], np.cumsum(steps)])
 
 
+class EdgeSeed(NamedTuple):
+    """What one channel's edge fit of a picture hands the other channels of the same
+    picture (:func:`trace_edges`): the windows (detected positions, polarities, half-widths,
+    the tape's half-height, the re-centred window centres ``s_c``), the detections already
+    rejected, the κ trend, the final parameters (E, 7), which final fits are finite and
+    which windows a knee of the falloff bends (all per detected edge, in detection
+    order)."""
+
+    s_det: np.ndarray
+    sign: np.ndarray
+    hw: np.ndarray
+    hh: np.ndarray
+    s_c: np.ndarray
+    kappa: np.ndarray
+    p2: np.ndarray
+    ok: np.ndarray
+    knee: np.ndarray
+    rejected_s_px: tuple
+    rejected_reason: tuple
+
+
+def fit_seeded(win: Windows, s_c, sign, hw, step: float, kappa):
+    """A colour channel's pass 1 on windows centred on another channel's pass-1 positions
+    ``s_c`` (of the same picture), κ starting from that channel's trend; then this
+    channel's own trends of κ and the blur (the colour planes bend differently: JPEG's
+    chroma planes, the demosaicing).
+
+    Returns ``(p1, good1, kappa, log_w)`` as :func:`fit_free` does."""
+    Zn, _scale = _normalised(win)
+    p0 = _start(win.s, Zn, win.w, sign, s_c, step)
+    p0[:, 6] = kappa
+    return _pass_one(win, Zn, p0, s_c, sign, hw, step)
+
+
+def _pass_one(win: Windows, Zn, p0, s_c, sign, hw, step):
+    """Pass 1 from ``p0`` on windows centred on ``s_c``, and the trends of κ and the blur."""
+    s_prev, s_next = _neighbours(s_c, sign)
+    mult = (hw >= 4.0 * step).astype(float)
+    p1, cov1, _rss1, _dof1, ok1 = fit_steps(p0, win.s, win.t, Zn, win.w, s_c, hw, step,
+                                            s_prev, s_next, free=range(7), mult=mult)
+    sig_k = np.sqrt(np.abs(cov1[:, 6, 6]))
+    sig_w = np.sqrt(np.abs(cov1[:, 2, 2]))
+    good1 = ok1 & (win.frac >= 0.8) & (np.abs(p1[:, 0] - s_c) < 0.5 * hw) & \
+        np.isfinite(sig_k) & (sig_k > 0) & np.isfinite(sig_w) & (sig_w > 0) & \
+        (p1[:, 2] > np.log(0.05)) & (p1[:, 2] < np.log(hw))
+    kap_all = _trend_at(s_c, p1[:, 0], p1[:, 6], sig_k, good1, np.zeros(s_c.size))
+    lw_all = _trend_at(s_c, p1[:, 0], p1[:, 2], sig_w, good1,
+                       np.full(s_c.size, np.log(max(0.8, 0.4 * step))))
+    return p1, good1, kap_all, lw_all
+
+
+def _trend_at(s_det, s_fit, y, sig, good, default):
+    """The robust polynomial trend of ``y`` over the sound fits (weights 1/σ², degree from
+    their number, up to 5) at every ``s_det``; ``default`` where fewer than 8 are sound."""
+    if good.sum() < 8:
+        return default
+    deg = min(5, max(1, int(good.sum()) // 8))
+    sg = s_fit[good]
+    o = np.argsort(sg)
+    tr = _robust_trend(sg, y[good], 1.0 / sig[good] ** 2, deg=deg)
+    return np.interp(s_det, sg[o], tr[o])
+
+
+def _fit_final(win: Windows, s_c, sign, hw, step, p1, good1, kappa, log_w, knee):
+    """Pass 2 (:func:`fit_fixed`) on every window, the ones a knee of the falloff bends
+    with the curved shade (each window fitted once, with its own model)."""
+    ne = s_c.size
+    p2, sig, rss2 = np.zeros((ne, N_STEP_PARAMS)), np.zeros(ne), np.zeros(ne)
+    scale, ok2 = np.ones((ne, 1)), np.zeros(ne, dtype=bool)
+    for sel, curved in ((~knee, False), (knee, True)):
+        if not sel.any():
+            continue
+        part = fit_fixed(Windows(*(a[sel] for a in win)), s_c[sel], sign[sel], hw[sel], step,
+                         p1[sel], good1[sel], kappa[sel], log_w[sel], curved=curved)
+        for whole, piece in zip((p2, sig, rss2, scale, ok2), part, strict=True):
+            whole[sel] = piece
+    return p2, sig, rss2, scale, ok2
+
+
+def _windows_of(data_f, ok_f, plane, geometry, image):
+    """Detection and windows: ``(s_det, sign, hw, hh, rejected_s, rejected_why)``."""
+    s_det, sign = detect_transitions(data_f, ok_f, plane, geometry, image=image)
+    hw, hh, inside = edge_windows(s_det, geometry, float(plane.step_px))
+    rejected_s = tuple(float(v) for v in s_det[~inside])
+    rejected_why = ("window outside the usable range or too narrow",) * len(rejected_s)
+    s_det, sign, hw, hh = s_det[inside], sign[inside], hw[inside], hh[inside]
+    if s_det.size < _MIN_EDGES:
+        raise TapeNotFound(image, f"only {s_det.size} transitions inside the usable range")
+    return s_det, sign, hw, hh, rejected_s, rejected_why
+
+
 def find_edges(plane, geometry: ImageGeometry, *, image: str = "mapping/m00.jpg",
-               channel: str = "green", row_fraction: float = _ROW_FRACTION) -> EdgeSet:
+               channel: str = "green", row_fraction: float = _ROW_FRACTION,
+               like: EdgeSeed | None = None) -> EdgeSet:
     """Every black/white transition along the tape, to a fraction of a pixel.
 
     Parameters
@@ -608,6 +681,10 @@ def find_edges(plane, geometry: ImageGeometry, *, image: str = "mapping/m00.jpg"
         The edge model's sampling across the tape: pixel rows with |t| up to this fraction
         of the tape's half-height enter each edge fit (``measure bench`` sweeps it; more
         rows, more pixels per edge, slower fits).
+    like : EdgeSeed, optional
+        Another channel's fit of the same picture (:func:`trace_edges`): its transitions
+        and windows are used, its κ trend held, and the fits start from its parameters
+        (a colour channel's edges move by a fraction of a pixel against green's).
 
     Returns
     -------
@@ -619,36 +696,63 @@ def find_edges(plane, geometry: ImageGeometry, *, image: str = "mapping/m00.jpg"
     TapeNotFound
         Fewer than a handful of transitions survive.
     """
+    return trace_edges(plane, geometry, image=image, channel=channel,
+                       row_fraction=row_fraction, like=like)[0]
+
+
+def trace_edges(plane, geometry: ImageGeometry, *, image: str = "mapping/m00.jpg",
+                channel: str = "green", row_fraction: float = _ROW_FRACTION,
+                like: EdgeSeed | None = None) -> tuple[EdgeSet, EdgeSeed]:
+    """:func:`find_edges`, and the :class:`EdgeSeed` that the picture's other channels
+    start from.
+
+    On its own (``like`` None): detection, pass 1 with every parameter free, the smooth
+    trends of κ and the blur, pass 2 on the re-centred windows. Seeded by another channel
+    (``like``): that channel's windows, its κ trend, a first pass from its parameters for
+    this channel's trends (:func:`fit_seeded`), then pass 2 as above on its own
+    re-centred windows.
+    """
     if not 0.05 <= float(row_fraction) <= 0.95:
         raise ValueError(f"row_fraction must be within 0.05 … 0.95, not {row_fraction}")
     data, valid = plane_arrays(plane)
     step = float(plane.step_px)
-    all_valid = bool(valid.all())
-    data_f = data if all_valid else zeroed(data, valid)
-    ok_f = None if all_valid else valid.astype(np.float32)
     s_lo, s_hi = geometry.s_min_px, geometry.s_max_px
     if not (np.isfinite(s_lo) and np.isfinite(s_hi) and s_hi > s_lo):
         raise TapeNotFound(image, "no usable range along the tape line")
-    s_det, sign = detect_transitions(data_f, ok_f, plane, geometry, image=image)
-    hw, hh, inside = edge_windows(s_det, geometry, step)
-    rejected_s = [float(v) for v in s_det[~inside]]
-    rejected_why = ["window outside the usable range or too narrow"] * len(rejected_s)
-    s_det, sign, hw, hh = s_det[inside], sign[inside], hw[inside], hh[inside]
-    if s_det.size < _MIN_EDGES:
-        raise TapeNotFound(image, f"only {s_det.size} transitions inside the usable range")
+    if like is None:
+        all_valid = bool(valid.all())
+        data_f = data if all_valid else zeroed(data, valid)
+        ok_f = None if all_valid else valid.astype(np.float32)
+        s_det, sign, hw, hh, rejected_s, rejected_why = _windows_of(data_f, ok_f, plane,
+                                                                    geometry, image)
+        win = gather_windows(data, valid, plane, geometry, s_det, hw, hh, row_fraction)
+        p1, good1, kappa, log_w = fit_free(win, s_det, sign, hw, step)
+        knee = falloff_knee(p1[:, 0], _bright_levels(win, p1), good1)
+        s_c = np.where(good1, p1[:, 0], s_det)
+        win = gather_windows(data, valid, plane, geometry, s_c, hw, hh, row_fraction)
+    else:
+        s_det, sign, hw, hh = like.s_det, like.sign, like.hw, like.hh
+        rejected_s, rejected_why = like.rejected_s_px, like.rejected_reason
+        win = gather_windows(data, valid, plane, geometry, like.s_c, hw, hh, row_fraction)
+        p1, good1, kappa, log_w = fit_seeded(win, like.s_c, sign, hw, step, like.kappa)
+        # a knee of the falloff (the mechanical vignetting) bends every colour alike; its
+        # flag is a threshold on noisy levels, so either channel's flag counts
+        knee = falloff_knee(p1[:, 0], _bright_levels(win, p1), good1) | like.knee
+        s_c = np.where(good1, p1[:, 0], like.s_c)
+        win = gather_windows(data, valid, plane, geometry, s_c, hw, hh, row_fraction)
+    p2, sig, rss2, scale, ok2 = _fit_final(win, s_c, sign, hw, step, p1, good1, kappa, log_w,
+                                           knee)
+    seed = EdgeSeed(s_det, sign, hw, hh, s_c, kappa, p2, ok2, knee, tuple(rejected_s),
+                    tuple(rejected_why))
+    es = _edge_set(win, p2, sig, rss2, scale, ok2, s_c=s_c, sign=sign, hw=hw, kappa=kappa,
+                   geometry=geometry, image=image, channel=channel,
+                   rejected=(list(rejected_s), list(rejected_why)))
+    return es, seed
 
-    win = gather_windows(data, valid, plane, geometry, s_det, hw, hh, row_fraction)
-    p1, good1, kappa, log_w = fit_free(win, s_det, sign, hw, step)
-    knee = falloff_knee(p1[:, 0], _bright_levels(win, p1), good1)
-    s_c = np.where(good1, p1[:, 0], s_det)
-    win = gather_windows(data, valid, plane, geometry, s_c, hw, hh, row_fraction)
-    p2, sig, rss2, scale, ok2 = fit_fixed(win, s_c, sign, hw, step, p1, good1, kappa, log_w)
-    if knee.any():                 # the falloff bends across these windows: a curved shade
-        part = fit_fixed(Windows(*(a[knee] for a in win)), s_c[knee], sign[knee], hw[knee],
-                         step, p1[knee], good1[knee], kappa[knee], log_w[knee], curved=True)
-        for whole, piece in zip((p2, sig, rss2, scale, ok2), part, strict=True):
-            whole[knee] = piece
 
+def _edge_set(win: Windows, p2, sig, rss2, scale, ok2, *, s_c, sign, hw, kappa, geometry,
+              image, channel, rejected) -> EdgeSet:
+    """The screened pass-2 fits as an :class:`EdgeSet` (kept edges in order of s)."""
     s0 = p2[:, 0]
     wfit = np.exp(p2[:, 2])
     a_, b_ = p2[:, 3] * scale[:, 0], p2[:, 4] * scale[:, 0]
@@ -658,9 +762,10 @@ def find_edges(plane, geometry: ImageGeometry, *, image: str = "mapping/m00.jpg"
     with np.errstate(invalid="ignore", divide="ignore"):
         contrast = (lv_hi - lv_lo) / (lv_hi + lv_lo)
     reasons = screen_edges(ok=ok2, frac=win.frac, n_obs=n_obs, s0=s0, s_c=s_c, hw=hw,
-                           s_lo=s_lo, s_hi=s_hi, b=b_, sign=sign, wfit=wfit, sig=sig,
-                           contrast=contrast, lv_lo=lv_lo, lv_hi=lv_hi)
+                           s_lo=geometry.s_min_px, s_hi=geometry.s_max_px, b=b_, sign=sign,
+                           wfit=wfit, sig=sig, contrast=contrast, lv_lo=lv_lo, lv_hi=lv_hi)
     keep = reasons == ""
+    rejected_s, rejected_why = rejected
     rejected_s += [float(v) for v in s0[~keep]]
     rejected_why += [str(why) for why in reasons[~keep]]
     if keep.sum() < _MIN_EDGES:

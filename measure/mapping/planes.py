@@ -8,13 +8,104 @@ angle ``roll`` has s along (cos roll, sin roll) and t along (−sin roll, cos ro
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
-from scipy import ndimage
 
 from measure.errors import TapeNotFound
 
-__all__ = ["block_mean", "line_frame_coords", "plane_arrays", "resample_line_frame", "strip",
-           "zeroed"]
+__all__ = ["bilinear", "block_mean", "gaussian_filter", "gaussian_filter1d",
+           "line_frame_coords", "plane_arrays", "resample_line_frame", "strip", "zeroed"]
+
+_REMAP_COLS = 4096          # cv2.remap's maps are at most 32767 × 32767: points in rows of this
+
+
+def _gaussian_kernel(sigma: float, order: int, truncate: float = 4.0) -> np.ndarray:
+    """``scipy.ndimage``'s 1-D Gaussian kernel (or its first derivative), radius
+    ``round(truncate·σ)``, reversed for a correlation (as ``gaussian_filter1d`` applies
+    it)."""
+    radius = int(truncate * float(sigma) + 0.5)
+    x = np.arange(-radius, radius + 1, dtype=float)
+    phi = np.exp(-0.5 / (sigma * sigma) * x * x)
+    phi /= phi.sum()
+    if order == 0:
+        return phi
+    if order == 1:
+        return x / (sigma * sigma) * phi
+    raise ValueError(f"order must be 0 or 1, not {order}")
+
+
+def gaussian_filter1d(x, sigma: float, *, order: int = 0) -> np.ndarray:
+    """``scipy.ndimage.gaussian_filter1d(x, sigma, order=order)`` of a 1-D array (mode
+    "reflect": the edge sample repeated), in float64, without importing scipy.ndimage.
+
+    Examples
+    --------
+    >>> gaussian_filter1d(np.arange(6.0), 1.0, order=1).round(3).tolist()
+    [0.364, 0.849, 0.984, 0.984, 0.849, 0.364]
+    """
+    x = np.asarray(x, dtype=float)
+    k = _gaussian_kernel(sigma, order)
+    r = k.size // 2
+    if x.size == 0:
+        return x.copy()
+    xp = np.pad(x, r, mode="symmetric") if x.size > r else _reflect_pad(x, r)
+    return np.correlate(xp, k, mode="valid")
+
+
+def _reflect_pad(x: np.ndarray, r: int) -> np.ndarray:
+    """``x`` padded by r samples each side, "reflect" repeated as often as needed."""
+    period = np.r_[x, x[::-1]]
+    idx = np.arange(-r, x.size + r) % period.size
+    return period[idx]
+
+
+def gaussian_filter(a: np.ndarray, sigma: float) -> np.ndarray:
+    """``scipy.ndimage.gaussian_filter(a, sigma)`` of a 2-D float array (mode "reflect",
+    truncate 4), by ``cv2.sepFilter2D`` in float64; the result in ``a``'s float type."""
+    k = _gaussian_kernel(sigma, 0)
+    r = k.size // 2
+    a = np.asarray(a)
+    dtype = a.dtype if a.dtype in (np.float32, np.float64) else np.float64
+    if min(a.shape) <= r:             # cv2's reflection needs a border inside the array
+        out = np.apply_along_axis(gaussian_filter1d, 0, a, sigma)
+        return np.apply_along_axis(gaussian_filter1d, 1, out, sigma).astype(dtype)
+    out = cv2.sepFilter2D(a.astype(float), cv2.CV_64F, k, k, borderType=cv2.BORDER_REFLECT)
+    return out.astype(dtype, copy=False)
+
+
+def bilinear(a: np.ndarray, i, j) -> np.ndarray:
+    """Bilinear values of the 2-D float32 array ``a`` at fractional (row ``i``, column
+    ``j``), any shape; positions outside are clamped to the border (``ndimage``'s
+    ``map_coordinates(order=1, mode="nearest")``).
+
+    By ``cv2.remap``: a tenth of ``map_coordinates``' CPU; the positions are float32, so
+    they are rounded to ~1e-4 px on a 2000-px plane (the values differ by that times the
+    local gradient).
+
+    Examples
+    --------
+    >>> a = np.arange(12, dtype=np.float32).reshape(3, 4)
+    >>> bilinear(a, np.array([0.5, 2.0]), np.array([1.25, 9.0])).tolist()
+    [3.25, 11.0]
+    """
+    i, j = np.asarray(i, dtype=float), np.asarray(j, dtype=float)
+    shape = np.broadcast_shapes(i.shape, j.shape)
+    n = int(np.prod(shape))
+    if n == 0:
+        return np.zeros(shape, dtype=np.float32)
+    rows = -(-n // _REMAP_COLS)
+    pad = rows * _REMAP_COLS - n
+    h, w = a.shape
+
+    def grid(v, hi):
+        g = np.empty(rows * _REMAP_COLS, dtype=np.float32)
+        np.clip(np.broadcast_to(v, shape).ravel(), 0.0, hi, out=g[:n], casting="unsafe")
+        g[n:] = 0.0
+        return g.reshape(rows, _REMAP_COLS)
+
+    out = cv2.remap(np.ascontiguousarray(a, dtype=np.float32), grid(j, w - 1), grid(i, h - 1),
+                    cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return out.ravel()[: n if pad else None].reshape(shape)
 
 
 def plane_arrays(plane) -> tuple[np.ndarray, np.ndarray]:
@@ -79,28 +170,12 @@ def resample_line_frame(data_f: np.ndarray, ok_f, plane, ox, oy, roll, ss, tt) -
     i = (y - plane.y0_px) / plane.step_px
     h, w = data_f.shape
     out_of = (i < 0) | (i > h - 1) | (j < 0) | (j > w - 1)
-    v = ndimage.map_coordinates(data_f, [i, j], order=1, mode="nearest")
+    v = bilinear(data_f, i, j)
     if ok_f is not None:
-        # the validity interpolated only where a neighbour may be invalid (elsewhere it is 1)
-        maybe = _maybe_invalid(ok_f, i, j)
-        m = ndimage.map_coordinates(ok_f, [i[maybe], j[maybe]], order=1, mode="nearest")
-        out_of[maybe] |= m < 0.999
+        # the validity interpolated as the data (cheaper than finding where it may be < 1)
+        out_of |= bilinear(ok_f, i, j) < 0.999
     v[out_of] = np.nan
     return v
-
-
-def _maybe_invalid(ok_f: np.ndarray, i: np.ndarray, j: np.ndarray) -> np.ndarray:
-    """Where not all four pixels around (i, j) (plane indices) have validity 1: the cells
-    of the bilinear interpolation, clipped to the plane, over the points' rows only."""
-    h, w = ok_f.shape
-    if h < 2 or w < 2:
-        return np.ones(i.shape, dtype=bool)
-    i0 = np.clip(np.floor(i), 0, h - 2).astype(np.intp)
-    j0 = np.clip(np.floor(j), 0, w - 2).astype(np.intp)
-    lo, hi = int(i0.min(initial=0)), int(i0.max(initial=0)) + 2
-    good = ok_f[lo:hi] >= 1.0
-    cell = good[:-1, :-1] & good[1:, :-1] & good[:-1, 1:] & good[1:, 1:]
-    return ~cell[i0 - lo, j0]
 
 
 def strip(data_f: np.ndarray, ok_f: np.ndarray, plane, ox, oy, roll, s, t):

@@ -21,11 +21,11 @@ import itertools
 import warnings
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
-from scipy import ndimage
 
 from measure.errors import TapeNotFound
-from measure.mapping.planes import strip
+from measure.mapping.planes import gaussian_filter1d, strip
 
 __all__ = ["LineBounds", "MidLine", "band_chunks", "band_edges", "coarse_line", "fit_midline",
            "line_range", "log_image", "refine_line", "strip_energy"]
@@ -54,7 +54,10 @@ def coarse_line(small: np.ndarray, valid_s: np.ndarray, cx: float, cy: float,
     """
     lg = np.nan_to_num(small, nan=0.0)
     gy, gx = np.gradient(lg)
-    bad = ~ndimage.binary_erosion(valid_s, iterations=2, border_value=0)
+    # binary erosion by the 3×3 cross, twice, outside the image counted invalid
+    cross = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
+    bad = cv2.erode(valid_s.astype(np.uint8), cross, iterations=2,
+                    borderType=cv2.BORDER_CONSTANT, borderValue=0) == 0
     gx[bad] = 0
     gy[bad] = 0
     mag = np.hypot(gx, gy)
@@ -75,7 +78,7 @@ def coarse_line(small: np.ndarray, valid_s: np.ndarray, cx: float, cy: float,
         ib = np.round(t + search_halfwidth).astype(int)
         ok = (ib >= 0) & (ib < nb)
         hist = np.bincount(ib[ok], weights=wgt[ok], minlength=nb)
-        hist = ndimage.gaussian_filter1d(hist, 0.7)
+        hist = gaussian_filter1d(hist, 0.7)
         k = int(np.argmax(hist))
         base = np.median(hist)
         return float(hist[k] - base), k - search_halfwidth, hist, base
@@ -231,15 +234,12 @@ def band_chunks(e, t, sm, tc0, hh):
     band centre t, half-width and peak height (chunks whose band is not found, or is not
     0.4 … 2.5 × the whole strip's half-width ``hh``, are left out)."""
     edges = np.linspace(sm[0], sm[-1], _N_CHUNKS + 1)
+    means = _chunk_means(e, np.searchsorted(sm, edges[:-1]), np.searchsorted(sm, edges[1:]))
     cs, ct, ch, cw = [], [], [], []
-    for a, b in itertools.pairwise(edges):
-        sel = (sm >= a) & (sm < b)
-        if sel.sum() < 4:
+    for k, (a, b) in enumerate(itertools.pairwise(edges)):
+        if means[k] is None:
             continue
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            p = np.nanmean(e[:, sel], axis=1)
-        r = band_edges(p, t, tc0)
+        r = band_edges(means[k], t, tc0)
         if r is None:
             continue
         lo_, hi_, pk = r
@@ -251,6 +251,19 @@ def band_chunks(e, t, sm, tc0, hh):
         ch.append(hw)
         cw.append(pk)
     return tuple(map(np.asarray, (cs, ct, ch, cw)))
+
+
+def _chunk_means(e, lo, hi):
+    """The NaN-ignoring mean over the columns [lo_k, hi_k) of ``e`` for each chunk k (the
+    chunks adjacent and in order), as a list of (rows,) arrays; None for a chunk of fewer
+    than 4 columns. One pass of sums over all chunks (``np.add.reduceat``)."""
+    fin = np.isfinite(e)
+    idx = np.r_[lo, hi[-1]]
+    with np.errstate(invalid="ignore"):
+        tot = np.add.reduceat(np.where(fin, e, 0.0), idx, axis=1)
+        cnt = np.add.reduceat(fin.astype(np.int32), idx, axis=1)
+        mean = tot / cnt
+    return [mean[:, k] if hi[k] - lo[k] >= 4 else None for k in range(lo.size)]
 
 
 def fit_midline(cs, ct, cw, step):

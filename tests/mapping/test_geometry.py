@@ -174,8 +174,9 @@ def test_line_range_inside_frame_and_circle():
 
 
 def test_resample_line_frame_masks_what_the_interpolated_validity_masks():
-    """The validity is interpolated only near invalid pixels: the same NaNs as interpolating
-    it everywhere (m < 0.999), including points on the last row and column and outside."""
+    """Bilinear values (by cv2.remap, to float32 positions) as scipy's map_coordinates gives
+    them, NaN where the interpolated validity is below 0.999, including points on the last
+    row and column and outside."""
     from scipy import ndimage
 
     from measure.mapping.planes import resample_line_frame
@@ -196,5 +197,6 @@ def test_resample_line_frame_masks_what_the_interpolated_validity_masks():
     bad = (ndimage.map_coordinates(ok_f, [i, j], order=1, mode="nearest") < 0.999) | \
         (i < 0) | (i > 59) | (j < 0) | (j > 79)
     want[bad] = np.nan
-    np.testing.assert_array_equal(got, want)
+    np.testing.assert_array_equal(np.isnan(got), np.isnan(want))
+    np.testing.assert_allclose(got, want, rtol=0, atol=2e-5)
     assert 0 < np.isnan(got).sum() < got.size
