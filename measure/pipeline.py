@@ -266,23 +266,27 @@ def _fit_tape(ctx, session, curve) -> MappingOutcome:
         geos.append(geo)
         greens.append(green)
 
-    def edges_of(job):
+    def green_of(j):
+        return edg.trace_edges(greens[j], geos[j], image=imgs[j].file, channel="green",
+                               **eopts)
+
+    def colour_of(job):
         j, ch = job
-        im = imgs[j]
-        try:
-            plane = (greens[j] if ch == "green"
-                     else _linear_plane(im, ch, curve, per_second=False))
-            return edg.find_edges(plane, geos[j], image=im.file, channel=ch, **eopts)
+        try:   # seeded by green's windows and fits: the same tape, shifted a fraction of a px
+            return edg.find_edges(_linear_plane(imgs[j], ch, curve, per_second=False),
+                                  geos[j], image=imgs[j].file, channel=ch,
+                                  like=seeds[j], **eopts)
         except MeasureError:
-            if ch == "green":
-                raise
             return None
 
-    # the edge fits of every image and channel are independent: two threads (the numpy
-    # and ndimage work in them runs without the GIL)
-    jobs = [(j, ch) for ch in channels for j in range(len(imgs))]
+    # the edge fits of every image are independent: two threads (their numpy work runs
+    # without the GIL); each picture's colour channels start from its green fit
     with ThreadPoolExecutor(max_workers=min(2, os.cpu_count() or 1)) as pool:
-        found = dict(zip(jobs, pool.map(edges_of, jobs), strict=True))
+        greens_found = list(pool.map(green_of, range(len(imgs))))
+        seeds = [sd for _es, sd in greens_found]
+        jobs = [(j, ch) for ch in channels[1:] for j in range(len(imgs))]
+        found = dict(zip(jobs, pool.map(colour_of, jobs), strict=True))
+    found.update({(j, "green"): es for j, (es, _sd) in enumerate(greens_found)})
     sets = {ch: [found[j, ch] for j in range(len(imgs))] for ch in channels}
     extents = [picture_extent(geo, es) for geo, es in zip(geos, sets["green"], strict=True)]
     p = session.protocol
