@@ -225,7 +225,8 @@ def _model_band(theta_rad, f_samples, alpha_samples, pitch_mm, *, n: int = 300):
     rng = np.random.default_rng(1)
     k = min(n, len(f_samples))
     pick = rng.choice(len(f_samples), k, replace=False)
-    rr = np.stack([radius(theta_rad, f_samples[i] / pitch_mm, alpha_samples[i]) for i in pick])
+    rr = radius(np.asarray(theta_rad)[None, :], np.asarray(f_samples)[pick, None] / pitch_mm,
+                np.asarray(alpha_samples)[pick, None])  # shape (k, n θ)
     return np.quantile(rr, [0.025, 0.5, 0.975], axis=0)
 
 
@@ -341,7 +342,7 @@ def departure_figure(edges, *, f_mm: float, alpha: float, pixel_pitch_mm: float,
         rng = np.random.default_rng(2)
         fs, al = np.asarray(f_samples), np.asarray(alpha_samples)
         pick = rng.choice(len(fs), min(300, len(fs)), replace=False)
-        d = np.stack([100 * (radius(grid, 1.0, al[i]) - grid) / grid for i in pick])
+        d = 100 * (radius(grid[None, :], 1.0, al[pick, None]) - grid) / grid  # (k, n θ)
         lo, hi = np.quantile(d, [0.025, 0.975], axis=0)
         ax.fill_between(grid_deg, lo, hi, color=_ACCENT, alpha=0.18, label="model, 95 % band")
     ax.plot(grid_deg, 100 * (radius(grid, 1.0, alpha) - grid) / grid, color=_ACCENT,
@@ -381,8 +382,11 @@ def _density_levels(h, levels=_CORNER_LEVELS):
 def _padded_hist2d(x, y, rng_x, rng_y, bins: int = _CORNER_BINS):
     """The 2-D histogram on bin centres, padded by two bins of its edge values (so the
     contours close at the plot's edges); returns (xc, yc, H.T) and the raw H."""
-    h, ex, ey = np.histogram2d(x, y, bins=[np.linspace(*rng_x, bins + 1),
-                                           np.linspace(*rng_y, bins + 1)])
+    ex, ey = np.linspace(*rng_x, bins + 1), np.linspace(*rng_y, bins + 1)
+    ix = np.clip(((x - ex[0]) / (ex[-1] - ex[0]) * bins).astype(np.int64), 0, bins - 1)
+    iy = np.clip(((y - ey[0]) / (ey[-1] - ey[0]) * bins).astype(np.int64), 0, bins - 1)
+    # (np.histogram2d's bins, without its generic search: the range holds every sample)
+    h = np.bincount(ix * bins + iy, minlength=bins * bins).reshape(bins, bins).astype(float)
     h2 = np.pad(h, 1, mode="edge")
     h2 = np.pad(h2, 1, mode="constant", constant_values=h.min())
 
@@ -412,7 +416,7 @@ def _corner_pair(ax, x, y, rng_x, rng_y) -> None:
 
 def _corner_marginal(ax, x, rng, name: str) -> None:
     """The histogram of one parameter, its 16/50/84 % quantiles, and "median ± half"."""
-    n, edges = np.histogram(x, bins=np.linspace(*rng, _CORNER_BINS + 1))
+    n, edges = np.histogram(x, bins=_CORNER_BINS, range=rng)
     ax.stairs(n, edges, color=_ACCENT, lw=1.0)
     q16, q50, q84 = np.quantile(x, [0.16, 0.5, 0.84])
     ax.vlines([q16, q50, q84], color=_ACCENT, ls="--", lw=1.0)

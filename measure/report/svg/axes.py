@@ -55,6 +55,7 @@ class Axes:
     ylabel: tuple | None = None
     legend_spec: dict | None = None
     _marks: list = field(default_factory=list)
+    _layers: list = field(default_factory=list)  # raster masks' ids
     _legend: list = field(default_factory=list)
 
     # ------------------------------------------------------------------ coordinates
@@ -135,6 +136,10 @@ class Axes:
                      f'stroke-width="{M.fmt(mew * PT)}"')
 
         def draw(ax):
+            if marker == "." and x.size > _RASTER_POINTS:  # a cloud: one PNG layer
+                img = M.raster_points(ax.px(x) - ax.box[0], ax.py(y) - ax.box[1],
+                                      size_px=ax.box[2:], alpha=alpha, r_px=r + mew * PT / 2)
+                return _layer(ax, img, color)
             d = M.marker_d(ax.px(x), ax.py(y), marker, r)
             return f'<path class="markers" d="{d}" {style}{op}/>' if d else ""
 
@@ -259,15 +264,12 @@ class Axes:
         """Many polylines (each (N, 2) in data units) drawn as one antialiased PNG layer
         over the panel (a trace plot's walkers: far fewer bytes than vector paths)."""
         lines = [np.asarray(ln, float) for ln in lines]
-        rgb = tuple(int(color.lstrip("#")[i:i + 2], 16) for i in (0, 2, 4))
 
         def draw(ax):
             x0, y0, w, h = ax.box
             px = [np.column_stack([ax.px(ln[:, 0]) - x0, ax.py(ln[:, 1]) - y0]) for ln in lines]
-            img = M.raster_lines(px, size_px=(w, h), rgb=rgb, alpha=alpha, lw_px=lw * PT)
-            return (f'<image x="{M.fmt(x0)}" y="{M.fmt(y0)}" width="{M.fmt(w)}" '
-                    f'height="{M.fmt(h)}" preserveAspectRatio="none" '
-                    f'href="{M.png_data_uri(img)}"/>')
+            img = M.raster_lines(px, size_px=(w, h), alpha=alpha, lw_px=lw * PT)
+            return _layer(ax, img, color)
 
         allv = np.concatenate(lines) if lines else np.zeros((0, 2))
         self._add("line", draw, allv[:, 0], allv[:, 1])
@@ -300,6 +302,22 @@ class Axes:
                framealpha: float = 0.9) -> None:
         """A legend of the labelled marks ("upper/lower left/right", "best")."""
         self.legend_spec = {"loc": loc, "ncols": ncols, "frame": frame, "alpha": framealpha}
+
+
+#: dots ("." markers) beyond which a cloud is drawn as one raster layer
+_RASTER_POINTS = 2000
+
+
+def _layer(ax: Axes, alpha: np.ndarray, color: str) -> str:
+    """One colour over the panel's box through a coverage raster (uint8 (H, W), 255
+    opaque): a gray PNG as a luminance mask, a quarter of an RGBA PNG's pixels to encode."""
+    x0, y0, w, h = ax.box
+    mid = f"{ax.clip_id}m{len(ax._layers)}"
+    ax._layers.append(mid)
+    box = f'x="{M.fmt(x0)}" y="{M.fmt(y0)}" width="{M.fmt(w)}" height="{M.fmt(h)}"'
+    return (f'<mask id="{mid}" maskUnits="userSpaceOnUse" {box}><image {box} '
+            f'preserveAspectRatio="none" href="{M.png_data_uri(alpha, level=1)}"/></mask>'
+            f'<rect {box} fill="{color}" mask="url(#{mid})"/>')
 
 
 def _stretches(ok: np.ndarray) -> list[tuple[int, int]]:

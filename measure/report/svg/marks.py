@@ -20,11 +20,16 @@ def fmt(v: float) -> str:
     return "0" if s in ("-0.0", "0.0") else (s[:-2] if s.endswith(".0") else s)
 
 
+def _fill(template: str, *cols) -> str:
+    """``template`` (with k "%.1f" fields) repeated once per row of the k columns, filled
+    in one C-level format operation."""
+    a = np.column_stack([np.round(np.asarray(c, float), 1) + 0.0 for c in cols])  # no "-0.0"
+    return (template * len(a)) % tuple(a.ravel().tolist()) if len(a) else ""
+
+
 def _pairs(x: np.ndarray, y: np.ndarray) -> str:
-    """"x,y x,y ..." of finite points, tenths of a pixel."""
-    xs = np.char.mod("%.1f", np.round(x, 1))
-    ys = np.char.mod("%.1f", np.round(y, 1))
-    return " ".join(np.char.add(np.char.add(xs, ","), ys).tolist())
+    """"x,y x,y ..." of points, tenths of a pixel."""
+    return _fill("%.1f,%.1f ", x, y)[:-1]
 
 
 def runs(x: np.ndarray, y: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -82,13 +87,7 @@ def segments_d(x0, y0, x1, y1) -> str:
     """Path data of separate straight segments (error bars, tick marks, grid lines)."""
     a = np.column_stack([x0, y0, x1, y1]).astype(float)
     a = a[np.all(np.isfinite(a), axis=1)]
-    if not a.size:
-        return ""
-    m = np.char.add("M", np.char.add(np.char.add(np.char.mod("%.1f", a[:, 0].round(1)), ","),
-                                     np.char.mod("%.1f", a[:, 1].round(1))))
-    ln = np.char.add("L", np.char.add(np.char.add(np.char.mod("%.1f", a[:, 2].round(1)), ","),
-                                      np.char.mod("%.1f", a[:, 3].round(1))))
-    return "".join(np.char.add(m, ln).tolist())
+    return _fill("M%.1f,%.1fL%.1f,%.1f", *a.T) if a.size else ""
 
 
 def unique_points(x: np.ndarray, y: np.ndarray, *, grid_px: float = 0.5):
@@ -113,20 +112,13 @@ def marker_d(x: np.ndarray, y: np.ndarray, shape: str, r: float) -> str:
         return ""
     r1, d1 = fmt(r), fmt(2 * r)
     if shape in ("o", "."):
-        tail = f"a{r1},{r1} 0 1,0 {d1},0a{r1},{r1} 0 1,0 -{d1},0"
-        starts = _pairs(x - r, y).split(" ")
-        return "".join("M" + s + tail for s in starts)
+        return _fill(f"M%.1f,%.1fa{r1},{r1} 0 1,0 {d1},0a{r1},{r1} 0 1,0 -{d1},0", x - r, y)
     if shape == "s":
-        starts = _pairs(x - r, y - r).split(" ")
-        return "".join("M" + s + f"h{d1}v{d1}h-{d1}Z" for s in starts)
+        return _fill(f"M%.1f,%.1fh{d1}v{d1}h-{d1}Z", x - r, y - r)
     if shape == "x":
-        a = _pairs(x - r, y - r).split(" ")
-        b = _pairs(x - r, y + r).split(" ")
-        return "".join(f"M{p}l{d1},{d1}M{q}l{d1},-{d1}" for p, q in zip(a, b, strict=True))
+        return _fill(f"M%.1f,%.1fl{d1},{d1}M%.1f,%.1fl{d1},-{d1}", x - r, y - r, x - r, y + r)
     if shape == "+":
-        a = _pairs(x - r, y).split(" ")
-        b = _pairs(x, y - r).split(" ")
-        return "".join(f"M{p}h{d1}M{q}v{d1}" for p, q in zip(a, b, strict=True))
+        return _fill(f"M%.1f,%.1fh{d1}M%.1f,%.1fv{d1}", x - r, y, x, y - r)
     raise ValueError(f"unknown marker {shape!r} (o . s x +)")
 
 
@@ -183,40 +175,69 @@ def to_uint8(data) -> np.ndarray:
     return np.round(a.astype(float) / np.iinfo(a.dtype).max * 255).astype(np.uint8)
 
 
-def png_data_uri(rgb: np.ndarray) -> str:
-    """An RGB (H, W, 3), RGBA (H, W, 4) or gray (H, W) uint8 array as a PNG data: URI."""
+def png_data_uri(rgb: np.ndarray, *, level: int = 6) -> str:
+    """An RGB (H, W, 3), RGBA (H, W, 4) or gray (H, W) uint8 array as a PNG data: URI
+    (zlib ``level`` 0–9: 1 is several times faster, a little larger)."""
     import cv2
 
     a = np.ascontiguousarray(rgb)
     if a.ndim == 3:
         a = a[..., [2, 1, 0, 3][:a.shape[2]]] if a.shape[2] in (3, 4) else a
-    ok, buf = cv2.imencode(".png", np.ascontiguousarray(a), [cv2.IMWRITE_PNG_COMPRESSION, 6])
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(a), [cv2.IMWRITE_PNG_COMPRESSION, level])
     if not ok:
         raise ValueError(f"a {a.shape} image could not be encoded as PNG")
     return "data:image/png;base64," + base64.b64encode(buf.tobytes()).decode("ascii")
 
 
-def raster_lines(lines, *, size_px: tuple[int, int], rgb: tuple[int, int, int],
-                 alpha: float, lw_px: float, scale: int = 2) -> np.ndarray:
+def raster_lines(lines, *, size_px: tuple[int, int], alpha: float, lw_px: float,
+                 scale: float = 1.25) -> np.ndarray:
     """Many polylines (each (N, 2) in px of a box ``size_px`` = (w, h)) drawn
-    antialiased into an RGBA uint8 image ``scale`` times finer, each with opacity
-    ``alpha`` (where they overlap, they darken as stacked strokes do)."""
+    antialiased into a coverage image (uint8 (H, W), 255 opaque) ``scale`` times finer,
+    each with opacity ``alpha`` (where they overlap, they darken as stacked strokes do)."""
     import cv2
 
     w, h = int(np.ceil(size_px[0] * scale)), int(np.ceil(size_px[1] * scale))
-    keep = np.ones((h, w), np.float32)
-    buf = np.zeros((h, w), np.uint8)
+    acc = np.zeros((h, w), np.uint16)  # summed coverage, 255 per stroke
+    buf = np.empty((h, w), np.uint8)
     th = max(1, round(lw_px * scale))
     for ln in lines:
         ln = np.asarray(ln, float)
         ln = ln[np.all(np.isfinite(ln), axis=1)]
         if len(ln) < 2:
             continue
-        buf[:] = 0
         pts = np.round(ln * scale * 16).astype(np.int32).reshape(-1, 1, 2)
-        cv2.polylines(buf, [pts], False, 255, th, cv2.LINE_AA, shift=4)
-        keep *= 1 - (alpha / 255.0) * buf
-    out = np.empty((h, w, 4), np.uint8)
-    out[..., :3] = rgb
-    out[..., 3] = np.round((1 - keep) * 255).astype(np.uint8)
+        lo = max(int(pts[:, 0, 1].min()) // 16 - th - 1, 0)
+        hi = min(int(pts[:, 0, 1].max()) // 16 + th + 2, h)
+        if hi <= lo:
+            continue
+        band = buf[lo:hi]
+        band.fill(0)
+        pts[:, 0, 1] -= lo * 16
+        cv2.polylines(band, [pts], False, 255, th, cv2.LINE_AA, shift=4)
+        np.add(acc[lo:hi], band, out=acc[lo:hi])
+    # n strokes of opacity a over one pixel leave (1 − a)^n of the background
+    # a stroke thinner than the drawn pixel counts for its share of it
+    share = min(1.0, lw_px * scale / th)
+    keep = np.power(np.float32(1 - alpha), acc.astype(np.float32) * np.float32(share / 255))
+    out = np.round((1 - keep) * 255).astype(np.uint8)
     return out
+
+
+def raster_points(x: np.ndarray, y: np.ndarray, *, size_px: tuple[float, float],
+                  alpha: float, r_px: float, scale: float = 1.25) -> np.ndarray:
+    """Many round dots (centres in px of a box ``size_px`` = (w, h), radius ``r_px``)
+    as a coverage image (uint8 (H, W), 255 opaque) ``scale`` times finer: the centres
+    counted per pixel, spread by a disc, each dot of opacity ``alpha`` (stacked dots
+    darken)."""
+    import cv2
+
+    w, h = int(np.ceil(size_px[0] * scale)), int(np.ceil(size_px[1] * scale))
+    j, i = np.round(x * scale - 0.5).astype(np.int64), np.round(y * scale - 0.5).astype(np.int64)
+    ok = (i >= 0) & (i < h) & (j >= 0) & (j < w)
+    count = np.bincount(i[ok] * w + j[ok], minlength=h * w).reshape(h, w).astype(np.float32)
+    rr = max(r_px * scale, 0.5)
+    k = int(np.ceil(rr + 1))
+    yy, xx = np.mgrid[-k:k + 1, -k:k + 1]
+    disc = np.clip(rr + 0.5 - np.hypot(xx, yy), 0, 1).astype(np.float32)  # antialiased edge
+    cover = cv2.filter2D(count, -1, disc, borderType=cv2.BORDER_CONSTANT)
+    return np.round((1 - np.power(np.float32(1 - alpha), cover)) * 255).astype(np.uint8)
