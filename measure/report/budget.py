@@ -98,11 +98,29 @@ def budget_section(results: Mapping[str, Any]) -> str:
         table = ("<div class=\"scroll\"><table class=\"grid\"><thead><tr>"
                  + "".join(f"<th scope=\"col\">{_e(h)}</th>" for h in head)
                  + f"</tr></thead><tbody>{cells}</tbody></table></div>")
-    notes = "".join(f"<p class=\"note\">{_e(w)}</p>" for w in budget_warnings(results))
+    notes = "".join(f"<p class=\"note\">{_e(w)}</p>"
+                    for w in [*budget_warnings(results), *_walk_note(mb)])
     return (f"<section id=\"budget\"><h2>Error budget of the rig</h2>{table}{notes}"
             "<p class=\"note\">Effects are the part of the posterior spread each source "
             "explains (tilt: the shift a tilt of its 1σ would cause; it is second order "
             "and not sampled).</p></section>")
+
+
+def _walk_note(mb: Mapping[str, Any]) -> list[str]:
+    """What was decided about the pupil's walk with field angle, with the evidence."""
+    sel = mb.get("pupil_walk_selected")
+    if not isinstance(sel, Mapping) or not sel.get("considered"):
+        return []
+    w = mb.get("pupil_walk_mm") if sel.get("kept") else None
+    lnb = sel.get("log_bayes_factor_typeb", float("nan"))
+    head = (f"The pupil's walk with field angle (offset d + w·(1 − cos θ)) is kept: "
+            f"w = {w['value']:.2f} mm, 95 % [{w['ci95'][0]:.2f}, {w['ci95'][1]:.2f}]"
+            if isinstance(w, Mapping) else
+            "The pupil's walk with field angle (offset d + w·(1 − cos θ)) is not kept")
+    return [f"{head}: ln B = {lnb:.1f} for it (Laplace evidence of the edges, its "
+            f"{sel.get('systematic_mm', 0):g} mm Type-B term included; the estimate "
+            f"{sel.get('walk_mm', 0):.2f} ± {sel.get('walk_sd_mm', 0):.2f} mm, prior sd "
+            f"{sel.get('prior_sd_mm', 0):g} mm)."]
 
 
 def budget_warnings(results: Mapping[str, Any]) -> list[str]:

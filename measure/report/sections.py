@@ -253,6 +253,22 @@ def _board_radius(page: _Page, t, bi: BoardInputs, ours: str) -> str | None:
     return page.fig("board radius", "board_radius_figure", r_px, res)
 
 
+def _pupil_rows(mb: Mapping) -> list[tuple[str, str]]:
+    """The entrance pupil where it was measured: its offset and, where the walk was
+    considered, the walk with its interval or why it was not kept (issue 18)."""
+    d, sel = mb.get("pupil_offset_mm"), mb.get("pupil_walk_selected")
+    rows = []
+    if isinstance(d, Mapping) and d.get("ci95") and d["ci95"][1] > d["ci95"][0]:
+        rows.append(("Entrance pupil ahead of the table's centre d", _est(d, unit=" mm")))
+    if isinstance(sel, Mapping) and sel.get("considered"):
+        lnb = sel.get("log_bayes_factor_typeb")
+        txt = (_est(mb.get("pupil_walk_mm"), unit=" mm") + " (kept" if sel.get("kept")
+               else "not kept (the edges do not support it")
+        rows.append(("Pupil walk w: d + w·(1 − cos θ)",
+                     txt + (f"; ln B = {lnb:.1f})" if lnb is not None else ")")))
+    return rows
+
+
 def _mapping_numbers(mb: Mapping) -> str:
     """The mapping's numbers: f, α, c, the compression at 90°, the edges used."""
     rows = [("Focal length f", _est(mb.get("focal_length_mm"), unit=" mm")),
@@ -265,6 +281,7 @@ def _mapping_numbers(mb: Mapping) -> str:
                  if comp.get("square") is not None else "— (the edges used do not reach 90°)"))
     rows.append(("r′(90°)/r′(0)", _est(comp.get("derivative"), fixed=1, scale=100,
                                         unit=" %")))
+    rows += _pupil_rows(mb)
     if mb.get("edges_used") is not None:
         rows.append(("Edges used", _num(mb["edges_used"])))
     if mb.get("edge_residual_rms_px") is not None:
