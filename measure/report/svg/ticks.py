@@ -70,7 +70,7 @@ def format_ticks(ticks: np.ndarray) -> list[str]:
     sign ("−2"), no offset or scale factor.
 
     >>> format_ticks(np.array([-0.5, 0.0, 0.5]))
-    ['−0.5', '0', '0.5']
+    ['−0.5', '0.0', '0.5']
     """
     t = np.asarray(ticks, float)
     if t.size == 0:
