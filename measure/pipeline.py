@@ -574,12 +574,12 @@ class _Context:
         self.figure_memo = report.prefetch_figures(results, inputs, self.figure_pool)
 
     def warm_figures(self) -> None:
-        """Start the report's figure workers now, in the background (idempotent).
+        """Start the report's figure workers now, if any were asked for (idempotent).
 
-        Called when a stage has to compute: its result will change the report, and the
-        workers' start (forked, then importing matplotlib: ~0.5 s) overlaps the stage
-        instead of delaying the report. ``MEASURE_FIGURE_WORKERS=1`` draws the
-        figures in this process instead.
+        By default there are none: the figures (numpy → SVG, ~0.3 s CPU for a full
+        session) are drawn in this process when the report asks for them, cheaper than a
+        fork. ``MEASURE_FIGURE_WORKERS=N`` (N ≥ 2) forks N workers here, before the
+        stages' threads start, and the mapping's figures are drawn ahead in them.
         """
         if self.figure_pool is not None:
             return
@@ -597,11 +597,11 @@ class _Context:
         if pool is None:
             self.figure_pool = False
             return
-        from measure.report.pool import warm_worker  # (this process never imports matplotlib)
+        from measure.report.pool import warm_worker
 
         try:
             for _ in range(pool._max_workers):
-                pool.submit(warm_worker)  # starts the workers; they import matplotlib now
+                pool.submit(warm_worker)  # starts the workers; they import the figures now
         except (RuntimeError, AssertionError, OSError):  # cannot fork here: draw in turn
             pool.shutdown(wait=False, cancel_futures=True)
             self.figure_pool = False

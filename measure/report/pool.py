@@ -1,10 +1,11 @@
-"""Where the report's figures are drawn: in turn, or in a forked process pool.
+"""Where the report's figures are drawn: in this process, or in a process pool.
 
-Matplotlib holds the GIL, so a full report's figures (about a second of drawing) go to
-worker processes that are forked early and import matplotlib while the stages compute
-(:func:`warm_worker`). Figures are named by their function in
-:mod:`measure.report.figures`, so the main process imports matplotlib only when it has
-to draw a figure itself (no pool, or a broken one).
+The figures are SVG text written by :mod:`measure.report.svg` (numpy, no matplotlib):
+the nine of a full session cost about a quarter of a second of CPU in all, less than
+forking a worker and sending it the arrays. So by default they are drawn here, in turn,
+when the report asks for them (:func:`figure_pool` gives None). A pool of ``workers``
+processes can still be asked for (``figure_pool(2)``, ``MEASURE_FIGURE_WORKERS=2``): the
+page is the same. Figures are named by their function in :mod:`measure.report.figures`.
 """
 
 from __future__ import annotations
@@ -30,21 +31,9 @@ def draw(number: int, make, args, kwargs) -> str:
 
 
 def warm_worker() -> bool:
-    """Import matplotlib and the figures module in a pool worker (submit it once per
-    worker as soon as the pool exists).
-
-    The worker draws no 3-D axes, so matplotlib's optional 3-D toolkit (a sixth of its
-    import) is not imported here; a process that is not a pool worker keeps it.
-    """
-    import multiprocessing
-    import sys
-    import warnings
-
-    if multiprocessing.parent_process() is not None and "matplotlib" not in sys.modules:
-        sys.modules.setdefault("mpl_toolkits.mplot3d", None)  # → ImportError, caught there
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # ("Unable to import Axes3D")
-        from measure.report import figures
+    """Import the figures module in a pool worker (submit it once per worker as soon as
+    the pool exists)."""
+    from measure.report import figures
 
     return figures.ready()
 
@@ -52,10 +41,9 @@ def warm_worker() -> bool:
 class _Page:
     """Collects the sections and the problems met while drawing.
 
-    With an ``executor`` (a process pool), :meth:`fig` only submits the drawing and returns
-    a placeholder; :meth:`resolve` then waits and puts each SVG in its place. Matplotlib
-    is single-threaded, so the figures of a report (2–3 s for a full session) are drawn on
-    as many cores as the pool has.
+    Without an executor (the default) :meth:`fig` draws the figure at once. With one (a
+    process pool), :meth:`fig` only submits the drawing and returns a placeholder;
+    :meth:`resolve` then waits and puts each SVG in its place.
     """
 
     def __init__(self, executor=None, memo: dict | None = None, *, ahead: bool = False):
@@ -72,8 +60,7 @@ class _Page:
         """Draw one figure; a failure becomes a visible note instead of a lost report.
 
         ``make`` is the name of a function of :mod:`measure.report.figures` (or a
-        picklable callable); by name, this process never imports matplotlib when a pool
-        draws.
+        picklable callable, for a pool).
         """
         self._count += 1
         number = self._count
@@ -155,24 +142,25 @@ def _call_key(number: int, make, args, kwargs) -> tuple | None:
 
 
 def figure_pool(workers: int | None = None):
-    """A process pool for :func:`render_report`'s figures, or None on one core.
+    """A process pool of ``workers`` for :func:`render_report`'s figures, or None: draw
+    them in this process.
 
-    One worker by default: it imports matplotlib once, and the figures are drawn on the
-    core the stages leave (on two cores a second worker only took CPU from the fits and
-    paid the import twice). Workers are forked (not spawned: a spawned worker re-imports
-    the caller's main script, which breaks a script that calls :func:`measure.run`
-    without a ``__main__`` guard). The pipeline forks them before its stages' thread pools run.
+    None by default: a figure costs milliseconds (:mod:`measure.report.svg`), less than
+    a worker's fork, start and the pickled arrays (measured: the nine figures of a full
+    session 0.25–0.3 s CPU in all). Also None on one core, in a daemonic process (a
+    ``multiprocessing.Pool`` worker may not fork) or where fork is not available. Workers
+    are forked, not spawned: a spawned worker re-imports the caller's main script, which
+    breaks a script that calls :func:`measure.run` without a ``__main__`` guard.
     """
     import concurrent.futures
     import multiprocessing
     import os
 
-    if (os.cpu_count() or 1) < 2 and not workers:
-        return None  # one core: nothing runs beside the stages
-    n = workers or 1
+    if not workers or (os.cpu_count() or 1) < 2:
+        return None
     if multiprocessing.current_process().daemon:
-        return None  # (a daemonic process, e.g. a multiprocessing.Pool worker, may not fork)
+        return None
     if "fork" not in multiprocessing.get_all_start_methods():
         return None
     ctx = multiprocessing.get_context("fork")
-    return concurrent.futures.ProcessPoolExecutor(max_workers=n, mp_context=ctx)
+    return concurrent.futures.ProcessPoolExecutor(max_workers=workers, mp_context=ctx)
