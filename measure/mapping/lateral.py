@@ -24,7 +24,7 @@ from measure.mapping.summary import EDGE_COLUMNS, MappingPosterior
 from measure.model import radius
 from measure.results import estimate
 
-__all__ = ["add_lateral_color", "laplace_start", "lateral_color"]
+__all__ = ["add_lateral_color", "importance_draws", "laplace_start", "lateral_color"]
 
 
 def _geometry(st) -> Geometry:
@@ -83,8 +83,12 @@ def _channel_fit(post: MappingPosterior, sets, *, seed, n_steps, n_burn, max_ste
     x0 = np.array([a0, grid[int(np.argmax(lp))]])
     a_sd = max(float(np.diff(post.block["alpha"]["ci68"])[0]) / 2, 1e-4)
     x0, cov = laplace_start(problem, x0, np.diag([a_sd**2 * 4, 0.05]))
-    flat, tau, total, conv, _acc = run_sampler(problem, x0, cov, seed=seed, n_walkers=None,
-                                           n_burn=n_burn, n_steps=n_steps, max_steps=max_steps)
+    flat, _ess = importance_draws(problem, x0, cov, seed=seed)
+    tau, total, conv = 1.0, 0, True          # independent draws: no chain
+    if flat is None:                         # the Laplace proposal does not fit: a chain
+        flat, tau, total, conv, _acc = run_sampler(problem, x0, cov, seed=seed,
+                                                   n_walkers=None, n_burn=n_burn,
+                                                   n_steps=n_steps, max_steps=max_steps)
     rng = np.random.default_rng(seed + 7)
     f_px, sc = problem.draw_linear(flat, rng)
     pr, _ = problem.responsibilities(np.median(flat, axis=0))
@@ -92,6 +96,51 @@ def _channel_fit(post: MappingPosterior, sets, *, seed, n_steps, n_burn, max_ste
     return dict(f_mm=f_px * st["pixel_pitch_mm"], alpha=flat[:, 0], converged=conv, tau=tau,
                 n_steps=total, used=pr > 0.5, f_px_med=float(np.median(f_px)),
                 alpha_med=float(np.median(flat[:, 0])), sc_med=sc_med), rows
+
+
+IS_PROPOSALS = 2000         # draws from the Laplace proposal (effective ~1700 on s28: more
+                            # than the chain's 80 steps × 24 walkers / τ 1.3–1.6)
+IS_WIDEN = 1.25             # the proposal's scale over the Laplace covariance's
+IS_MIN_ESS = 0.5            # effective-sample fraction below which a chain samples instead
+IS_KEEP = 2000              # posterior draws kept (as the chain keeps at most)
+
+
+def importance_draws(problem: EdgeLikelihood, x0, cov, *, seed: int,
+                     n_proposals: int = IS_PROPOSALS, widen: float = IS_WIDEN,
+                     n_keep: int = IS_KEEP):
+    """Posterior draws by sampling–importance–resampling from the Laplace approximation.
+
+    ``n_proposals`` draws from a Gaussian at the mode ``x0`` with ``widen``² times the
+    Laplace covariance ``cov`` (the proposal the chain's independence moves use), weighted
+    by posterior over proposal density (one vectorised ``log_prob`` call), then ``n_keep``
+    of them by systematic resampling: draws of the posterior itself, not of its
+    approximation (self-normalised importance sampling). Where the weights are too uneven
+    (an effective sample under ``IS_MIN_ESS`` of the proposals: the posterior is not close
+    to Gaussian), returns None, and the caller samples with a chain.
+
+    Returns
+    -------
+    (draws (n_keep, P) or None, effective-sample fraction)
+    """
+    x0 = np.asarray(x0, float)
+    try:
+        chol = np.linalg.cholesky(np.asarray(cov, float)) * widen
+    except np.linalg.LinAlgError:
+        return None, 0.0
+    rng = np.random.default_rng(seed)
+    z = rng.standard_normal((n_proposals, x0.size))
+    x = x0 + z @ chol.T
+    log_w = problem.log_prob(x) + 0.5 * np.einsum("ij,ij->i", z, z)
+    log_w = np.where(np.isfinite(log_w), log_w, -np.inf)
+    if not np.isfinite(log_w.max(initial=-np.inf)):
+        return None, 0.0
+    w = np.exp(log_w - log_w.max())
+    ess = float(w.sum() ** 2 / np.sum(w * w)) / n_proposals
+    if ess < IS_MIN_ESS:
+        return None, ess
+    cdf = np.cumsum(w / w.sum())
+    picks = np.searchsorted(cdf, (rng.random() + np.arange(n_keep)) / n_keep)
+    return x[np.minimum(picks, n_proposals - 1)], ess
 
 
 def laplace_start(problem: EdgeLikelihood, x0, cov0, n_iter: int = 4):
