@@ -379,27 +379,13 @@ def solve_response(frames: dict, exposures_s: Sequence[float], *, bits: int,
         frames at one exposure, a frame out of order or mislabelled, codes that do not vary.
     """
     fit_fn = validate_method(method)
-    planes, chans, t_nom, names, zmax = check_inputs(frames, exposures_s, bits, names)
-    shifts = np.zeros((t_nom.size, 2), dtype=np.int64)
-    align_notes: list[str] = []
-    if align:
-        planes, shifts, align_notes = align_frames(planes, t_nom, bits=bits, names=names)
-    if channels is not None:
-        missing = [c for c in channels if c not in planes]
-        if missing:
-            raise ResponseError(f"bracket: no {missing[0]} channel (given: {', '.join(chans)})")
-        chans = [c for c in chans if c in channels]
+    planes, chans, t_nom, names, zmax, shifts, notes = _bracket_of(
+        frames, exposures_s, bits, names, channels, align)
     P = t_nom.size
-    notes: list[str] = list(align_notes)
-    if t_nom.max() / t_nom.min() < 1.05:
-        raise ResponseError(f"bracket: all {P} frames are at one exposure "
-                            f"({fmt_s(float(t_nom[0]))}); a response needs different times")
     order = np.argsort(t_nom, kind="stable")
     t_sorted = t_nom[order]
     n_sorted = [names[i] for i in order]
     ref = chans[0]
-    if ref != "green":
-        notes.append(f"no green channel: exposure times fixed on {ref}")
 
     # ---- the pixels, and the frames that cannot be used (reference channel)
     rng = np.random.default_rng(seed)
@@ -431,20 +417,49 @@ def solve_response(frames: dict, exposures_s: Sequence[float], *, bits: int,
     exposure, vrange, residuals, resid_rms = _channel_curves(
         fit_fn, fit_ref, s_ref, ref, times, lt_final,
         {c: sample_of(cand, c, pick, used, zmax) for c in chans[1:]}, zmax, notes)
+    return _in_given_order(order, notes, method=method, bits=int(bits),
+                           codes=np.arange(zmax + 1), exposure=exposure, valid_range=vrange,
+                           t_nom=t_nom, lt_final=lt_final, residual_rms=resid_rms,
+                           series=times.series, used=used, residuals=residuals, names=names,
+                           shifts=shifts)
 
-    # back to the order given
+
+def _bracket_of(frames, exposures_s, bits, names, channels, align):
+    """The checked bracket: (planes, channels with the reference first, nominal times,
+    names, top code, whole-pixel frame shifts, notes so far); the frames registered when
+    ``align`` and the camera moved."""
+    planes, chans, t_nom, names, zmax = check_inputs(frames, exposures_s, bits, names)
+    shifts = np.zeros((t_nom.size, 2), dtype=np.int64)
+    notes: list[str] = []
+    if align:
+        planes, shifts, notes = align_frames(planes, t_nom, bits=bits, names=names)
+        notes = list(notes)
+    if channels is not None:
+        missing = [c for c in channels if c not in planes]
+        if missing:
+            raise ResponseError(f"bracket: no {missing[0]} channel (given: {', '.join(chans)})")
+        chans = [c for c in chans if c in channels]
+    if t_nom.max() / t_nom.min() < 1.05:
+        raise ResponseError(f"bracket: all {t_nom.size} frames are at one exposure "
+                            f"({fmt_s(float(t_nom[0]))}); a response needs different times")
+    if chans[0] != "green":
+        notes.append(f"no green channel: exposure times fixed on {chans[0]}")
+    return planes, chans, t_nom, names, zmax, shifts, notes
+
+
+def _in_given_order(order, notes, *, t_nom, lt_final, used, shifts, names,
+                    **fields) -> ResponseCurve:
+    """The curve, its per-frame figures back in the order the frames were given."""
+    P = t_nom.size
     inv = np.empty(P, dtype=np.int64)
     inv[order] = np.arange(P)
     if not np.all(order == np.arange(P)) and not np.all(order == np.arange(P)[::-1]):
         notes.append("frames were not in order of exposure time; sorted by the times given")
-    return ResponseCurve(method=method, bits=int(bits), codes=np.arange(zmax + 1),
-                         exposure=exposure, valid_range=vrange,
-                         exposures_nominal_s=tuple(float(x) for x in t_nom),
+    return ResponseCurve(**fields, exposures_nominal_s=tuple(float(x) for x in t_nom),
                          exposures_refined_s=tuple(float(x) for x in np.exp(lt_final)[inv]),
-                         residual_rms=resid_rms, notes=tuple(notes),
+                         notes=tuple(notes),
                          exposures_standard_s=tuple(float(x) for x in standard_series_s(t_nom)),
-                         series=times.series, frames_used=tuple(bool(u) for u in used[inv]),
-                         residuals=residuals, names=tuple(names),
+                         frames_used=tuple(bool(u) for u in used[inv]), names=tuple(names),
                          frame_shifts_px=tuple((int(x), int(y)) for x, y in shifts))
 
 
