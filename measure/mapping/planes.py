@@ -139,24 +139,22 @@ def line_frame_coords(x_px, y_px, origin_x_px: float, origin_y_px: float, roll_r
 
 
 def block_mean(a: np.ndarray, q: int) -> np.ndarray:
-    """Block average by an integer factor, NaN-aware (NaN where a block has no valid pixel)."""
+    """Block average by an integer factor, NaN-aware (NaN where a block has no valid pixel).
+
+    By ``cv2.resize`` (INTER_AREA, an integer factor: each block's mean), float32: within
+    ~2e-7 of the mean in float64."""
     if q <= 1:
         return a
     h, w = (a.shape[0] // q) * q, (a.shape[1] // q) * q
-    ok = np.isfinite(a[:h, :w])
-    all_ok = bool(ok.all())
-    b = a[:h, :w] if all_ok else np.where(ok, a[:h, :w], 0)
-    # the q² strided sub-images summed in float64 (a few float32 terms: exact, so the same
-    # as a reduction over the reshaped blocks, several times faster)
-    num = np.zeros((h // q, w // q))
-    cnt = np.zeros((h // q, w // q)) if not all_ok else float(q * q)
-    for di in range(q):
-        for dj in range(q):
-            num += b[di::q, dj::q]
-            if not all_ok:
-                cnt += ok[di::q, dj::q]
+    part = np.asarray(a[:h, :w], dtype=np.float32)
+    size = (w // q, h // q)
+    ok = np.isfinite(part)
+    if ok.all():
+        return cv2.resize(part, size, interpolation=cv2.INTER_AREA)
+    num = cv2.resize(np.where(ok, part, np.float32(0)), size, interpolation=cv2.INTER_AREA)
+    cnt = cv2.resize(ok.astype(np.float32), size, interpolation=cv2.INTER_AREA)
     with np.errstate(invalid="ignore", divide="ignore"):
-        return (num / cnt).astype(np.float32)
+        return np.where(cnt > 0, num / np.maximum(cnt, 1e-30), np.float32(np.nan))
 
 
 def resample_line_frame(data_f: np.ndarray, ok_f, plane, ox, oy, roll, ss, tt) -> np.ndarray:
@@ -168,6 +166,11 @@ def resample_line_frame(data_f: np.ndarray, ok_f, plane, ox, oy, roll, ss, tt) -
     y = oy + sn * ss + c * tt
     j = (x - plane.x0_px) / plane.step_px
     i = (y - plane.y0_px) / plane.step_px
+    return _sample(data_f, ok_f, i, j)
+
+
+def _sample(data_f, ok_f, i, j):
+    """:func:`bilinear` of ``data_f`` at (i, j), NaN outside or where ``ok_f`` < 0.999."""
     h, w = data_f.shape
     out_of = (i < 0) | (i > h - 1) | (j < 0) | (j > w - 1)
     v = bilinear(data_f, i, j)
@@ -180,6 +183,13 @@ def resample_line_frame(data_f: np.ndarray, ok_f, plane, ox, oy, roll, ss, tt) -
 
 def strip(data_f: np.ndarray, ok_f: np.ndarray, plane, ox, oy, roll, s, t):
     """Resample the plane on the line frame: values shape (len(t), len(s)), NaN where any
-    interpolation neighbour is invalid. ``s, t`` in sensor px from origin (ox, oy)."""
-    ss, tt = np.meshgrid(s, t)
-    return resample_line_frame(data_f, ok_f, plane, ox, oy, roll, ss, tt)
+    interpolation neighbour is invalid. ``s, t`` in sensor px from origin (ox, oy).
+
+    The grid's plane indices as sums of a row and a column term (one full-size operation
+    each, not a meshgrid's several)."""
+    c, sn = np.cos(roll), np.sin(roll)
+    s, t = np.asarray(s, dtype=float), np.asarray(t, dtype=float)
+    st = float(plane.step_px)
+    j = ((ox - plane.x0_px + c * s) / st)[None, :] + (-sn * t / st)[:, None]
+    i = ((oy - plane.y0_px + sn * s) / st)[None, :] + (c * t / st)[:, None]
+    return _sample(data_f, ok_f, i, j)

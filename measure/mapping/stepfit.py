@@ -212,10 +212,10 @@ def fit_steps(p0, s, t, z, wt, sc, hw, foot, s_prev, s_next, free, n_iter=30, mu
 
     The edges are fitted in a few groups of similar window size (:func:`size_groups`), each
     padded only to its own largest window: on the bench frames a third of the padded pixels
-    of a single batch were padding. Within a group all edges step together for the first
-    three iterations; then an edge whose step has become tiny (|Δs0| < 1e-5 px,
-    |Δ log w| < 1e-4) is left where it is and only the others are evaluated. Positions
-    move by less than 1e-4 of their σ against one batch run to the end.
+    of a single batch were padding. Within a group all edges take the first step together;
+    then an edge whose step has become tiny (|Δs0| < 1e-5 px, |Δ log w| < 1e-4) is left
+    where it is and only the others are evaluated. Positions move by less than 1e-4 of
+    their σ against one batch run to the end.
     """
     mult = np.ones(p0.shape[0]) if mult is None else np.asarray(mult)
     free = list(free)
@@ -246,7 +246,7 @@ def _fit_group(p0, s, t, z, wt, sc, hw, foot, s_prev, s_next, free, n_iter, mult
     cost = np.einsum("en,en->e", res, res)
     done = np.zeros(n_e, dtype=bool)
     for it in range(n_iter):
-        act = np.arange(n_e) if it < 3 else np.flatnonzero(~done)
+        act = np.arange(n_e) if it < 1 else np.flatnonzero(~done)
         if act.size == 0:
             break
         full = act.size == n_e
@@ -269,7 +269,7 @@ def _fit_group(p0, s, t, z, wt, sc, hw, foot, s_prev, s_next, free, n_iter, mult
         mu[act] = np.clip(np.where(better, take(mu) * 0.3, take(mu) * 10.0), 1e-7, 1e7)
         tiny = (np.abs(dp[:, 0]) < 1e-5) & (np.abs(dp[:, 2]) < 1e-4)
         done[act] |= tiny & (better | (np.abs(rel) < 1e-9))
-        if it > 1 and done.all():
+        if done.all():
             break
     jw = jac[:, free] * wt[:, None]
     jtj = jw @ jw.transpose(0, 2, 1)

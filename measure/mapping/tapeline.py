@@ -33,6 +33,7 @@ __all__ = ["LineBounds", "MidLine", "band_chunks", "band_edges", "coarse_line", 
 MAX_ROLL_DEG = 12.0        # coarse search range for the tape line's roll (brief: up to ±10°)
 N_CHUNKS = 32              # chunks along the line for the mid-line refinement
 _MAX_ROLL_DEG = MAX_ROLL_DEG
+_TAN_40 = float(np.tan(np.radians(40.0)))    # > tan(12.5° + atan(1/2)): see coarse_line
 _N_CHUNKS = N_CHUNKS
 
 
@@ -63,6 +64,9 @@ def coarse_line(small: np.ndarray, valid_s: np.ndarray, cx: float, cy: float,
     mag = np.hypot(gx, gy)
     thr = np.percentile(mag[valid_s], 80) if valid_s.any() else 0
     sel = mag > max(thr, 1e-6)
+    # only gradients within 26.57° of the line (|g_t| < |g_s|/2) score at a roll; over the
+    # rolls tried (±12.5°) none beyond 40° of the x axis does: left out, the sums unchanged
+    sel &= np.abs(gy) < _TAN_40 * np.abs(gx)
     yy, xx = np.nonzero(sel)
     gxs, gys = gx[sel], gy[sel]
     dx, dy = xx - cx, yy - cy
@@ -108,6 +112,30 @@ def coarse_line(small: np.ndarray, valid_s: np.ndarray, cx: float, cy: float,
     return best[0], best[1], best[2], halfw
 
 
+def _median(x: np.ndarray) -> float:
+    """``np.median`` of a short 1-D array without NaN (the same value; a tenth of the
+    call's overhead)."""
+    n = x.size
+    if n == 0:
+        return float("nan")
+    h = n // 2
+    if n % 2:
+        return float(np.partition(x, h)[h])
+    part = np.partition(x, (h - 1, h))
+    return float((part[h - 1] + part[h]) / 2)
+
+
+def _percentile(x: np.ndarray, pct: float) -> float:
+    """``np.percentile(x, pct)`` (linear) of a 1-D array without NaN, by one partition."""
+    pos = (x.size - 1) * (pct / 100.0)             # numpy's virtual index ("linear")
+    lo = int(np.floor(pos))
+    hi = min(lo + 1, x.size - 1)
+    part = np.partition(x, (lo, hi))
+    a, b, frac = part[lo], part[hi], pos - lo
+    # numpy's lerp: from the nearer end
+    return float(b - (b - a) * (1 - frac) if frac >= 0.5 else a + (b - a) * frac)
+
+
 def band_edges(p: np.ndarray, t: np.ndarray, t_guess: float):
     """Half-level crossings of a band profile p(t) around the peak nearest ``t_guess``.
 
@@ -117,7 +145,7 @@ def band_edges(p: np.ndarray, t: np.ndarray, t_guess: float):
     if not np.isfinite(p).sum() > 5:
         return None
     q = np.nan_to_num(p, nan=0.0)
-    base = np.percentile(q, 10)
+    base = _percentile(q, 10.0)
     q = q - base
     k0 = int(np.argmin(np.abs(t - t_guess)))
     lo, hi = max(0, k0 - 6), min(len(q), k0 + 7)
@@ -141,12 +169,12 @@ def band_edges(p: np.ndarray, t: np.ndarray, t_guess: float):
         return None
     for _ in range(2):
         width = b - a + 1
-        plateau = float(np.median(q[a + width // 4: b - width // 4 + 1]))
+        plateau = _median(q[a + width // 4: b - width // 4 + 1])
         gap = max(3, width // 2)
         out_lo = q[max(0, a - gap - width): max(0, a - gap)]
         out_hi = q[b + gap + 1: b + gap + 1 + width]
-        cand_l = 0.5 * (plateau + (float(np.median(out_lo)) if out_lo.size else 0.0))
-        cand_h = 0.5 * (plateau + (float(np.median(out_hi)) if out_hi.size else 0.0))
+        cand_l = 0.5 * (plateau + (_median(out_lo) if out_lo.size else 0.0))
+        cand_h = 0.5 * (plateau + (_median(out_hi) if out_hi.size else 0.0))
         if not (plateau > cand_l and plateau > cand_h):
             break
         a2, b2 = walk(cand_l, cand_h)
