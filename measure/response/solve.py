@@ -263,6 +263,12 @@ class ResponseCurve:
         e = self.exposure[channel]
         z = np.asarray(codes)
         n = e.size
+        if z.dtype == np.uint8 and n >= 256 and z.size:
+            # every code is in the table: one look-up (OpenCV's, ~4× numpy's gather)
+            import cv2
+
+            table = np.ascontiguousarray(e[:256], dtype=np.float32)
+            return cv2.LUT(np.ascontiguousarray(z).reshape(-1, 1), table).reshape(z.shape)
         if z.dtype in (np.uint8, np.uint16) and np.iinfo(z.dtype).max < n:
             return e.astype(np.float32)[z]  # every code is in the table: one gather
         if np.issubdtype(z.dtype, np.integer):

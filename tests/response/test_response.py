@@ -513,3 +513,17 @@ def test_a_camera_that_moved_is_registered():
     bad = solve_response(moved, br.exposures_nominal_s, bits=8, align=False)
     rms_bad, _ = linearization_error(bad.exposure["green"], truth, bad.codes, bits=8)
     assert rms_bad > rms
+
+
+def test_linearize_8_bit_codes_is_the_table_look_up(curve8):
+    """The uint8 path (one OpenCV look-up) gives the table's values, NaN where unusable,
+    for any shape and memory layout; integer codes of other types give the same."""
+    e = curve8.exposure["red"].astype(np.float32)
+    rng = np.random.default_rng(3)
+    z = rng.integers(0, 256, size=(40, 60), dtype=np.uint8)
+    for codes in (z, z[:, ::3], z.T, z[None], z[0], z[:0]):
+        out = curve8.linearize(codes, "red")
+        assert out.shape == codes.shape and out.dtype == np.float32
+        assert np.array_equal(out, e[codes], equal_nan=True)
+    assert np.isnan(curve8.linearize(np.array([0], np.uint8), "red")).any() == np.isnan(e[0])
+    assert np.array_equal(curve8.linearize(z.astype(np.int64), "red"), e[z], equal_nan=True)
