@@ -618,7 +618,8 @@ _STAGE_MODULES = {
     "mapping": ("measure.mapping.geometry", "measure.mapping.edges"),
     "posterior": ("measure.mapping.posterior",),
     "illumination": ("measure.illumination.fit",),
-    "report": ("measure.report.page", "measure.report.inputs", "measure.export.section"),
+    "report": ("measure.report.page", "measure.report.inputs", "measure.report.figures",
+               "contourpy", "measure.export.section"),
 }
 
 
