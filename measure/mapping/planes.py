@@ -117,7 +117,8 @@ def plane_arrays(plane) -> tuple[np.ndarray, np.ndarray]:
     valid = np.isfinite(data)
     if plane.valid is not None:
         valid &= np.asarray(plane.valid, dtype=bool)
-    if not valid.all():
+    # (a copy only where an invalid pixel is not NaN already: a mask, or ±inf)
+    if not valid.all() and (plane.valid is not None or not np.isnan(data[~valid]).all()):
         data = np.where(valid, data, np.float32(np.nan))
     return data, valid
 
