@@ -432,18 +432,19 @@ def _corner_marginal(ax, x, rng, name: str) -> None:
 _CORNER_STEPS = (1.0, 1.5, 2.0, 2.5, 3.0, 4.0, 5.0, 6.0, 8.0, 10.0)
 
 
-def _corner_ticks(ax, i: int, j: int, p: int, names, panel_px) -> None:
-    """Two ticks per axis; labels on the outer panels only (rotated, as corner does)."""
+def _corner_ticks(ax, i: int, j: int, p: int, names, label_px) -> None:
+    """Two ticks per axis; labels on the outer panels only (rotated, as corner does), the
+    parameter names ``label_px`` = (left, below) px out from the panels."""
     for spec in (ax.xticks, ax.yticks):
         spec.nbins, spec.prune_lower, spec.size, spec.steps = 2, True, 7.0, _CORNER_STEPS
     ax.xticks.labels = i == p - 1
     ax.yticks.labels = j == 0 and i > 0
     if i == p - 1:
         ax.xticks.rotation = 45
-        ax.set_xlabel(names[j], size=9, at_px=0.48 * panel_px[1])
+        ax.set_xlabel(names[j], size=9, at_px=label_px[1])
     if j == 0 and i > 0:
         ax.yticks.rotation = 45
-        ax.set_ylabel(names[i], size=9, at_px=0.48 * panel_px[0])
+        ax.set_ylabel(names[i], size=9, at_px=label_px[0])
 
 
 def corner_figure(samples, param_names: Sequence[str], *, truths=None,
@@ -475,19 +476,21 @@ def corner_figure(samples, param_names: Sequence[str], *, truths=None,
     ranges = [(float(s[:, j].min()), float(s[:, j].max())) for j in range(p)]
     size = svg.inches(min(_WIDTH_IN, 1.25 * p + 1.2))
     fig = Figure(size, size)
+    top = max(0.07 * size, 40.0)  # room for the first marginal's two-line title
     pw = size * (0.98 - 0.13) / (p + 0.05 * (p - 1))  # a panel's width and height, px
-    ph = size * (0.93 - 0.13) / (p + 0.05 * (p - 1))
+    ph = (size * (1 - 0.13) - top) / (p + 0.05 * (p - 1))
     for i in range(p):
         for j in range(i + 1):
-            ax = fig.add_axes((size * 0.13 + j * 1.05 * pw, size * 0.07 + i * 1.05 * ph,
-                               pw, ph))
+            ax = fig.add_axes((size * 0.13 + j * 1.05 * pw, top + i * 1.05 * ph, pw, ph))
             ax.grid = False
             if i == j:
                 _corner_marginal(ax, s[:, j], ranges[j], param_names[j])
             else:
                 _corner_pair(ax, s[:, j], s[:, i], ranges[j], ranges[i])
             _corner_truths(ax, truths, i, j)
-            _corner_ticks(ax, i, j, p, param_names, (pw, ph))
+            # the outer names 0.48 of a panel out (as corner does), inside the canvas
+            _corner_ticks(ax, i, j, p, param_names,
+                          (min(0.48 * pw, 0.13 * size - 4), min(0.48 * ph, 0.13 * size - 16)))
     return to_svg(fig)
 
 
