@@ -140,3 +140,16 @@ def test_the_report_draws_without_matplotlib():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          timeout=300)
     assert out.stdout.split() == ["9", "False"], out.stderr[-2000:]
+
+
+def test_a_report_figure_is_the_same_bytes_for_the_same_number():
+    rng = np.random.default_rng(4)
+    s = rng.normal(size=(2000, 3))
+    a = F.draw_numbered(3, F.corner_figure, (s, ["a", "b", "c"]), {"truths": [0, 0, None]})
+    b = F.draw_numbered(3, F.corner_figure, (s, ["a", "b", "c"]), {"truths": [0, 0, None]})
+    c = F.draw_numbered(4, F.corner_figure, (s, ["a", "b", "c"]), {"truths": [0, 0, None]})
+    assert a == b and a != c and a.replace('"f3001-', '"f4001-').replace(
+        "#f3001-", "#f4001-") == c
+    # six panels of the lower triangle, each clipped, filled 1σ/2σ contours in the pairs
+    assert a.count('<g class="axes">') == 6 and a.count("<clipPath") == 6
+    assert a.count('fill-rule="evenodd"') == 2 * 3
