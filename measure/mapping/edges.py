@@ -430,33 +430,21 @@ def _normalised(win: Windows):
 
 
 def _start(S, Z, W, sgn, sc, step):
-    """Start parameters: the levels from the means of the window's outer quarters (b given
-    the detected polarity), s0 where the window's mean level puts a sharp step (the
-    detection is on a half-step grid and the log profile's extremum is biased by the
-    falloff: up to ~1 px from the edge; the fits then took two more steps), a blur of
-    ~0.4 plane steps."""
+    """Start parameters: s0 at the window centre, a blur of ~0.4 plane steps, the levels
+    from the two halves' means (b given the detected polarity)."""
     ne = S.shape[0]
     p0 = np.zeros((ne, 7))
+    p0[:, 0] = sc
     p0[:, 2] = np.log(max(0.8, 0.4 * step))
-    valid = W > 0
-    d = S - sc[:, None]
-    hwe = np.maximum(np.max(np.where(valid, np.abs(d), 0.0), axis=1), 1e-9)
-    outer_l = valid & (d < -0.5 * hwe[:, None])
-    outer_r = valid & (d > 0.5 * hwe[:, None])
-    zl = np.where(outer_l, Z, 0).sum(1) / np.maximum(outer_l.sum(1), 1)
-    zr = np.where(outer_r, Z, 0).sum(1) / np.maximum(outer_r.sum(1), 1)
     wsum = np.maximum(W.sum(1), 1)
-    mean_z = (Z * W).sum(1) / wsum
-    a, b = 0.5 * (zl + zr), 0.5 * (zr - zl)
-    bad = (np.sign(b) != sgn) | (outer_l.sum(1) == 0) | (outer_r.sum(1) == 0)
-    p0[:, 3] = np.where(bad, mean_z, a)
-    p0[:, 4] = np.where(bad, sgn * np.maximum(np.abs(b), 1e-6), b)
-    # the mean of sign(s − s0) over the window's pixels falls by 1/hw per px of s0 − s_c
-    msign = (np.sign(d) * W).sum(1) / wsum
-    with np.errstate(invalid="ignore", divide="ignore"):
-        shift = hwe * (msign - (mean_z - p0[:, 3]) / p0[:, 4])
-    shift = np.where(bad | ~np.isfinite(shift), 0.0, np.clip(shift, -0.4 * hwe, 0.4 * hwe))
-    p0[:, 0] = sc + shift
+    left = (sc[:, None] > S) & (W > 0)
+    right = (sc[:, None] <= S) & (W > 0)
+    zl = np.where(left, Z, 0).sum(1) / np.maximum(left.sum(1), 1)
+    zr = np.where(right, Z, 0).sum(1) / np.maximum(right.sum(1), 1)
+    p0[:, 3] = (Z * W).sum(1) / wsum
+    p0[:, 4] = 0.5 * (zr - zl)
+    bad = np.sign(p0[:, 4]) != sgn
+    p0[bad, 4] = sgn[bad] * np.maximum(np.abs(p0[bad, 4]), 1e-6)
     return p0
 
 
