@@ -241,8 +241,10 @@ def _fit_tape(ctx, session, curve) -> MappingOutcome:
     channels = ("green", "red", "blue")
     imgs = _images(ctx, session.mapping, _mapping_channels(session), "mapping")
     eopts = ctx.options["knobs"].get("edges", {})
-    geos, greens, full_notes = [], [], []
-    for im in imgs:
+
+    def green_of(j):
+        """Picture j's geometry, a note (None: the green plane), its green edges, seed."""
+        im, note = imgs[j], None
         green = _linear_plane(im, "green", curve, per_second=False)
         geo = failure = None
         try:
@@ -257,18 +259,13 @@ def _fit_tape(ctx, session, curve) -> MappingOutcome:
             green = _linear_plane(im, "green_full", curve, per_second=False)
             geo = geometry.find_geometry(green, width_px=im.width_px, height_px=im.height_px,
                                          image=im.file)
-            full_notes.append(f"{im.file}: the tape is "
-                              f"{2 * geo.tape_halfheight_px:.1f} px high, too few rows of "
-                              "2×2 green blocks; edges measured on the green of every site "
-                              "(the red and blue sites' green interpolated)")
+            note = (f"{im.file}: the tape is {2 * geo.tape_halfheight_px:.1f} px high, too "
+                    "few rows of 2×2 green blocks; edges measured on the green of every site "
+                    "(the red and blue sites' green interpolated)")
         elif failure is not None:
             raise failure
-        geos.append(geo)
-        greens.append(green)
-
-    def green_of(j):
-        return edg.trace_edges(greens[j], geos[j], image=imgs[j].file, channel="green",
-                               **eopts)
+        es, seed = edg.trace_edges(green, geo, image=im.file, channel="green", **eopts)
+        return geo, note, es, seed
 
     def colour_of(job):
         j, ch = job
@@ -279,14 +276,17 @@ def _fit_tape(ctx, session, curve) -> MappingOutcome:
         except MeasureError:
             return None
 
-    # the edge fits of every image are independent: two threads (their numpy work runs
-    # without the GIL); each picture's colour channels start from its green fit
+    # the pictures are independent: two threads (their numpy and OpenCV work runs without
+    # the GIL), each picture's geometry and green edges first; its colour channels start
+    # from its green fit
     with ThreadPoolExecutor(max_workers=min(2, os.cpu_count() or 1)) as pool:
         greens_found = list(pool.map(green_of, range(len(imgs))))
-        seeds = [sd for _es, sd in greens_found]
+        geos = [geo for geo, _n, _es, _sd in greens_found]
+        seeds = [sd for _g, _n, _es, sd in greens_found]
         jobs = [(j, ch) for ch in channels[1:] for j in range(len(imgs))]
         found = dict(zip(jobs, pool.map(colour_of, jobs), strict=True))
-    found.update({(j, "green"): es for j, (es, _sd) in enumerate(greens_found)})
+    found.update({(j, "green"): es for j, (_g, _n, es, _sd) in enumerate(greens_found)})
+    full_notes = [note for _g, note, _es, _sd in greens_found if note]
     sets = {ch: [found[j, ch] for j in range(len(imgs))] for ch in channels}
     extents = [picture_extent(geo, es) for geo, es in zip(geos, sets["green"], strict=True)]
     p = session.protocol
