@@ -12,6 +12,10 @@ protocol's priors: offset sd 20 mm, tape scale 0.3 %, table 2 mm; the Type-B ter
     python benchmarks/bench_pupil.py --walks 0 3 6 10 --seeds 2 --offsets -12 4 12
                                             # the pupil's walk: kept or not, and coverage
 
+The walk's figures in docs/method.md were made with ``--cache /tmp/walk-renders``: renders
+of the current edge steps (a cache keeps the EdgeSets of the code that rendered it, so it
+must be emptied after a change to the geometry or edge steps).
+
 Prints one line per case (errors, 95 % coverage, widths) and a summary. Renders are cached
 in ``--cache`` (pickles), so a refit after a model change costs only the fits.
 """
@@ -82,7 +86,9 @@ def run_walks(walks, offsets, seeds, cache: Path) -> list[dict]:
 
     print(f"\n== the pupil's walk, three pans (−30°, 0°, +30°), offset not in the manifest: "
           f"walks {list(walks)} mm, offsets {list(offsets)} mm, seeds {list(seeds)}")
-    print(f"{'w mm':>5} {'d mm':>6} {'seed':>4} {'lnB_u':>7} {'kept':>4} {'dα':>9} {'df %':>8} "
+    print(f"{'w mm':>5} {'d mm':>6} {'seed':>4} {'ŵ±s (GN)':>11} {'lnB':>7} {'lnB_u':>7} "
+          f"{'kept':>4} "
+          f"{'dα':>9} {'df %':>8} "
           f"{'dd mm':>7} {'dw mm':>6} {'cov αfdw':>8} {'wα':>8} {'wf %':>7} {'wd mm':>6} "
           f"{'ww mm':>6} {'fit s':>5}")
     rows = []
@@ -100,10 +106,16 @@ def run_walks(walks, offsets, seeds, cache: Path) -> list[dict]:
                 _print_walk_row(rows[-1])
     for walk in walks:
         sub = [r for r in rows if r["w"] == walk]
-        print(f"-- walk {walk:g} mm: kept {sum(r['kept'] for r in sub)}/{len(sub)}")
+        print(f"-- walk {walk:g} mm: kept {sum(r['kept'] for r in sub)}/{len(sub)} (by the "
+              f"evidence without the Type-B term: {sum(r['lnb0'] > 0 for r in sub)})")
         _summary(sub)
         k = sum(r["w_cov"] for r in sub)
         ww = [r["w_w"] for r in sub if r["kept"]]
+        gn = np.array([r["w_gn"] - walk for r in sub if r["w_gn"] is not None])
+        sd = np.array([r["w_gn_sd"] for r in sub if r["w_gn"] is not None])
+        if gn.size:
+            print(f"the walk's Gauss–Newton estimate: error mean {gn.mean():+.2f} mm, rms "
+                  f"{np.sqrt(np.mean(gn**2)):.2f} mm at a stated sd of {np.median(sd):.2f} mm")
         print(f"95 % coverage walk: {k}/{len(sub)} = {100 * k / len(sub):.0f} %; median 95 % "
               f"width of the walk where kept: {np.median(ww) if ww else float('nan'):.2f} mm")
     return rows
@@ -114,8 +126,10 @@ def _walk_row(post, e, lens, walk, d, seed, dt) -> dict:
     sel, w = b["pupil_walk_selected"], b["pupil_walk_mm"]
     w_val = w["value"] if w else 0.0
     w_cov = (w["ci95"][0] <= walk <= w["ci95"][1]) if w else walk == 0
-    return dict(w=walk, d=d, seed=seed, kept=bool(sel["kept"]),
-                lnb=sel.get("log_bayes_factor_typeb", float("nan")), a_err=e["alpha"]["err"],
+    return dict(w=walk, d=d, seed=seed, kept=bool(sel["kept"]), w_gn=sel.get("walk_mm"),
+                w_gn_sd=sel.get("walk_sd_mm"),
+                lnb=_num(sel.get("log_bayes_factor_typeb")),
+                lnb0=_num(sel.get("log_bayes_factor")), a_err=e["alpha"]["err"],
                 f_rel=e["focal_length_mm"]["err"] / lens.f_mm, d_err=e["pupil_offset_mm"]["err"],
                 w_err=w_val - walk, a_cov=e["alpha"]["covers"],
                 f_cov=e["focal_length_mm"]["covers"], d_cov=e["pupil_offset_mm"]["covers"],
@@ -124,10 +138,16 @@ def _walk_row(post, e, lens, walk, d, seed, dt) -> dict:
                 w_w=(w["ci95"][1] - w["ci95"][0]) if w else 0.0, fit_s=dt, conv=post.converged)
 
 
+def _num(v) -> float:
+    return float("nan") if v is None else float(v)
+
+
 def _print_walk_row(r) -> None:
     cov = "".join(str(int(r[k])) for k in ("a_cov", "f_cov", "d_cov", "w_cov"))
-    print(f"{r['w']:5.1f} {r['d']:6.1f} {r['seed']:4d} {r['lnb']:7.2f} {int(r['kept']):4d} "
-          f"{r['a_err']:9.2e} {100 * r['f_rel']:8.4f} {r['d_err']:7.3f} {r['w_err']:6.2f} "
+    gn = f"{r['w_gn']:5.2f}±{r['w_gn_sd']:.2f}" if r["w_gn"] is not None else "—"
+    print(f"{r['w']:5.1f} {r['d']:6.1f} {r['seed']:4d} {gn:>11} {r['lnb0']:7.2f} {r['lnb']:7.2f} "
+          f"{int(r['kept']):4d} {r['a_err']:9.2e} {100 * r['f_rel']:8.4f} {r['d_err']:7.3f} "
+          f"{r['w_err']:6.2f} "
           f"{cov:>8} {r['a_w']:8.2e} {100 * r['f_w']:7.4f} {r['d_w']:6.2f} {r['w_w']:6.2f} "
           f"{r['fit_s']:5.2f}", flush=True)
 

@@ -106,11 +106,12 @@ WALK_MIN_LOG_BAYES = 0.0
 #: 0.26 mm rms, mean −0.19, and this term 0.25 mm.) Checked on cases it was not set on
 #: (seeds 3–5, offsets ±2.5, ±7.5, ±12.5 mm, 36 fits): α, f and d held in 94, 92 and 92 %.
 #: The fourth: the pupil walk's (mm), where it is considered. On the same renders with no
-#: walk (seeds 0–2, 21 fits of three pans) the walk's Laplace estimate was −0.73 mm on
-#: average, 0.82 mm rms, at a stated sd of 0.33 mm: the rest, 0.75 mm, is the bias the
-#: rim's last edges put on it. It enters the walk's evidence (``start.walk_evidence``)
-#: and, where the walk is kept, its draws (carried into d, α and f).
-IMAGE_SYSTEMATIC = (4.9e-5, 2.3e-4, 0.15, 0.75)
+#: walk (seeds 0–2, offsets −15…+15 mm, 21 fits of three pans) the walk's Gauss–Newton
+#: estimate was −0.32 mm on average, 0.47 mm rms, at a stated sd of 0.30 mm: the rest,
+#: 0.36 mm, rounded up to 0.4, is the bias the rim's last edges put on it (renders with
+#: walks of 3–10 mm, seeds 0–1: about 0.3 mm). It enters the walk's evidence
+#: (``start.walk_evidence``) and, where the walk is kept, its draws (carried into d, α, f).
+IMAGE_SYSTEMATIC = (4.9e-5, 2.3e-4, 0.15, 0.4)
 
 
 # ----------------------------------------------------------------------------- public API
@@ -164,11 +165,13 @@ def _choose_walk(per, data, lay, nuis, start, geo, rig_p: RigPriors, *, n_panned
     start_w = least_squares_start(per, data, lay, nuis_w, geo, centre_prior_px=centre_prior_px)
     ev = walk_evidence(start, start_w, data, lay, nuis, nuis_w, geo,
                        centre_prior_px=centre_prior_px, systematic_mm=systematic_mm)
-    kept = mode == "on" or ev["log_bayes_factor_typeb"] > WALK_MIN_LOG_BAYES
+    lnb = ev["log_bayes_factor_typeb"]
+    kept = mode == "on" or (math.isfinite(lnb) and lnb > WALK_MIN_LOG_BAYES)
     record = {"kept": bool(kept), "considered": True, "criterion": "laplace_evidence",
               "threshold_log_bayes": WALK_MIN_LOG_BAYES, "mode": mode,
               "prior_sd_mm": float(rig_p.pupil_walk_sd_mm),
-              **{k: (int(v) if k == "edges" else float(v)) for k, v in ev.items()}}
+              **{k: (int(v) if k == "edges" else float(v) if math.isfinite(v) else None)
+                 for k, v in ev.items()}}
     return (nuis_w, start_w, record) if kept else (nuis, start, record)
 
 

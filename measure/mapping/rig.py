@@ -38,11 +38,10 @@ __all__ = ["PUPIL_WALK_PRIOR_MM", "RigPriors", "budget_rows", "nuisances", "tilt
            "tilted_positions"]
 
 #: sd (mm) of the walk's prior, centred 0 (protocols/kumler-bauer-2000.toml, docs/method.md):
-#: a fisheye's entrance pupil moves forward by a few mm between the axis and 90° (the
-#: caustic of a non-central lens; published fisheye designs and the paper's lenses show
-#: walks of 0–10 mm), so 5 mm puts ±10 mm at 2σ without excluding a backward walk. The
-#: prior's width enters the evidence as the Occam factor ln(σ/s): a wider prior asks the
-#: data for a larger Δχ² before the term is kept.
+#: a fisheye's entrance pupil moves forward with field angle by millimetres between the
+#: axis and 90° (the caustic of a non-central lens), so 5 mm puts ±10 mm at 2σ without
+#: excluding a backward walk. The prior's width enters the evidence as the Occam factor
+#: ln(σ/s): a wider prior asks the data for a larger Δχ² before the term is kept.
 PUPIL_WALK_PRIOR_MM = 5.0
 
 

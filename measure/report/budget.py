@@ -112,14 +112,15 @@ def _walk_note(mb: Mapping[str, Any]) -> list[str]:
     if not isinstance(sel, Mapping) or not sel.get("considered"):
         return []
     w = mb.get("pupil_walk_mm") if sel.get("kept") else None
-    lnb = sel.get("log_bayes_factor_typeb", float("nan"))
+    lnb = sel.get("log_bayes_factor_typeb")
+    lnb = float("nan") if lnb is None else float(lnb)
     head = (f"The pupil's walk with field angle (offset d + w·(1 − cos θ)) is kept: "
             f"w = {w['value']:.2f} mm, 95 % [{w['ci95'][0]:.2f}, {w['ci95'][1]:.2f}]"
             if isinstance(w, Mapping) else
             "The pupil's walk with field angle (offset d + w·(1 − cos θ)) is not kept")
     return [f"{head}: ln B = {lnb:.1f} for it (Laplace evidence of the edges, its "
             f"{sel.get('systematic_mm', 0):g} mm Type-B term included; the estimate "
-            f"{sel.get('walk_mm', 0):.2f} ± {sel.get('walk_sd_mm', 0):.2f} mm, prior sd "
+            f"{sel.get('walk_mm') or 0:.2f} ± {sel.get('walk_sd_mm') or 0:.2f} mm, prior sd "
             f"{sel.get('prior_sd_mm', 0):g} mm)."]
 
 
