@@ -107,21 +107,24 @@ def model_and_jacobian(p, s, t, sc, hw, foot, s_prev, s_next, mult):
     shape (E, n). The neighbouring edges (opposite polarity, at the fixed positions
     ``s_prev``, ``s_next``, shape (E,)) are part of the model, so their blur tails inside
     the window bias nothing. Returns model (E, n) and Jacobian (E, n, 7)."""
-    fixed = _Window(s, t, t * t, (s - sc[:, None]) / hw[:, None], hw, s_prev, s_next,
-                    mult[:, None])
-    model, jac = _model_and_columns(p, fixed, foot)
+    model, jac = _model_and_columns(p, _window(s, t, np.ones(s.shape), sc, hw, s_prev, s_next,
+                                               mult), foot)
     return model, jac.transpose(0, 2, 1)
 
 
 class _Window(NamedTuple):
     """What a batch's model needs that the parameters do not change: the pixels' s, t and
-    t², the position across the window x = (s − s_c)/h_w, the half-widths, the neighbours'
-    positions and the falloff's kind (E, 1)."""
+    t², their weights, the position across the window x = (s − s_c)/h_w and x², each times
+    the weight, the half-widths, the neighbours' positions and the falloff's kind (E, 1).
+    The model and its columns come out times the weights (the normal equations' J·W and
+    W·r without a product a step)."""
 
     s: np.ndarray
     t: np.ndarray
     tt: np.ndarray
-    x: np.ndarray
+    wt: np.ndarray
+    xw: np.ndarray
+    xxw: np.ndarray
     hw: np.ndarray
     s_prev: np.ndarray
     s_next: np.ndarray
@@ -129,6 +132,13 @@ class _Window(NamedTuple):
 
     def take(self, idx):
         return _Window(*(a[idx] for a in self))
+
+
+def _window(s, t, wt, sc, hw, s_prev, s_next, mult) -> _Window:
+    """The :class:`_Window` of a batch (arrays (E, n); sc, hw, s_prev, s_next, mult (E,))."""
+    x = (s - sc[:, None]) / hw[:, None]
+    xw = x * wt
+    return _Window(s, t, t * t, wt, xw, xw * x, hw, s_prev, s_next, mult[:, None])
 
 
 def _model_and_columns(p, win: _Window, foot):
@@ -153,14 +163,13 @@ def _model_and_columns(p, win: _Window, foot):
     # additive slope would leave a V-shaped misfit that pulls s0 where the falloff is steep)
     # (windows narrower than 4 plane pixels cannot tell the falloff's product term from the
     # step, and take the additive slope: ``mult`` 0)
-    m, x = win.m, win.x
+    m, x, xx = win.m, win.xw, win.xxw                # weighted: x·wt, x²·wt
     jac = np.empty((p.shape[0], p.shape[1], x.shape[1]))
-    shade = jac[:, 3]
+    shade = jac[:, 3]                                # (1 + g·x + h·x²)·wt
     np.multiply(m * g, x, out=shade)
     if curved:
-        xx = x * x
         shade += (m * p[:, 7:8]) * xx
-    shade += 1.0
+    shade += win.wt
     pattern = b * shape_
     pattern += a
     model = pattern * shade
@@ -239,10 +248,10 @@ def _fit_group(p0, s, t, z, wt, sc, hw, foot, s_prev, s_next, free, n_iter, mult
     p = p0.copy()
     n_e = p.shape[0]
     mu = np.full(n_e, 1e-3)
-    win = _Window(s, t, t * t, (s - sc[:, None]) / hw[:, None], hw, s_prev, s_next,
-                  mult[:, None])
-    model, jac = _model_and_columns(p, win, foot)
-    res = (z - model) * wt
+    win = _window(s, t, wt, sc, hw, s_prev, s_next, mult)
+    zw = z * wt
+    model, jac = _model_and_columns(p, win, foot)          # both times the weights
+    res = zw - model
     cost = np.einsum("en,en->e", res, res)
     done = np.zeros(n_e, dtype=bool)
     for it in range(n_iter):
@@ -254,10 +263,10 @@ def _fit_group(p0, s, t, z, wt, sc, hw, foot, s_prev, s_next, free, n_iter, mult
         def take(a, act=act, full=full):
             return a if full else a[act]
 
-        dp = _lm_step(take(jac), take(wt), take(res), take(mu), free, take(hw))
+        dp = _lm_step(take(jac), take(res), take(mu), free, take(hw))
         p_new = take(p) + dp
         m_new, j_new = _model_and_columns(p_new, win if full else win.take(act), foot)
-        r_new = (take(z) - m_new) * take(wt)
+        r_new = take(zw) - m_new
         c_new = np.einsum("en,en->e", r_new, r_new)
         c_old = take(cost)
         better = np.isfinite(c_new) & (c_new <= c_old)
@@ -271,7 +280,7 @@ def _fit_group(p0, s, t, z, wt, sc, hw, foot, s_prev, s_next, free, n_iter, mult
         done[act] |= tiny & (better | (np.abs(rel) < 1e-9))
         if done.all():
             break
-    jw = jac[:, free] * wt[:, None]
+    jw = jac[:, free]
     jtj = jw @ jw.transpose(0, 2, 1)
     n_obs = (wt > 0).sum(axis=1)
     dof = np.maximum(n_obs - len(free), 1)
@@ -280,14 +289,15 @@ def _fit_group(p0, s, t, z, wt, sc, hw, foot, s_prev, s_next, free, n_iter, mult
     return StepFit(p, cov, cost, dof, ok)
 
 
-def _lm_step(jac, wt, res, mu, free, hw):
+def _lm_step(jac, res, mu, free, hw):
     """One damped Gauss–Newton step per edge (Marquardt's diagonal scaling), shape (E, 7):
     zero on the parameters that are not free, |Δs0| ≤ half the window, |Δ log w| ≤ 1.
-    ``jac`` is (E, 7, n), as :func:`_model_and_columns` gives it."""
+    ``jac`` is (E, 7, n) and ``res`` (E, n), both times the weights, as
+    :func:`_model_and_columns` gives them."""
     n_par = len(free)
     eye = np.eye(n_par)
     n_all = jac.shape[1]
-    jw = (jac if n_par == n_all else jac[:, free]) * wt[:, None]
+    jw = jac if n_par == n_all else jac[:, free]
     jtj = jw @ jw.transpose(0, 2, 1)
     jtr = (jw @ res[..., None])[..., 0]
     diag = np.einsum("epp->ep", jtj)
