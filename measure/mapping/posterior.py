@@ -156,7 +156,7 @@ def _choose_walk(per, data, lay, nuis, start, geo, rig_p: RigPriors, *, n_panned
     why = ("the walk is off" if mode == "off" or rig_p.pupil_walk_sd_mm <= 0 else
            "the pupil offset is taken as exact" if nuis.pupil_prior_mm is None else
            "fewer than two known pans: not fitted (one picture measures the walk, but with "
-           "it the offset only to ±2.5–3 mm, and its rim bias is not calibrated there)"
+           "it the offset only to ±2–3 mm, and its rim bias is not calibrated there)"
            if n_panned < 2 else None)
     if why is not None:
         return nuis, start, {"kept": False, "considered": False, "reason": why}
