@@ -65,9 +65,9 @@ TARGET_KINDS = ("chessboard", "charuco")
 _PROTOCOL_KEYS = {"schema", "name", "description", "table_diameter_m", "square_deg",
                   "tape_height_mm", "channel", "report_angles_deg", "compression_angle_deg",
                   "pupil_offset_prior_mm", "tape_scale_tolerance",
-                  "table_diameter_tolerance_mm", "tilt_tolerance_deg"}
+                  "table_diameter_tolerance_mm", "tilt_tolerance_deg", "pupil_walk_prior_mm"}
 _RIG_KEYS = ("pupil_offset_prior_mm", "tape_scale_tolerance", "table_diameter_tolerance_mm",
-             "tilt_tolerance_deg")   # the protocol's rig priors (optional)
+             "tilt_tolerance_deg", "pupil_walk_prior_mm")   # the protocol's rig priors (optional)
 
 
 # --------------------------------------------------------------------------- dataclasses
@@ -100,6 +100,9 @@ class Protocol:
     tape_scale_tolerance, table_diameter_tolerance_mm, tilt_tolerance_deg : float
         The rig's build tolerances (1σ of their priors; 0 = exact): the tape's relative
         print scale, the table's diameter (mm), the camera's tilt off horizontal (degrees).
+    pupil_walk_prior_mm : float
+        sd of the prior (about 0) of the pupil's walk with field angle, mm (0: the walk is
+        never fitted); see docs/method.md, "The pupil's walk".
     """
 
     name: str
@@ -115,6 +118,7 @@ class Protocol:
     tape_scale_tolerance: float = 0.0
     table_diameter_tolerance_mm: float = 0.0
     tilt_tolerance_deg: float = 0.0
+    pupil_walk_prior_mm: float = 5.0   # (measure.mapping.rig.PUPIL_WALK_PRIOR_MM)
 
     @property
     def table_radius_mm(self) -> float:
@@ -236,7 +240,8 @@ class Session:
                     tape_scale_sd=m.get("tape_scale_tolerance", p.tape_scale_tolerance),
                     table_diameter_sd_mm=m.get("table_diameter_tolerance_mm",
                                                p.table_diameter_tolerance_mm),
-                    tilt_sd_deg=m.get("tilt_tolerance_deg", p.tilt_tolerance_deg))
+                    tilt_sd_deg=m.get("tilt_tolerance_deg", p.tilt_tolerance_deg),
+                    pupil_walk_sd_mm=p.pupil_walk_prior_mm)
 
     @property
     def shots(self) -> tuple[Shot, ...]:

@@ -171,6 +171,21 @@ def test_protocol_by_path_and_bundled(tmp_path):
     assert p.table_radius_mm == pytest.approx(525.0)
 
 
+def test_protocol_walk_prior_reaches_the_rig_priors(tmp_path):
+    """pupil_walk_prior_mm: the bundled 5 mm, a protocol's own, 0 (never fitted)."""
+    folder = make_session(tmp_path / "s", GOOD.replace('"kumler-bauer-2000"', '"my.toml"'))
+    text = bundled_protocols()["kumler-bauer-2000"].read_text()
+    (folder / "my.toml").write_text(text)
+    assert load_session(folder).rig_priors()["pupil_walk_sd_mm"] == 5.0
+    for sd in (2.5, 0.0):
+        (folder / "my.toml").write_text(text.replace("pupil_walk_prior_mm = 5.0",
+                                                     f"pupil_walk_prior_mm = {sd}"))
+        assert load_session(folder).rig_priors()["pupil_walk_sd_mm"] == sd
+    from measure.mapping.rig import RigPriors
+
+    assert RigPriors(**load_session(folder).rig_priors()).pupil_walk_sd_mm == 0.0
+
+
 def test_bundled_protocol_resolves_from_installed_resources(monkeypatch, tmp_path):
     """The wheel installs protocols/ as measure/_protocols: importlib.resources finds it."""
     import measure.session as ms
@@ -339,6 +354,8 @@ BAD_PROTOCOLS = [
     ("diameter-missing", ("table_diameter_m = 1.05", ""),
      r"bad\.toml: table_diameter_m is missing"),
     ("schema", ("schema = 1", "schema = 3"), r"bad\.toml: unknown schema 3"),
+    ("walk-prior", ("pupil_walk_prior_mm = 5.0", "pupil_walk_prior_mm = -1.0"),
+     r"bad\.toml: pupil_walk_prior_mm"),
 ]
 
 
