@@ -623,8 +623,9 @@ def run_from_args(args) -> int:
               f"  ({', '.join(f'{k}: {v}' for k, v in warm.stages.items())})")
         print(f"  one image changed      {t_one:8.2f} s  = {100 * t_one / t_cold:.1f} % of cold"
               f"  ({', '.join(f'{k}: {v}' for k, v in one.stages.items())})")
-        print(f"  peak memory (cold run) {rss:8.0f} MB  (largest figure worker "
-              f"{rss_child:.0f} MB, mostly pages shared with the run)")
+        print(f"  peak memory (cold run) {rss:8.0f} MB" + (
+            f"  (largest figure worker {rss_child:.0f} MB, mostly pages shared with the run)"
+            if rss_child > 0 else "  (figures drawn in the run's process: no worker)"))
         print("  default errors: " + ", ".join(f"{k} {v:.4g}" for k, v in err.items()))
         summary = {"decode_floor_s": floor, "cold_s": t_cold, "warm_s": t_warm,
                    "one_changed_s": t_one, "peak_rss_mb": rss,

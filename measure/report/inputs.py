@@ -238,7 +238,7 @@ class ReportInputs:
 
 def collect_versions(packages: Sequence[str] = ("measure", "numpy", "scipy",
                                                  "opencv-contrib-python-headless", "rawpy",
-                                                 "emcee", "matplotlib", "corner")
+                                                 "emcee", "contourpy", "pandas")
                      ) -> dict[str, str]:
     """Installed versions of ``packages`` ("not installed" where absent)."""
     from importlib import metadata

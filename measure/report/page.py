@@ -12,7 +12,7 @@ The steps live in their own modules: :mod:`~measure.report.inputs` (what is draw
 :func:`inputs_from_run`), :mod:`~measure.report.sections` (one function per section),
 :mod:`~measure.report.checks` (the warnings), :mod:`~measure.report.markup` (HTML pieces
 and CSS), :mod:`~measure.report.pool` (where figures are drawn) and
-:mod:`~measure.report.figures` (matplotlib → SVG, imported only where a figure is drawn).
+:mod:`~measure.report.figures` (numpy → SVG by :mod:`measure.report.svg`).
 """
 
 from __future__ import annotations

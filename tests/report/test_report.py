@@ -93,7 +93,7 @@ def test_session_lists_files_hashes_and_versions(example, page):
     for fr in inputs.session.files:
         assert fr.file in page and fr.sha256 in page
     assert "1/60 s" in page  # shutter times as photographers write them
-    assert "numpy" in page and "corner" in page
+    assert "numpy" in page and "contourpy" in page
 
 
 # --------------------------------------------------------------------------- escaping
