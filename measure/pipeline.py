@@ -29,8 +29,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from measure import __version__
 from measure.cache import CACHE_DIR, StageCache, run_key
 from measure.errors import MeasureError, StageError, TapeNotFound
@@ -85,6 +83,8 @@ class RunResult:
 
 def _linear_plane(img, channel: str, curve, *, per_second: bool):
     """The plane of ``img`` in linear relative exposure (float32; NaN where unusable)."""
+    import numpy as np
+
     plane = img.planes[channel]
     if img.linear:
         data = plane.data.astype(np.float32, copy=True)
@@ -215,6 +215,8 @@ class MappingOutcome:
     @property
     def camera(self):
         """One camera for the other stages: the median centre and roll of all images."""
+        import numpy as np
+
         from measure.model import CameraModel
 
         c = self.cameras
@@ -335,6 +337,8 @@ def _centres_for_other_stages(post, geos) -> tuple[list, list[str]]:
     illumination's field angles instead, and said so.
     """
     import dataclasses as _dc
+
+    import numpy as np
 
     cams, notes = list(post.cameras), []
     for j, (cam, geo) in enumerate(zip(cams, geos, strict=False)):

@@ -6,11 +6,10 @@ import contextlib
 import json
 import math
 import os
+import sys
 import tempfile
 from pathlib import Path
 from typing import Any
-
-import numpy as np
 
 SCHEMA = "measure.results/1"
 
@@ -25,6 +24,8 @@ def estimate(samples, *, scale: float = 1.0) -> dict[str, Any] | None:
     >>> estimate([1.0, 2.0, 3.0])["value"]
     2.0
     """
+    import numpy as np
+
     s = np.asarray(samples, dtype=np.float64).ravel()
     s = s[np.isfinite(s)] * scale
     if s.size == 0:
@@ -49,15 +50,22 @@ def find_non_finite(obj, path: str = "") -> list[str]:
     elif isinstance(obj, (list, tuple)):
         for i, v in enumerate(obj):
             bad += find_non_finite(v, f"{path}[{i}]")
-    elif isinstance(obj, (float, np.floating)) and not math.isfinite(float(obj)):
+    elif isinstance(obj, (float, *_numpy_types("floating"))) and not math.isfinite(float(obj)):
         bad.append(path)
     return bad
 
 
+def _numpy_types(*names: str) -> tuple:
+    """numpy's types of these names, or () when numpy is not imported (then no value can
+    be of them): writing a replayed run's results never imports numpy."""
+    np = sys.modules.get("numpy")
+    return () if np is None else tuple(getattr(np, n) for n in names)
+
+
 def _default(o):
-    if isinstance(o, np.generic):
+    if isinstance(o, _numpy_types("generic")):
         return o.item()
-    if isinstance(o, np.ndarray):
+    if isinstance(o, _numpy_types("ndarray")):
         return o.tolist()
     if isinstance(o, Path):
         return str(o)

@@ -1,6 +1,6 @@
 """Start-up: ``measure --help`` and a cached re-run of an unchanged session, each as a fresh
 process, import none of the heavy libraries (matplotlib, pandas, SciPy, emcee,
-scikit-image, Dask): the re-run replays the last run's outputs."""
+scikit-image, Dask, not even numpy): the re-run replays the last run's outputs."""
 
 from __future__ import annotations
 
@@ -11,7 +11,8 @@ from pathlib import Path
 
 SAMPLE = Path(__file__).resolve().parents[2] / "sample_data" / "nikon-8mm-f5.6"
 
-HEAVY = ("matplotlib", "pandas", "scipy", "emcee", "skimage", "dask", "corner", "cv2")
+HEAVY = ("matplotlib", "pandas", "scipy", "emcee", "skimage", "dask", "corner", "cv2",
+         "numpy")  # numpy alone is 0.1-0.17 s of a 0.3 s replay
 
 _PROBE = """
 import sys
