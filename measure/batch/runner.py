@@ -181,7 +181,9 @@ def collect(client, plan, options: dict[str, Any], progress: Progress) -> list[d
             if progress.bar is not None:
                 progress.update(done=done, failed=failed, running=_running(client))
     except KeyboardInterrupt:
-        client.cancel(list(pending))
+        for fut in [f for f in pending if f.status == "finished"]:  # done, not yet gathered
+            rows[futures[fut]] = _row_of(fut, plan[futures[fut]])
+        client.cancel([f for f in pending if rows[futures[f]] is None])
         for i, r in enumerate(rows):
             if r is None:
                 rows[i] = _stub_row(*plan[i], "interrupted", "interrupted before it finished")

@@ -69,11 +69,11 @@ def test_a_worker_killed_mid_task_is_replaced_and_its_task_rerun(two_units, plai
 def _wait_for_any(paths: list[Path], timeout_s: float) -> int:
     """The index of the first of ``paths`` to appear."""
     deadline = time.monotonic() + timeout_s
-    while not any(p.is_file() for p in paths):
+    while not any(p.exists() for p in paths):
         if time.monotonic() > deadline:
             raise TimeoutError(f"none of {paths} appeared in {timeout_s:.0f} s")
-        time.sleep(0.2)
-    return next(i for i, p in enumerate(paths) if p.is_file())
+        time.sleep(0.05)
+    return next(i for i, p in enumerate(paths) if p.exists())
 
 
 def test_ctrl_c_keeps_every_finished_session_whole(two_units, bad_session, sessions_dir,
@@ -91,7 +91,11 @@ def test_ctrl_c_keeps_every_finished_session_whole(two_units, bad_session, sessi
     try:
         first = _wait_for_any([out / a.name / "results.json", out / b.name / "results.json"],
                               600)
-        time.sleep(1.0)  # the other good one is running now
+        # once the other good one has started (its output folder made: one worker, so the
+        # first one's task has returned): a small session runs in about a second, so a
+        # fixed pause raced both ways (the other one finished first, or the first one was
+        # not yet reported)
+        _wait_for_any([out / (b if first == 0 else a).name], 600)
         os.killpg(proc.pid, signal.SIGINT)
         _, err = proc.communicate(timeout=120)
     finally:
