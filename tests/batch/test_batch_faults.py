@@ -110,8 +110,12 @@ def test_ctrl_c_keeps_every_finished_session_whole(two_units, bad_session, sessi
     status = dict(zip(table["name"], table["status"], strict=True))
     assert status[done.name] == "ok"
     assert status["broken"] in ("bad session", "interrupted")  # run order is Dask's
-    assert status[other.name] == "interrupted"
-    doc = json.loads((out / done.name / "results.json").read_text())
-    assert comparable(doc) == comparable(plain_run(done))
-    assert (out / done.name / "report.html").stat().st_size > 10_000
-    assert not list((out / done.name).glob(".*.tmp"))
+    # the other one was running when the signal came: interrupted, or (on a loaded
+    # machine, the signal handled late) finished, and then taken as finished
+    assert status[other.name] in ("interrupted", "ok")
+    for session in (s for s in (done, other) if status[s.name] == "ok"):
+        doc = json.loads((out / session.name / "results.json").read_text())
+        assert comparable(doc) == comparable(plain_run(session))
+        assert (out / session.name / "report.html").stat().st_size > 10_000
+    for session in (done, other):  # never half-written, finished or not
+        assert not list((out / session.name).glob(".*.tmp"))
