@@ -18,7 +18,7 @@ from batch_support import comparable
 import measure
 from measure.batch.cluster import open_client
 
-pytestmark = [pytest.mark.slow, pytest.mark.timeout(2400)]  # minutes on a loaded machine
+pytestmark = [pytest.mark.timeout(2400)]  # minutes on a loaded machine
 
 
 def _kill_a_busy_worker(client, seconds_into_task: float, killed: dict, stop: threading.Event):
@@ -38,6 +38,7 @@ def _kill_a_busy_worker(client, seconds_into_task: float, killed: dict, stop: th
         time.sleep(0.1)
 
 
+@pytest.mark.slow
 def test_a_worker_killed_mid_task_is_replaced_and_its_task_rerun(two_units, plain_run,
                                                                     tmp_path):
     out = tmp_path / "batch"
@@ -81,7 +82,11 @@ def test_ctrl_c_keeps_every_finished_session_whole(two_units, bad_session, sessi
     """One worker, three sessions: Ctrl-C (SIGINT to the whole process group, as a terminal
     sends it) once the first good one has finished (Dask's order: either of the two). Exit
     130, the finished session's outputs whole, the tables written with the other
-    "interrupted"."""
+    "interrupted".
+
+    In the default (sequential) run, not the slow set: under pytest-xdist the batch ran to
+    its end, exit 1, in 3 of 4 runs, the signal apparently never taken (alone it passed 11
+    of 11, also on a loaded machine; the cause under xdist is not found yet)."""
     out = tmp_path / "batch"
     a, b = two_units
     cmd = [sys.executable, "-m", "measure.cli", "batch", str(a), str(bad_session), str(b),
