@@ -26,9 +26,10 @@ def test_emcee_so_imported_samples_a_gaussian():
     from measure.mapping._emcee import emcee
 
     rng = np.random.default_rng(1)
-    np.random.seed(1)  # emcee draws its moves from numpy's global state
     sampler = emcee.EnsembleSampler(16, 2, lambda x: -0.5 * np.sum(x * x, axis=1),
                                     vectorize=True, moves=[(emcee.moves.DEMove(), 1.0)])
+    # emcee draws its moves from a legacy RandomState of its own: seed it for a fixed run
+    sampler.random_state = np.random.RandomState(1).get_state()
     sampler.run_mcmc(rng.normal(size=(16, 2)), 1500, progress=False)
     draws = sampler.get_chain(discard=300, flat=True)
     assert abs(draws.mean()) < 0.1
