@@ -6,9 +6,9 @@ import dataclasses
 
 import numpy as np
 import pytest
+from render_support import noisy_planes
 
 from measure import synth
-from measure.ingest.decode import Plane
 from measure.mapping import edges as edg
 from measure.mapping import geometry
 
@@ -25,13 +25,7 @@ def rgb_picture():
     lens = synth.Lens(f_mm=7.0, alpha=0.46, field_stop_deg=95.0)
     lin = synth.render_linear("mapping", lens, cam, SCENE,
                               channels=("red", "green", "blue"))
-    rng = np.random.default_rng(1)
-    planes = {}
-    for ch, v in lin.items():
-        v = v / np.nanmax(lin["green"]) * 0.7
-        v = v + rng.normal(0, 1, v.shape) * np.sqrt(1e-6 + 2e-5 * np.clip(v, 0, None))
-        planes[ch] = Plane(data=v.astype(np.float32), valid=None, x0_px=0.0, y0_px=0.0,
-                           step_px=1.0)
+    planes = noisy_planes(lin, seed=1)
     geo = geometry.find_geometry(planes["green"], width_px=cam.width_px,
                                  height_px=cam.height_px)
     return planes, geo, cam, lens
