@@ -175,6 +175,24 @@ def _choose_walk(per, data, lay, nuis, start, geo, rig_p: RigPriors, *, n_panned
     return (nuis_w, start_w, record) if kept else (nuis, start, record)
 
 
+def _draws(problem, flat, nuis, rig_p: RigPriors, *, seed: int, systematic, pixel_pitch_mm,
+           phase_names, table_radius_mm: float):
+    """The posterior draws with every Type-B term convolved in: the images' (f, α), the
+    pupil offset's and walk's where sampled, and the squares' scale where it was not
+    sampled. Returns (draws, the scale's prior draws or None)."""
+    dr = draw_samples(problem, flat, seed=seed, systematic=systematic,
+                      pixel_pitch_mm=pixel_pitch_mm, phase_names=phase_names)
+    if problem.i_d is not None and len(systematic) > 2:
+        dr = convolve_pupil_systematic(dr, problem.i_d, float(systematic[2]), seed=seed)
+    if problem.i_w is not None and len(systematic) > 3:
+        dr = convolve_pupil_systematic(dr, problem.i_w, float(systematic[3]), seed=seed + 1,
+                                       name="pupil_walk_mm", carry=problem.i_d)
+    scale_draws = None
+    if nuis.scale_sd is None and rig_p.square_scale_sd(table_radius_mm) > 0:
+        dr, scale_draws = convolve_scale(dr, rig_p.square_scale_sd(table_radius_mm), seed=seed)
+    return dr, scale_draws
+
+
 def fit_mapping(edge_sets: Sequence[Any], *, pixel_pitch_mm: float, table_radius_mm: float,
                 square_deg: float, pupil_offset_mm: float = 0.0,
                 rotations_deg: Sequence[float | None] | None = None, seed: int = 0,
@@ -311,16 +329,9 @@ def fit_mapping(edge_sets: Sequence[Any], *, pixel_pitch_mm: float, table_radius
                                                    n_walkers=n_walkers, n_burn=n_burn,
                                                    n_steps=n_steps, max_steps=max_steps)
     # 5. draws, edges table, quality gate, results block
-    dr = draw_samples(problem, flat, seed=seed, systematic=systematic,
-                      pixel_pitch_mm=pixel_pitch_mm, phase_names=lay.names)
-    if problem.i_d is not None and len(systematic) > 2:
-        dr = convolve_pupil_systematic(dr, problem.i_d, float(systematic[2]), seed=seed)
-    if problem.i_w is not None and len(systematic) > 3:
-        dr = convolve_pupil_systematic(dr, problem.i_w, float(systematic[3]), seed=seed + 1,
-                                       name="pupil_walk_mm", carry=problem.i_d)
-    scale_draws = None
-    if nuis.scale_sd is None and rig_p.square_scale_sd(table_radius_mm) > 0:
-        dr, scale_draws = convolve_scale(dr, rig_p.square_scale_sd(table_radius_mm), seed=seed)
+    dr, scale_draws = _draws(problem, flat, nuis, rig_p, seed=seed, systematic=systematic,
+                             pixel_pitch_mm=pixel_pitch_mm, phase_names=lay.names,
+                             table_radius_mm=table_radius_mm)
     if not converged:
         notes.append(str(NotConverged(tau, total)))
         if require_converged:
