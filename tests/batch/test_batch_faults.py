@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -77,28 +78,43 @@ def _wait_for_any(paths: list[Path], timeout_s: float) -> int:
     return next(i for i, p in enumerate(paths) if p.exists())
 
 
+@contextlib.contextmanager
+def _sigint_as_at_a_terminal():
+    """Children started inside take SIGINT's default action, as under a terminal.
+
+    A command started in the background by a non-interactive shell (``cmd &`` in a script,
+    as CI and job runners start a test suite) inherits SIGINT *ignored*, and so do its
+    children; a Python started that way keeps it ignored (it installs its
+    KeyboardInterrupt handler only where SIGINT is at its default). The batch under test
+    would then never see the Ctrl-C. This was the "flake" that made the batch run to its
+    end with exit 1 in whole suites: it failed every time the suite ran in the
+    background. A handled signal is reset to its default at exec, so the parent installs
+    Python's handler while the child is started."""
+    ignored = signal.getsignal(signal.SIGINT) == signal.SIG_IGN
+    if ignored:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        yield
+    finally:
+        if ignored:
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 @pytest.mark.slow
-@pytest.mark.xfail(strict=False, reason="known flake, cause not found: in some runs the "
-                   "batch takes no notice of the SIGINT and runs to its end (exit 1); alone "
-                   "it passed 11 of 11, in whole suites it failed 4 times")
 def test_ctrl_c_keeps_every_finished_session_whole(two_units, bad_session, sessions_dir,
                                                   plain_run, tmp_path):
     """One worker, three sessions: Ctrl-C (SIGINT to the whole process group, as a terminal
     sends it) once the first good one has finished (Dask's order: either of the two). Exit
     130, the finished session's outputs whole, the tables written with the other
-    "interrupted".
-
-    A known flake (xfail, not strict): in whole suites (the slow set under xdist, and once
-    the sequential default run) the batch sometimes ran to its end, exit 1, as if the
-    signal was never taken; alone it passed 11 of 11, also on a loaded machine. The cause
-    is not found yet: the batch's handling of a SIGINT that arrives while its main thread
-    waits on Dask is the suspect."""
+    "interrupted". The batch is started with SIGINT at its default, as from a terminal,
+    whatever the suite was started with (see ``_sigint_as_at_a_terminal``)."""
     out = tmp_path / "batch"
     a, b = two_units
     cmd = [sys.executable, "-m", "measure.cli", "batch", str(a), str(bad_session), str(b),
            "--out", str(out), "--workers", "1"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)
+    with _sigint_as_at_a_terminal():
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                text=True, start_new_session=True)
     try:
         first = _wait_for_any([out / a.name / "results.json", out / b.name / "results.json"],
                               600)
