@@ -300,6 +300,19 @@ def process_figures(sdir: Path, work: Path, tree: Path | None, tag: str) -> dict
             "results": ip.get("results")}
 
 
+def _compile_package(tree: Path | None) -> None:
+    """The package's modules compiled to bytecode, as ``pip install`` leaves them.
+
+    A fresh process is timed as a user's installed copy runs it. Without the ``.pyc``
+    files (an editable checkout under ``PYTHONDONTWRITEBYTECODE=1``, as on the project's
+    machine) every run compiles the package's ~150 modules from source again, measured at
+    0.3–0.4 s of CPU a run, which no user pays."""
+    import compileall
+
+    root = (tree / "measure") if tree is not None else Path(__file__).resolve().parent
+    compileall.compile_dir(str(root), quiet=2)
+
+
 #: rounds of :func:`process_figures` per tree, the trees alternating within each round
 PROCESS_ROUNDS = 2
 
@@ -311,6 +324,8 @@ def alternated_process_figures(sdir: Path, work: Path, trees: dict,
     run was fastest (each round's figures kept together, ratios to the floors measured
     beside them). ``rounds_cold_s`` lists every round's cold process, wall seconds."""
     runs: dict[str, list[dict]] = {name: [] for name in trees}
+    for tree in trees.values():
+        _compile_package(tree)
     for _ in range(rounds):
         for name, tree in trees.items():
             runs[name].append(process_figures(sdir, work, tree, name.replace(" ", "-")))

@@ -108,5 +108,10 @@ def atomic_write_json(path: str | os.PathLike, obj) -> Path:
 
 
 def atomic_write_csv(path: str | os.PathLike, frame) -> Path:
-    """Write a pandas DataFrame as CSV atomically (no index column)."""
+    """Write a table as CSV atomically (no index column): a :class:`measure.table.Columns`
+    (no pandas needed) or a pandas DataFrame, in the same format."""
+    from measure.table import Columns
+
+    if isinstance(frame, Columns):
+        return atomic_write_text(path, frame.to_csv())
     return atomic_write_text(path, frame.to_csv(index=False, float_format="%.10g"))
