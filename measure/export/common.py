@@ -197,25 +197,34 @@ def _centre(mapping: dict, where: str) -> tuple[float, float]:
     raise ExportError(f"{where}: mapping.cameras has no image centre")
 
 
+def _read_curve(path: Path):
+    """illumination.csv as a DataFrame (one line naming the file when it is not a CSV)."""
+    import pandas as pd
+
+    try:
+        return pd.read_csv(path)
+    except (ValueError, pd.errors.ParserError) as exc:
+        raise ExportError(f"{path}: not an illumination curve ({exc})") from None
+
+
 def _illumination(results_dir: Path | None, results: dict, table=None):
-    """The curve (θ, RI, lo95, hi95, reach) from ``table`` (a DataFrame of illumination.csv's
-    columns) or the results folder's illumination.csv; None where there is none."""
+    """The curve (θ, RI, lo95, hi95, reach) from ``table`` (illumination.csv's columns: a
+    :class:`measure.table.Columns` or a DataFrame) or the results folder's
+    illumination.csv; None where there is none. pandas is imported only to read the file."""
     ill = results.get("illumination") or {}
     name = ill.get("curve")
     reach = ill.get("reach_deg")
     if reach is None or (table is None and (not name or results_dir is None)):
         return None
-    import pandas as pd
-
     path = results_dir / name if table is None else "illumination table"
     if table is None and not path.is_file():
         return None
+    if table is None:
+        table = _read_curve(path)
     try:
-        df = pd.read_csv(path) if table is None else table
-        th = df["theta_deg"].to_numpy(float)
-        val = df["value"].to_numpy(float)
-        lo, hi = df["ci95_lo"].to_numpy(float), df["ci95_hi"].to_numpy(float)
-    except (KeyError, ValueError, pd.errors.ParserError) as exc:
+        th, val, lo, hi = (np.asarray(table[c], dtype=float)
+                           for c in ("theta_deg", "value", "ci95_lo", "ci95_hi"))
+    except (KeyError, ValueError, TypeError) as exc:
         raise ExportError(f"{path}: not an illumination curve ({exc})") from None
     keep = np.isfinite(th) & np.isfinite(val) & (th >= 0) & (th <= float(reach) + 1e-9)
     if keep.sum() < 4:
