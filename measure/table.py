@@ -70,8 +70,33 @@ class Columns:
     def __contains__(self, name: object) -> bool:
         return name in self.data
 
-    def __getitem__(self, name: str) -> np.ndarray:
-        return self.data[name]
+    def __getitem__(self, key):
+        """A column by name; any other key (a bool mask, an index array, a slice) selects
+        rows, as on a DataFrame."""
+        if isinstance(key, str):
+            return self.data[key]
+        return self.rows(key)
+
+    def with_columns(self, **new) -> Columns:
+        """This table with the columns ``new`` added (or replaced), same rows."""
+        return Columns({**self.data, **new}, self.integer)
+
+    @classmethod
+    def from_frame(cls, frame) -> Columns:
+        """The columns of a DataFrame (a :class:`Columns` is returned as it is); a column of
+        a pandas nullable integer type becomes float with NaN, named in ``integer``."""
+        if isinstance(frame, Columns):
+            return frame
+        data, integer = {}, set()
+        for name in frame.columns:
+            col = frame[name]
+            if str(col.dtype) in {"Int8", "Int16", "Int32", "Int64", "UInt8", "UInt16",
+                                  "UInt32", "UInt64"}:
+                data[str(name)] = col.to_numpy(dtype=float, na_value=np.nan)
+                integer.add(str(name))
+            else:
+                data[str(name)] = col.to_numpy()
+        return cls(data, frozenset(integer))
 
     def rows(self, keep) -> Columns:
         """The rows where ``keep`` (bool or integer index array) selects them."""

@@ -66,3 +66,14 @@ def test_module_imports_no_pandas():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True).stdout.strip()
     assert out == "False"
+
+
+def test_a_frame_round_trips_and_rows_select_as_on_a_frame():
+    t = _edges_like(60, 5)
+    back = Columns.from_frame(t.to_frame())
+    assert back.columns == t.columns and back.integer == {"k"}
+    assert back.to_csv() == t.to_csv()
+    assert Columns.from_frame(t) is t
+    sel = t[t["used"]]
+    assert len(sel) == int(t["used"].sum()) and sel.columns == t.columns
+    assert t.with_columns(x_px=np.arange(60.0)).columns[-1] == "x_px"

@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from measure.errors import MeasureError
+from measure.table import Columns
 
 __all__ = [
     "BoardInputs",
@@ -119,7 +120,7 @@ class MappingInputs:
 
     Attributes
     ----------
-    edges : DataFrame
+    edges : measure.table.Columns
         edges.csv (k, azimuth_deg, theta_deg, r_px, sigma_px, residual_px, used, image,
         channel, s_px, x_px, y_px).
     samples : ndarray, shape (n, p)
@@ -306,13 +307,23 @@ def _crop(plane, x_px: float, y_px: float, half_px: float, *, code_max=None,
                          caption)
 
 
+def _edge_table(post) -> Columns | None:
+    """The posterior's edges table as columns: its ``edge_columns`` (no pandas), else the
+    DataFrame ``edges`` (the example report's, an older result)."""
+    cols = getattr(post, "edge_columns", None)
+    if cols is None:
+        cols = getattr(post, "edges", None)
+    return None if cols is None else Columns.from_frame(cols)
+
+
 def _edge_xy(edges, cameras_by_image: Mapping[str, Any]):
     """Sensor (x, y) of every edge from its signed azimuth, radius and its image's camera."""
     x = np.full(len(edges), np.nan)
     y = np.full(len(edges), np.nan)
-    img = edges["image"].astype(str).to_numpy() if "image" in edges else np.array([""] * len(edges))
-    sign = np.sign(edges["azimuth_deg"].to_numpy(float)) if "azimuth_deg" in edges else 1.0
-    r = np.abs(edges["r_px"].to_numpy(float))
+    img = (np.asarray(edges["image"]).astype(str) if "image" in edges
+           else np.array([""] * len(edges)))
+    sign = np.sign(np.asarray(edges["azimuth_deg"], float)) if "azimuth_deg" in edges else 1.0
+    r = np.abs(np.asarray(edges["r_px"], float))
     for name, cam in cameras_by_image.items():
         sel = img == str(name)
         # a direction to the camera's left (azimuth > 0) is imaged left of the centre
@@ -413,13 +424,13 @@ def response_inputs(response) -> ResponseInputs:
 
 def mapping_inputs(post, mapping, session, images, warnings: list[str]) -> MappingInputs:
     """The posterior, its edges (with sensor x, y) and the first mapping image's views."""
-    edges = post.edges
+    edges = _edge_table(post)
     cams = list(getattr(mapping, "cameras", None) or post.cameras or ())
     shots = list(session.mapping) if session is not None else []
     by_image = {sh.file: c for sh, c in zip(shots, cams, strict=False)}
     if edges is not None and len(edges) and not {"x_px", "y_px"} <= set(edges.columns):
-        edges = edges.copy()
-        edges["x_px"], edges["y_px"] = _edge_xy(edges, by_image)
+        x, y = _edge_xy(edges, by_image)
+        edges = edges.with_columns(x_px=x, y_px=y)
     thumb = zoom = centre = zoom_half = None
     if images is not None and shots:
         try:
@@ -461,16 +472,16 @@ def _mapping_views(images, shot, edges, cam):
     centre = None if cam is None else (cam.centre_x_px, cam.centre_y_px)
     zoom = zoom_half = None
     if edges is not None and len(edges) and centre is not None:
-        e = edges[(edges["image"].astype(str) == shot.file)
-                  & (edges["channel"] == "green" if "channel" in edges else True)]
-        if "used" in e:
-            e = e[e["used"].astype(bool)]
-        if len(e):
-            d = np.hypot(e["x_px"] - centre[0], e["y_px"] - centre[1])
-            kk = int(np.nanargmax(d.to_numpy(float)))
+        keep = edges["image"].astype(str) == shot.file
+        if "channel" in edges:
+            keep &= edges["channel"].astype(str) == "green"
+        if "used" in edges:
+            keep &= edges["used"].astype(bool)
+        if keep.any():
+            x, y = (np.asarray(edges[c], float)[keep] for c in ("x_px", "y_px"))
+            kk = int(np.nanargmax(np.hypot(x - centre[0], y - centre[1])))
             zoom_half = 0.06 * im.width_px
-            zoom = _crop(plane, float(e["x_px"].iloc[kk]), float(e["y_px"].iloc[kk]),
-                         zoom_half, code_max=code_max)
+            zoom = _crop(plane, float(x[kk]), float(y[kk]), zoom_half, code_max=code_max)
     return thumb, zoom, centre, zoom_half
 
 

@@ -389,12 +389,12 @@ def _edges_image(page: _Page, mi: MappingInputs) -> str:
         return ""
     e = mi.edges
     if mi.image_name is not None and "image" in e.columns:
-        e = e[e["image"].astype(str) == str(mi.image_name)]
-    if "channel" in e.columns and (e["channel"] == "green").any():
-        e = e[e["channel"] == "green"]
+        e = e[np.asarray(e["image"]).astype(str) == str(mi.image_name)]
+    if "channel" in e.columns and (np.asarray(e["channel"]).astype(str) == "green").any():
+        e = e[np.asarray(e["channel"]).astype(str) == "green"]
     svg = page.fig("mapping image", "edges_image_figure", mi.image,
-                   x_px=e["x_px"].to_numpy(float), y_px=e["y_px"].to_numpy(float),
-                   used=e["used"].to_numpy(bool) if "used" in e else None,
+                   x_px=np.asarray(e["x_px"], float), y_px=np.asarray(e["y_px"], float),
+                   used=np.asarray(e["used"], bool) if "used" in e else None,
                    centre_xy_px=mi.centre_xy_px, zoom=mi.rim_zoom,
                    zoom_half_px=mi.zoom_half_px)
     if not svg:

@@ -312,7 +312,7 @@ def test_prefetched_figures_are_reused_only_for_the_same_inputs(example, page):
         assert all(memo[k] is f for k, f in ahead.items()) and len(memo) == 9
         # changed mapping inputs: the figures drawn ahead for the old ones are not used
         other = dataclasses.replace(inputs, mapping=dataclasses.replace(
-            inputs.mapping, edges=inputs.mapping.edges.iloc[::2].reset_index(drop=True)))
+            inputs.mapping, edges=inputs.mapping.edges[::2]))
         memo2 = R.prefetch_figures(results, inputs, pool)
         changed = R.render_report(results, other, executor=pool, memo=memo2)
         fresh = R.render_report(results, other, executor=pool)
