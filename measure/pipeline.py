@@ -210,7 +210,10 @@ class MappingOutcome:
 
     @property
     def edges(self):
-        return getattr(self.posterior, "edges", None)
+        """The edges table: the tape posterior's columns (no pandas), or another
+        posterior's DataFrame."""
+        cols = getattr(self.posterior, "edge_columns", None)
+        return cols if cols is not None else getattr(self.posterior, "edges", None)
 
     @property
     def camera(self):

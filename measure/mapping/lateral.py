@@ -14,15 +14,15 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
-import pandas as pd
 
 from measure.mapping.forward import Geometry, signed_theta
 from measure.mapping.indexing import assign, edge_arrays
 from measure.mapping.likelihood import OUTLIER_WIDTH_SQUARES, EdgeLikelihood
 from measure.mapping.sampler import run_sampler
-from measure.mapping.summary import EDGE_COLUMNS, MappingPosterior
+from measure.mapping.summary import MappingPosterior, edge_table
 from measure.model import radius
 from measure.results import estimate
+from measure.table import Columns
 
 __all__ = ["add_lateral_color", "importance_draws", "laplace_start", "lateral_color"]
 
@@ -199,7 +199,7 @@ def _lateral(post, red_sets, blue_sets, *, angles_deg, seed, n_steps, n_burn, ma
             pan = st["rotations_deg"][st["images"].index(name)] if st["rotations_deg"] else None
             for e in range(s.size):
                 row = {"image": name, "channel": chan or ch, "s_px": float(s[e]),
-                       "sigma_px": float(sg[e]), "k": pd.NA, "azimuth_deg": np.nan,
+                       "sigma_px": float(sg[e]), "k": np.nan, "azimuth_deg": np.nan,
                        "theta_deg": np.nan, "r_px": np.nan, "residual_px": np.nan,
                        "used": False}
                 if ok[e]:
@@ -229,7 +229,7 @@ def _lateral(post, red_sets, blue_sets, *, angles_deg, seed, n_steps, n_burn, ma
             dr = (np.asarray(radius(th, red["f_mm"][ir], red["alpha"][ir]))
                   - np.asarray(radius(th, blue["f_mm"][ib], blue["alpha"][ib])))
             out[f"{a:g}"] = estimate(dr)
-    return out, notes, pd.DataFrame(tables, columns=EDGE_COLUMNS)
+    return out, notes, edge_table(tables)
 
 
 def lateral_color(green: MappingPosterior, red_sets: Sequence[Any], blue_sets: Sequence[Any],
@@ -257,7 +257,6 @@ def add_lateral_color(post: MappingPosterior, red_sets, blue_sets, *, angles_deg
                                       max_steps=max_steps)
     block = dict(post.block)
     block["lateral_color_mm"] = lc
-    edges = pd.concat([post.edges, lc_edges], ignore_index=True)
-    edges["k"] = edges["k"].astype("Int64")
-    return dataclasses.replace(post, edges=edges, block=block,
+    edges = Columns.concat([post.edge_columns, lc_edges])
+    return dataclasses.replace(post, edge_columns=edges, block=block,
                                notes=tuple(post.notes) + tuple(lc_notes))

@@ -357,7 +357,8 @@ def fit_mapping(edge_sets: Sequence[Any], *, pixel_pitch_mm: float, table_radius
                  fit_seconds=time.perf_counter() - t0)
     post = MappingPosterior(param_names=dr.names, samples=dr.samples, converged=converged,
                             tau=float(tau), n_steps=int(total), cameras=tuple(cameras),
-                            edges=edges, block=block, notes=tuple(notes), setup=setup)
+                            edge_columns=edges, block=block, notes=tuple(notes),
+                            setup=setup)
     # 6. lateral colour
     if red_sets is not None and blue_sets is not None:
         post = add_lateral_color(post, list(red_sets), list(blue_sets), angles_deg=angles_deg,

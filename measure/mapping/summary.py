@@ -10,21 +10,22 @@ results.json.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-import pandas as pd
 
 from measure.errors import StageError
 from measure.mapping.forward import Geometry, signed_theta
 from measure.mapping.likelihood import EdgeLikelihood
 from measure.model import CameraModel, max_theta, radius, radius_derivative, theta_from_radius
 from measure.results import estimate
+from measure.table import Columns
 
 __all__ = ["EDGE_COLUMNS", "MAX_RMS_SQUARES", "Draws", "MappingPosterior", "derived",
-           "draw_samples", "edges_table", "quality_gate", "results_block"]
+           "draw_samples", "edge_table", "edges_table", "quality_gate", "results_block"]
 
 MAX_RMS_SQUARES = 0.1   # edge residual rms above this fraction of a square: mis-indexed
 EDGE_COLUMNS = ["k", "azimuth_deg", "theta_deg", "r_px", "sigma_px", "residual_px", "used",
@@ -54,9 +55,11 @@ class MappingPosterior:
         Length of the production chain, steps (after burn-in).
     cameras : tuple of CameraModel
         One per image: posterior-median centre, the EdgeSet's roll, f_px, α.
-    edges : pandas.DataFrame
+    edge_columns : measure.table.Columns
         One row per input edge: the contract's ``edges.csv`` columns (k, azimuth_deg,
-        theta_deg, r_px, sigma_px, residual_px, used) plus image, channel, s_px.
+        theta_deg, r_px, sigma_px, residual_px, used) plus image, channel, s_px; ``k`` is
+        NaN where the edge was not indexed. The same table as a DataFrame is
+        :attr:`edges` (made on first use: a run never imports pandas).
     block : dict
         The ``mapping`` dict of results.json (CONTRACT.md) plus lateral_color_mm,
         reach_deg, converged, tau, n_steps, images (centre/roll/phase per image).
@@ -73,7 +76,7 @@ class MappingPosterior:
     tau: float
     n_steps: int
     cameras: tuple[CameraModel, ...]
-    edges: pd.DataFrame
+    edge_columns: Columns
     block: dict[str, Any]
     notes: tuple[str, ...] = ()
     setup: dict[str, Any] = field(default_factory=dict, repr=False)
@@ -81,6 +84,14 @@ class MappingPosterior:
     def column(self, name: str) -> np.ndarray:
         """Samples of one parameter by name, shape (n,)."""
         return self.samples[:, self.param_names.index(name)]
+
+    @functools.cached_property
+    def edges(self):
+        """:attr:`edge_columns` as a pandas DataFrame (``k`` as ``Int64``)."""
+        return self.edge_columns.to_frame()
+
+    def __getstate__(self):  # pickled without the DataFrame (a cache entry needs no pandas)
+        return {k: v for k, v in self.__dict__.items() if k != "edges"}
 
 
 
@@ -199,7 +210,7 @@ def edges_table(per, problem: EdgeLikelihood, dr: Draws, kept):
                              "phase_deg": math.degrees(float(ph_med[j])), "pan_deg": pan_est})
         for e in range(s_all.size):
             row = {"image": p["name"], "channel": p["channel"], "s_px": float(s_all[e]),
-                   "sigma_px": float(p["sg"][e]), "k": pd.NA, "azimuth_deg": np.nan,
+                   "sigma_px": float(p["sg"][e]), "k": np.nan, "azimuth_deg": np.nan,
                    "theta_deg": np.nan, "r_px": np.nan, "residual_px": np.nan, "used": False}
             if ok[e]:
                 phi = ph_med[j] + m["sq"] * p["k"][e]
@@ -210,15 +221,22 @@ def edges_table(per, problem: EdgeLikelihood, dr: Draws, kept):
                            theta_deg=abs(math.degrees(th)), r_px=abs(s_all[e] - sc_med[j]),
                            residual_px=float(s_all[e] - s_pred), used=bool(next(used_iter)))
             rows.append(row)
-    edges = pd.DataFrame(rows, columns=EDGE_COLUMNS)
-    edges["k"] = edges["k"].astype("Int64")
-    return cameras, images_block, edges, used, m
+    return cameras, images_block, edge_table(rows), used, m
 
 
-def quality_gate(per, edges: pd.DataFrame, f_med: float, geo: Geometry, n_used: int) -> float:
+def edge_table(rows: list[dict]) -> Columns:
+    """The edges table (:data:`EDGE_COLUMNS`, in order) from one dict per edge (``k`` NaN
+    where not indexed)."""
+    data = {c: [r[c] for r in rows] for c in EDGE_COLUMNS}
+    kinds = {"used": bool, "image": str, "channel": str}
+    return Columns({c: np.array(v, dtype=kinds.get(c, float)) for c, v in data.items()},
+                   integer={"k"})
+
+
+def quality_gate(per, edges: Columns, f_med: float, geo: Geometry, n_used: int) -> float:
     """The used edges' rms residual (px); raises StageError where it shows a mis-indexed
     tape (residuals of a good part of a square; real edge noise is hundredths of a px)."""
-    res_used = edges.loc[edges["used"], "residual_px"].to_numpy(float)
+    res_used = np.asarray(edges["residual_px"], float)[np.asarray(edges["used"], bool)]
     rms = float(np.sqrt(np.mean(res_used**2))) if res_used.size else 0.0
     square_px = abs(f_med) * geo.square_rad
     if rms > MAX_RMS_SQUARES * square_px or not np.isfinite(rms):
@@ -232,7 +250,7 @@ def quality_gate(per, edges: pd.DataFrame, f_med: float, geo: Geometry, n_used: 
 
 def field_reach(edges, sc_med, f_med, a_med, picture_extent_px, field_reach_deg, sq):
     """(reach of the indexed edges, the picture's reach used for 90° values, tolerance)."""
-    th_idx = edges["theta_deg"].to_numpy(float)
+    th_idx = np.asarray(edges["theta_deg"], float)
     reach_deg = float(np.nanmax(th_idx)) if np.isfinite(th_idx).any() else 0.0
     # the last edge found is usually inside the field stop by up to a square: a value
     # is given when the used edges come within one square of the angle
