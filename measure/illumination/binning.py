@@ -350,8 +350,7 @@ def stop_margin_px(prof_sum: np.ndarray, prof_n: np.ndarray, *, dark_fraction: f
         ½·erfc(k/√2) = tol); ``sigma``, ``edge``: the step's σ and half-intensity radius
         (None where the step fit failed); all None where no dark edge is seen.
     """
-    from scipy.optimize import least_squares
-    from scipy.special import erfc, erfcinv
+    from measure.numerics import erfc, erfcinv, least_squares
 
     out = {"r_dark": None, "margin": None, "sigma": None, "edge": None}
     ok = prof_n >= 10

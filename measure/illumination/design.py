@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Design", "Rows", "bspline_rows", "make_design"]
+__all__ = ["Design", "Rows", "bspline_rows", "make_design", "spline_derivative"]
 
 
 def bspline_rows(x: np.ndarray, t: np.ndarray):
@@ -51,6 +51,35 @@ def _basis_by_row(x: np.ndarray, t: np.ndarray):
         val *= s
         val += np.take(coef[m], j, axis=1)
     return j, val
+
+
+def spline_derivative(t: np.ndarray, c: np.ndarray, x: np.ndarray, nu: int) -> np.ndarray:
+    """The ``nu``-th derivative (nu ≤ 3) of the cubic spline Σ c_j N_j on clamped knots
+    ``t`` at ``x`` (clipped to [t[3], t[-4]]), shape x.shape.
+
+    From each span's polynomial pieces (:func:`_span_polynomials`), differentiated in the
+    span's coordinate; at a knot the span to its right (the last span at the end), as
+    ``scipy.interpolate.BSpline(t, c, 3).derivative(nu)`` evaluates (equal to 1e-10 in the
+    tests). Here so that the intervals' PSF term needs no ``scipy.interpolate`` (whose
+    import cost a fresh process ~0.5 s of CPU with its ``scipy._lib`` share).
+    """
+    k = 3
+    t = np.asarray(t, dtype=np.float64)
+    xa = np.asarray(x, dtype=np.float64)
+    xs = np.clip(xa.ravel(), t[k], t[-k - 1])
+    j = _span_index(xs, t) - k
+    coef, h = _span_polynomials(t)                    # (4 powers, 4 functions, n_spans)
+    # the span's cubic in s = (x − t_i)/h: Σ_f c_{j+f} coef[m, f]
+    cj = np.asarray(c, dtype=np.float64)[np.arange(4)[None, :] + np.arange(h.size)[:, None]]
+    poly = np.einsum("mfs,sf->ms", coef, cj)          # (4 powers, n_spans)
+    d = np.zeros_like(poly)
+    for m in range(nu, 4):
+        d[m - nu] = poly[m] * math.factorial(m) / math.factorial(m - nu)
+    s = (xs - t[j + k]) / h[j]
+    out = d[3 - nu][j] if nu <= 3 else np.zeros(xs.size)
+    for m in range(2 - nu, -1, -1):
+        out = out * s + d[m][j]
+    return (out / h[j] ** nu).reshape(xa.shape)
 
 
 def _span_index(x: np.ndarray, t: np.ndarray) -> np.ndarray:

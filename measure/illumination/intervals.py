@@ -21,6 +21,7 @@ import math
 
 import numpy as np
 
+from measure.illumination.design import spline_derivative
 from measure.illumination.solve import Fit
 from measure.model import radius, radius_derivative
 
@@ -49,21 +50,17 @@ def cluster_ids(s, wall_cell_rad: float) -> dict:
 
 
 def _cluster_scores(fit: Fit, cl: dict, Z: np.ndarray) -> np.ndarray:
-    """Σ_c (w r)ᵢ Aᵢ·Z over the rows of each (wall, tile) cluster, shape (n_both, m).
-
-    With few columns of Z, A·Z first (one sparse-times-dense product) and a sum per
-    cluster; else the sparse scores C·diag(w r)·A times Z.
-    """
-    from scipy import sparse
-
+    """Σ_c (w r)ᵢ Aᵢ·Z over the rows of each (wall, tile) cluster, shape (n_both, m)
+    (:meth:`Normal.scores`)."""
     wr = fit.weights * fit.resid
-    both, n_both = cl["both"], cl["n_both"]
-    if Z.shape[1] <= 8:
-        AZ = fit.normal.dot(Z)                                  # shape (N, m)
-        return np.stack([np.bincount(both, wr * AZ[:, j], minlength=n_both)
-                         for j in range(Z.shape[1])], axis=1)
-    C = sparse.csr_array((wr, (both, np.arange(wr.size))), shape=(n_both, wr.size))
-    return np.asarray((C @ fit.normal.B) @ Z)
+    return fit.normal.scores(cl["both"], cl["n_both"], wr, Z)
+
+
+def _parent_sums(T: np.ndarray, parent: np.ndarray, n: int) -> np.ndarray:
+    """The rows of T (n_both, m) added up by their parent cluster (0 … n − 1), (n, m)."""
+    out = np.zeros((n, T.shape[1]))
+    np.add.at(out, parent, T)
+    return out
 
 
 def robust_variance(fit: Fit, s, M: np.ndarray, *, wall_cell_rad: float,
@@ -74,8 +71,6 @@ def robust_variance(fit: Fit, s, M: np.ndarray, *, wall_cell_rad: float,
     sandwich is made for those k coefficients and M applied after, so the scores are
     (clusters × k), not (clusters × m). ``clusters``: :func:`cluster_ids` of ``s``, reused.
     """
-    from scipy import sparse
-
     M = np.asarray(M, dtype=np.float64)
     cl = clusters if clusters is not None else cluster_ids(s, wall_cell_rad)
     n, p = fit.resid.size, fit.design.n_params
@@ -92,11 +87,7 @@ def robust_variance(fit: Fit, s, M: np.ndarray, *, wall_cell_rad: float,
     # every (wall, tile) cluster lies in one tile and one wall patch: their scores add up
     for parent, c in ((cl["of_tile"], cl["n_tile"]), (cl["of_wall"], cl["n_wall"]),
                       (None, cl["n_both"])):
-        T = T_both
-        if parent is not None:
-            C = sparse.csr_array((np.ones(cl["n_both"]), (parent, np.arange(cl["n_both"]))),
-                                 shape=(c, cl["n_both"]))
-            T = C @ T_both
+        T = T_both if parent is None else _parent_sums(T_both, parent, c)
         ss = np.einsum("ij,jk,ik->i", Mc, T.T @ T, Mc) if by_coef else np.sum(T * T, axis=0)
         out.append(ss * c / max(c - 1, 1) * (n - 1) / max(n - p, 1))
     v_tile, v_wall, v_both = out
@@ -121,15 +112,12 @@ def noise_sd_and_confounding(fit: Fit, theta: np.ndarray):
 def blur_bias(design, beta: np.ndarray, theta: np.ndarray, camera,
               sigma_px: float) -> np.ndarray:
     """|σ²/2·∇²F| / F at θ for the fitted radial falloff (a log-scale σ, shape θ.shape)."""
-    from scipy.interpolate import BSpline
-
     if not sigma_px > 0:
         return np.zeros(theta.shape)
     c = np.zeros(design.n_fb)
     c[design.f_free] = beta[:len(design.f_free)]
-    spl = BSpline(design.t_f, c, 3, extrapolate=False)
     th = np.clip(theta, design.t_f[0], design.t_f[-1])
-    f1, f2 = spl.derivative(1)(th), spl.derivative(2)(th)
+    f1, f2 = spline_derivative(design.t_f, c, th, 1), spline_derivative(design.t_f, c, th, 2)
     r1 = radius_derivative(th, camera.f_px, camera.alpha)
     h = 1e-4
     r2 = (radius_derivative(th + h, camera.f_px, camera.alpha)
@@ -144,10 +132,9 @@ def blur_bias(design, beta: np.ndarray, theta: np.ndarray, camera,
     w = 2.0 * sigma_px / r1
     hi = np.clip(th + w, design.t_f[0], design.t_f[-1])
     lo = np.clip(th - w, design.t_f[0], design.t_f[-1])
-    d1 = spl.derivative(1)
-
     def slope(t):
-        return d1(t) / radius_derivative(t, camera.f_px, camera.alpha)
+        return (spline_derivative(design.t_f, c, t, 1)
+                / radius_derivative(t, camera.f_px, camera.alpha))
 
     kink = np.abs(slope(hi) - slope(lo)) * sigma_px / math.sqrt(2 * math.pi)
     # and a bin's place is uncertain by ~0.1 px (bin centroids, the mapping's centre)

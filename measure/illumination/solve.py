@@ -1,28 +1,29 @@
 """The separable fit: normal equations from the rows' non-zeros, dense Cholesky, Cauchy IRLS.
 
 With ~600 unknowns and ~200k samples the normal matrix H = AᵀWA + λP is small and dense.
-It is assembled block by block from the rows' few non-zeros (:class:`Normal`), never
-from a sparse-times-sparse product. The rows are put in wall-cell order once; then
+It is assembled block by block from the rows' few non-zeros (:class:`Normal`), in numpy
+alone (no ``scipy.sparse``, ``scipy.linalg``: importing them cost a fresh process ~0.6 s of
+CPU). The rows are put in wall-cell order once; then
 
 - wall × wall: the rows of one wall cell share their 16 wall columns, so each cell adds
   one 16×16 BLAS product;
-- every other block (falloff × falloff, × wall, × gains; wall × gains): the rows are
-  grouped so that a group's rows share their columns (a falloff span, a wall cell, an
-  image), and one sparse (groups × rows) times dense (rows × 16) product gives every
-  group's block (:class:`_Grouped`), scattered into H by ``np.bincount``;
-- gains × gains: ``np.bincount``.
+- (falloff, gain) × wall: a cell's falloff and gain columns as a small dense matrix, one
+  BLAS product a cell (:class:`_Local`);
+- falloff × (falloff, gain), gain × gain: ``np.bincount`` over the falloff spans (the
+  rows of a span share their 4 falloff columns) and images (:class:`_Spans`).
 
-On the 28-image bench session (207k rows, 630 unknowns) one H takes 85 ms of CPU
-against 250 ms for the earlier sparse-times-sparse falloff rows (same loaded box). The
-left/right fit reuses the wall and gain blocks of the symmetric fit's last H (same rows,
-same weights). H is factorised densely (Cholesky, one BLAS thread), and the same factor
-gives the covariance for the intervals (:mod:`.intervals`).
+BLAS products beat elementwise numpy on this box: a (207k, 16) broadcast product costs
+15-25 ms (memory-bound), the 396 per-cell 16×16 products together ~17 ms. The left/right
+fit reuses the cell order and the wall and gain blocks of the symmetric fit's last H
+(same rows, same weights). H is factorised densely (:class:`Cholesky`, one BLAS thread),
+and the same factor gives the covariance for the intervals (:mod:`.intervals`), whose
+cluster scores come from :meth:`Normal.scores`.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from itertools import pairwise
 
 import numpy as np
 
@@ -43,47 +44,163 @@ def _dense_ids(key: np.ndarray) -> tuple[np.ndarray, int]:
     return rank[key], int(present.sum())
 
 
-class _Grouped:
-    """Σ over each group's rows of x_rowᵀ·y_row, for rows whose columns are the group's.
+def _stable_order(key: np.ndarray) -> np.ndarray:
+    """The stable sort of non-negative integer keys (by radix sort where they fit 16 bits:
+    numpy's stable sort of int16 is a counting sort, 15 ms faster on 207k rows)."""
+    if key.size and int(key.max()) < np.iinfo(np.int16).max:
+        key = key.astype(np.int16)
+    return np.argsort(key, kind="stable")
 
-    ``X`` (N, a) holds the rows' values in the columns ``x_cols`` (N, a); the rows with one
-    ``key`` share those columns and the columns ``y_cols`` (N, b) of the ``y`` multiplied
-    later. The values sit once in a sparse (N × groups·a) matrix G, so each product with
-    a dense ``y`` is one sparse-times-dense call, Gᵀ·y, scattered to (x_col, y_col) of a
-    flat array whose rows are ``n_cols`` long (``y_offset`` added to ``y_cols``). With
-    ``order``, G's rows (and those of every ``y``) are the rows in that order.
+
+def _present_columns(group: np.ndarray, cols: np.ndarray, n_groups: int, n_cols: int):
+    """For entries (group, column) (``cols`` shape (N, m), ``group`` (N,)): each group's
+    columns present, as (group, column) pairs in order, and each entry's place among its
+    group's columns; ``np.bincount`` over the pairs, no sort."""
+    key = group[:, None] * n_cols + cols
+    present = np.bincount(key.ravel(), minlength=n_groups * n_cols) > 0
+    rank = np.cumsum(present) - 1
+    width = present.reshape(n_groups, n_cols).sum(axis=1)
+    base = np.cumsum(width) - width
+    g_of, c_of = np.nonzero(present.reshape(n_groups, n_cols))
+    return g_of, c_of, rank[key] - base[group][:, None], width
+
+
+class _Cells:
+    """The rows in wall-cell order: the rows of a cell share their 16 wall columns.
+
+    Holds the order, each cell's row range, the wall values in that order (N, 16) and
+    each cell's wall columns (within the wall block); shared by every design of the same
+    samples and wall knots (the symmetric fit and the halves).
     """
 
-    def __init__(self, key: np.ndarray, X: np.ndarray, x_cols: np.ndarray,
-                 y_cols: np.ndarray, n_cols: int, order: np.ndarray | None = None,
-                 y_offset: int = 0):
-        from scipy import sparse
+    def __init__(self, rows: Rows, n_f: int, n_w: int):
+        n = rows.cell.size
+        self.order = _stable_order(rows.cell)
+        cell = rows.cell[self.order]
+        self.starts = np.r_[0, np.flatnonzero(cell[1:] != cell[:-1]) + 1, n]
+        self.w_val = np.ascontiguousarray(rows.w_val[self.order])
+        self.w_cols = rows.w_col[self.order[self.starts[:-1]]] - n_f      # (n_cells, 16)
+        self.ww_idx = (self.w_cols[:, :, None] * n_w + self.w_cols[:, None, :]).ravel()
+        self._keys = None
 
-        if order is not None:               # G's rows (and y's) in this order of the rows
-            key, X = key[order], X[order]
-        n, a = X.shape
-        gid, n_g = _dense_ids(key)
-        cols = np.empty((n, a), dtype=np.int32)
-        base = gid.astype(np.int32) * np.int32(a)
-        for j in range(a):
-            np.add(base, np.int32(j), out=cols[:, j])
-        self.G = sparse.csr_array((np.ascontiguousarray(X, dtype=np.float64).ravel(),
-                                   cols.ravel(), np.arange(n + 1, dtype=np.int32) * a),
-                                  shape=(n, n_g * a))
-        first = np.empty(n_g, dtype=np.int64)          # one row of each group
-        first[gid] = np.arange(n)
-        if order is not None:
-            first = order[first]
-        yc = y_cols[first] + y_offset
-        self.idx = (x_cols[first][:, :, None] * n_cols + yc[:, None, :]).ravel()
+    def key_layout(self, key: np.ndarray, n_key: int):
+        """The rows in (cell, ``key``) order: that order, each row's (cell, key) segment,
+        their number, the wall values in that order transposed (16, N), each segment's
+        key and each cell's first segment; the last layout kept."""
+        if self._keys is not None and self._keys[0] is key:
+            return self._keys[1]
+        st = self.starts
+        cell = np.repeat(np.arange(st.size - 1), np.diff(st))
+        seg, n_seg = _dense_ids(cell * n_key + key[self.order])
+        within = _stable_order(seg)
+        order = self.order[within]
+        seg = seg[within]
+        first = np.flatnonzero(np.r_[True, seg[1:] != seg[:-1]])
+        seg_cell = cell[within[first]]
+        seg_start = np.searchsorted(seg_cell, np.arange(st.size))
+        val_t = np.ascontiguousarray(self.w_val[within].T)
+        self._keys = (key, (order, seg, n_seg, val_t, key[order[first]], seg_start))
+        return self._keys[1]
 
-    def scatter(self, y: np.ndarray, size: int) -> np.ndarray:
-        """Σ xᵀy of every group, added up in a flat array of ``size`` (``y`` shape (N, b))."""
-        return np.bincount(self.idx, (self.G.T @ y).ravel(), minlength=size)
+    def gram(self, ws: np.ndarray) -> np.ndarray:
+        """Σ over each cell's rows of w·v vᵀ (the wall × wall blocks), (n_cells·256,);
+        ``ws``: the weights in cell order."""
+        st, v = self.starts, self.w_val
+        out = np.empty((st.size - 1, 16, 16))
+        for k in range(st.size - 1):
+            a, b = st[k], st[k + 1]
+            np.matmul(v[a:b].T, v[a:b] * ws[a:b, None], out=out[k])
+        return out.ravel()
+
+
+class _Local:
+    """Each cell's falloff and gain columns as a small dense matrix (rows × the columns
+    present), for the (falloff, gain) × wall blocks as one BLAS product a cell.
+
+    A cell's rows cover ~44 falloff columns and ~11 images (28-image bench session), so
+    the product costs 16 × 55 multiply-adds a row, at BLAS speed: on this box's memory
+    bandwidth that is faster than ``np.bincount`` over the 64 (falloff, wall) pairs of
+    non-zeros a row, and than segment sums of their products.
+    """
+
+    def __init__(self, rows: Rows, cells: _Cells, p: int, off_w: int):
+        o, st = cells.order, cells.starts
+        n_cells = st.size - 1
+        cols = np.concatenate([rows.f_col, rows.g_col[:, None]], axis=1)[o]     # (N, 5)
+        self.val = np.ascontiguousarray(
+            np.concatenate([rows.f_val, rows.g_val[:, None]], axis=1)[o]).ravel()
+        cell = np.repeat(np.arange(n_cells), np.diff(st))
+        g_of, c_of, local, self.width = _present_columns(cell, cols, n_cells, p)
+        i = np.arange(cell.size) - st[cell]                      # the row within its cell
+        self.flat = (i[:, None] * self.width[cell][:, None] + local).ravel()
+        self.idx = (c_of[:, None] * p + off_w + cells.w_cols[g_of]).ravel()
+
+    def products(self, cells: _Cells, ws: np.ndarray) -> np.ndarray:
+        """Σ over each cell's rows of w·(f, g)ᵀ v (v: the wall values), concatenated."""
+        st, v, val, flat = cells.starts, cells.w_val, self.val, self.flat
+        out = []
+        for k in range(st.size - 1):
+            a, b = st[k], st[k + 1]
+            m = (b - a) * int(self.width[k])
+            R = np.bincount(flat[5 * a:5 * b], val[5 * a:5 * b], minlength=m)
+            out.append((R.reshape(b - a, -1).T @ (v[a:b] * ws[a:b, None])).ravel())
+        return np.concatenate(out)
+
+
+class _Spans:
+    """The rows grouped by falloff span (one set of 4 columns a group): the falloff ×
+    (falloff, gain) blocks from ``np.bincount`` over the groups, scattered once into the
+    (falloff + gain)² corner of H."""
+
+    def __init__(self, rows: Rows, n_f: int, off_g: int, n_g: int):
+        self.sid, n_s = _dense_ids(rows.f_col[:, 3])  # the last column: one per span (half)
+        first = np.empty(n_s, dtype=np.int64)
+        first[self.sid] = np.arange(self.sid.size)
+        fc = rows.f_col[first]                                    # (n_s, 4)
+        self.n_s, self.q = n_s, n_f + n_g                  # the corner: f, then g columns
+        self.pairs = [(a, b) for a in range(4) for b in range(a, 4)]
+        q = self.q
+        # each pair's entry (a, b) and its mirror (b, a); the diagonal once
+        ff = [fc[:, a] * q + fc[:, b] for a, b in self.pairs]
+        ffm = [fc[:, b] * q + fc[:, a] for a, b in self.pairs if a != b]
+        self.ff_idx = np.concatenate(ff + ffm)
+        self.mirror = [k for k, (a, b) in enumerate(self.pairs) if a != b]
+        self.fv = np.ascontiguousarray(rows.f_val.T)                    # (4, N)
+        self.g_local = rows.g_col - off_g
+        self.g_val = rows.g_val
+        self.n_g = n_g
+        if n_g:
+            self.fg_key = self.sid * n_g + self.g_local
+            g = np.arange(n_g)
+            self.fg_idx = np.concatenate([(fc[:, a][:, None] * q + n_f + g[None, :]).ravel()
+                                          for a in range(4)])
+
+    def corner(self, w: np.ndarray) -> np.ndarray:
+        """The falloff × falloff block of AᵀWA (both triangles) with the falloff × gain
+        block (falloff rows only), (q, q) with q = n_f + n_g (the gain diagonal not in)."""
+        fv, q = self.fv, self.q
+        wf = fv * w
+        s = [np.bincount(self.sid, wf[a] * fv[b], minlength=self.n_s) for a, b in self.pairs]
+        out = np.bincount(self.ff_idx, np.concatenate(s + [s[k] for k in self.mirror]),
+                          minlength=q * q)
+        if self.n_g:
+            m = self.n_s * self.n_g
+            wg = w * self.g_val
+            fg = [np.bincount(self.fg_key, fv[a] * wg, minlength=m) for a in range(4)]
+            out += np.bincount(self.fg_idx, np.concatenate(fg), minlength=q * q)
+        return out.reshape(q, q)
 
 
 class Normal:
     """Assembles AᵀWA for any row weights W from the fixed rows of a design.
+
+    The blocks: wall × wall, one 16 × 16 BLAS product a wall cell (its rows share their
+    wall columns); (falloff, gain) × wall, one BLAS product a cell with its falloff and
+    gain columns as a small dense matrix (:class:`_Local`); falloff × (falloff, gain) and
+    gain × gain by ``np.bincount`` over falloff spans and images (:class:`_Spans`). Each
+    set of blocks is scattered into H by one ``np.bincount``. No sparse matrix (a run then
+    imports no ``scipy.sparse``: 0.5–0.7 s of a fresh process's CPU with its
+    ``scipy._lib`` share).
 
     Parameters
     ----------
@@ -92,7 +209,7 @@ class Normal:
     design : Design
     reuse : Normal, optional
         A Normal of the same samples with the same wall and gain columns (another
-        falloff: the left/right fit): its cell order, wall groups and last wall × gain
+        falloff: the left/right fit): its cell order and last wall × wall and gain × gain
         block are reused.
     """
 
@@ -101,143 +218,157 @@ class Normal:
         self.n_f, self.off_w, self.off_g = design.n_f, design.n_f, design.n_f + design.n_wcols
         self.n_g = design.n_g
         self.has_wall = rows.w_col is not None
-        self._parts = _row_parts(rows, self.p)
-        self._B = None
         self._lower = None
-        if reuse is not None and self.has_wall == reuse.has_wall and reuse.n_g == self.n_g:
-            self.order, self._wall = reuse.order, reuse._wall
-            self._lower = reuse._lower
-        else:
-            n = rows.f_col.shape[0]
-            self.order = (np.argsort(rows.cell, kind="stable") if self.has_wall
-                          else np.arange(n))
-            self._wall = self._wall_groups(design) if self.has_wall else None
-        self._falloff = self._falloff_groups()
-
-    @property
-    def B(self):
-        """The rows as one sparse (N, p) matrix (made on first use: the intervals' scores)."""
-        if self._B is None:
-            self._B = _row_matrix(self.rows, self.p, self.has_wall)
-        return self._B
+        self._cells = None
+        if self.has_wall:
+            if (reuse is not None and reuse.has_wall and reuse.n_g == self.n_g
+                    and reuse.off_g - reuse.off_w == self.off_g - self.off_w):
+                self._cells, self._lower = reuse._cells, reuse._lower
+            else:
+                self._cells = _Cells(rows, self.n_f, self.off_g - self.off_w)
+            self._local = _Local(rows, self._cells, self.p, self.off_w)
+        self._spans = _Spans(rows, self.n_f, self.off_g, self.n_g)
 
     def dot(self, beta: np.ndarray) -> np.ndarray:
-        """A·β (β shape (p,) or (p, m))."""
-        out = self._parts[0] @ beta
-        for part in self._parts[1:]:
-            out += part @ beta
+        """A·β (β shape (p,))."""
+        r = self.rows
+        out = np.einsum("ij,ij->i", r.f_val, beta[r.f_col]) + r.g_val * beta[r.g_col]
+        if self.has_wall:
+            c = self._cells
+            st, v, bw = c.starts, c.w_val, beta[self.off_w + c.w_cols]   # (n_cells, 16)
+            ws = np.empty(out.size)
+            for k in range(st.size - 1):
+                np.matmul(v[st[k]:st[k + 1]], bw[k], out=ws[st[k]:st[k + 1]])
+            out[c.order] += ws
         return out
 
     def tdot(self, v: np.ndarray) -> np.ndarray:
         """Aᵀ·v (v shape (N,))."""
-        out = self._parts[0].T @ v
-        for part in self._parts[1:]:
-            out += part.T @ v
+        r, p = self.rows, self.p
+        out = np.bincount(r.f_col.ravel(), (r.f_val * v[:, None]).ravel(), minlength=p)
+        out += np.bincount(r.g_col, r.g_val * v, minlength=p)
+        if self.has_wall:
+            c = self._cells
+            st, val, vs = c.starts, c.w_val, v[c.order]
+            per = np.empty((st.size - 1, 16))
+            for k in range(st.size - 1):
+                np.matmul(vs[st[k]:st[k + 1]], val[st[k]:st[k + 1]], out=per[k])
+            out += np.bincount((self.off_w + c.w_cols).ravel(), per.ravel(), minlength=p)
         return out
 
-    def _sorted(self, a: np.ndarray) -> np.ndarray:
-        return np.ascontiguousarray(a[self.order])
+    def scores(self, key: np.ndarray, n_key: int, v: np.ndarray, Z: np.ndarray) -> np.ndarray:
+        """(Σ over the rows of each ``key`` (0 … n_key − 1) of vᵢ·Aᵢ)·Z, (n_key, m) for Z
+        (p, m), without the dense (n_key, p) scores.
 
-    def _wall_groups(self, design: Design) -> dict:
-        """The rows' wall parts in cell order, the cells' row ranges and the wall × gain
-        groups."""
-        r, n = self.rows, self.rows.f_col.shape[0]
-        cell = r.cell[self.order]
-        starts = np.r_[0, np.flatnonzero(np.diff(cell)) + 1, n]
-        wl = r.w_col - self.off_w                                 # (N, 16), block columns
-        cc = wl[self.order[starts[:-1]]]                          # (n_cells, 16)
-        n_w = design.n_w
-        g = r.g_col - self.off_g                                  # gain of each row
-        return {"starts": starts, "w_val": self._sorted(r.w_val), "w_col": wl,
-                "cell_idx": (cc[:, :, None] * n_w + cc[:, None, :]).ravel(),
-                # gains × wall: one non-zero a row in G, times the weighted wall values
-                "gw": _Grouped(r.cell * self.n_g + g, r.g_val[:, None], (g + n_w)[:, None],
-                               wl, n_w + self.n_g, self.order)}
-
-    def _falloff_groups(self) -> dict:
-        """The rows grouped by falloff span (and wall cell, image): falloff × wall in cell
-        order (as the wall values), the others as the rows come."""
-        r, p = self.rows, self.p
-        fc, fv = r.f_col, r.f_val
-        span = fc[:, 3]                       # the last column: one per span (and half)
-        g = r.g_col - self.off_g
-        out = {"g_local": g, "ff": _Grouped(span, fv, fc, fc, p),
-               "fg": _Grouped(span * max(self.n_g, 1) + g, fv, fc, r.g_col[:, None], p)}
+        The falloff and gain parts as small dense scores (n_key × their columns); the wall
+        part by (cell, key) segments (the rows of one share their 16 wall columns): their
+        sums by 16 ``np.bincount``, then a cell's segments times its 16 rows of Z (one BLAS
+        product a cell), added up by key (the layout kept for the next call with the
+        same keys).
+        """
+        r, n_f, o_g = self.rows, self.n_f, self.off_g
+        Z = np.asarray(Z, dtype=np.float64).reshape(self.p, -1)
+        m = Z.shape[1]
+        Sf = np.bincount((key[:, None] * n_f + r.f_col).ravel(),
+                         (r.f_val * v[:, None]).ravel(), minlength=n_key * n_f)
+        out = Sf.reshape(n_key, n_f) @ Z[:n_f]
+        if self.n_g:
+            g = r.g_col - o_g
+            Sg = np.bincount(key * self.n_g + g, r.g_val * v, minlength=n_key * self.n_g)
+            out += Sg.reshape(n_key, self.n_g) @ Z[o_g:]
         if self.has_wall:
-            out["fw"] = _Grouped(r.cell * (int(span.max()) + 1) + span, fv, fc,
-                                 self._wall["w_col"], p, self.order, y_offset=self.off_w)
+            c = self._cells
+            order, seg, n_seg, val_t, seg_key, seg_start = c.key_layout(key, n_key)
+            vs = v[order]
+            sums = np.stack([np.bincount(seg, val_t[k] * vs, minlength=n_seg)
+                             for k in range(16)], axis=1)                # (n_seg, 16)
+            Zw = Z[self.off_w:o_g]
+            T = np.empty((n_seg, m))
+            for k in range(c.w_cols.shape[0]):
+                a, b = seg_start[k], seg_start[k + 1]
+                np.matmul(sums[a:b], Zw[c.w_cols[k]], out=T[a:b])
+            for j in range(m):
+                out[:, j] += np.bincount(seg_key, T[:, j], minlength=n_key)
         return out
 
     def matrix(self, w: np.ndarray) -> np.ndarray:
         """AᵀWA, dense (p, p), for row weights ``w`` (N,)."""
-        p, fg, r = self.p, self._falloff, self.rows
-        flat = fg["ff"].scatter(r.f_val * w[:, None], p * p)
-        off = fg["fg"].scatter((w * r.g_val)[:, None], p * p)
-        yw = None
-        if self.has_wall:                   # in cell order
-            yw = self._wall["w_val"] * w[self.order][:, None]
-            off += fg["fw"].scatter(yw, p * p)
-        H = flat.reshape(p, p)
-        # the products above are f × (f, w, g) only; the f × (w, g) part is mirrored
-        O = off.reshape(p, p)
-        H += O + O.T
-        H[self.off_w:, self.off_w:] = self._lower_block(w, yw)
+        p, n_f, o_w, o_g = self.p, self.n_f, self.off_w, self.off_g
+        H = np.zeros((p, p))
+        C = self._spans.corner(w)                 # f × f full, f × g in the f rows
+        fg = np.r_[0:n_f, o_g:p]
+        H[np.ix_(fg, fg)] = C
+        H[o_g:, :n_f] = C[:n_f, n_f:].T
+        ws = None
+        if self.has_wall:
+            ws = w[self._cells.order]
+            B = np.bincount(self._local.idx, self._local.products(self._cells, ws),
+                            minlength=p * p).reshape(p, p)   # (f, g) rows × w columns
+            H[:, o_w:o_g] += B[:, o_w:o_g]
+            H[o_w:o_g, :] += B[:, o_w:o_g].T
+        ww, gg = self._lower_block(w, ws)
+        if ww is not None:
+            H[o_w:o_g, o_w:o_g] += ww
+        g = np.arange(o_g, p)
+        H[g, g] += gg
         return H
 
-    def _lower_block(self, w: np.ndarray, yw) -> np.ndarray:
-        """The wall and gain rows and columns of AᵀWA (the last one kept for a reuse);
-        ``yw``: the wall values times the weights, in cell order."""
+    def _lower_block(self, w: np.ndarray, ws: np.ndarray | None):
+        """The wall × wall block and the gain × gain diagonal of AᵀWA (the last ones kept
+        for a reuse); ``ws``: the weights in cell order."""
         if self._lower is not None and np.array_equal(self._lower[0], w):
-            return self._lower[1]
-        n_w = self.off_g - self.off_w
-        q = n_w + self.n_g
-        L = np.zeros((q, q))
-        if self.n_g:
-            gg = np.bincount(self._falloff["g_local"], w * self.rows.g_val ** 2,
-                             minlength=self.n_g)
-            L[n_w:, n_w:] = np.diag(gg)
+            return self._lower[1], self._lower[2]
+        r = self.rows
+        gg = np.bincount(self._spans.g_local, w * r.g_val ** 2, minlength=self.n_g)
+        ww = None
         if self.has_wall:
-            wd = self._wall
-            v, st = wd["w_val"], wd["starts"]
-            blocks = np.empty((st.size - 1, 16, 16))
-            for k in range(st.size - 1):
-                np.matmul(v[st[k]:st[k + 1]].T, yw[st[k]:st[k + 1]], out=blocks[k])
-            L[:n_w, :n_w] = np.bincount(wd["cell_idx"], blocks.ravel(),
-                                        minlength=n_w * n_w).reshape(n_w, n_w)
-            if self.n_g:
-                gw = wd["gw"].scatter(yw, q * q).reshape(q, q)
-                L += gw + gw.T
-        self._lower = (w.copy(), L)
-        return L
+            n_w = self.off_g - self.off_w
+            c = self._cells
+            ww = np.bincount(c.ww_idx, c.gram(ws), minlength=n_w * n_w).reshape(n_w, n_w)
+        self._lower = (w.copy(), ww, gg)
+        return ww, gg
 
 
-def _row_parts(rows: Rows, p: int) -> list:
-    """The falloff, wall and gain parts of the rows as sparse (N, p) matrices on the rows'
-    own arrays (no copy): A·β and Aᵀ·v as their sum."""
-    from scipy import sparse
+class Cholesky:
+    """H = L·Lᵀ (``numpy.linalg.cholesky``) and solves with it, in numpy alone.
 
-    n = rows.f_col.shape[0]
-    parts = [(rows.f_val, rows.f_col)]
-    if rows.w_col is not None:
-        parts.append((rows.w_val, rows.w_col))
-    parts.append((rows.g_val[:, None], rows.g_col[:, None]))
-    return [sparse.csr_array((v.ravel(), c.ravel(), np.arange(n + 1) * c.shape[1]),
-                             shape=(n, p)) for v, c in parts]
+    numpy has no triangular solve, so L is cut into diagonal blocks of ``block`` rows whose
+    inverses (small, well conditioned: L's diagonal blocks are the Cholesky factors of
+    H's) are made once; a solve is then block forward and back substitution, a few BLAS
+    products (Golub & Van Loan, *Matrix Computations*, 4th ed., §3.1.4). It replaces
+    ``scipy.linalg.cho_factor``/``cho_solve``, whose import (``scipy.linalg`` with its
+    ``scipy._lib`` share) cost a fresh process ~0.6 s of CPU; equal to it to 1e-12
+    (tests).
 
+    Raises IlluminationError when H is not positive definite.
+    """
 
-def _row_matrix(rows: Rows, p: int, has_wall: bool):
-    """The rows as one sparse (N, p) matrix, for A·β, Aᵀ·v and the intervals' scores."""
-    from scipy import sparse
+    def __init__(self, H: np.ndarray, block: int = 96):
+        try:
+            L = np.linalg.cholesky(H)
+        except np.linalg.LinAlgError:
+            L = None
+        if L is None or not np.all(np.isfinite(np.diagonal(L))):
+            raise IlluminationError("illumination: the normal equations are singular (too "
+                                    "few usable pixels for the wall and falloff model)")
+        self.L = L
+        self.edges = [*range(0, L.shape[0], block), L.shape[0]]
+        self.inv = [np.linalg.inv(L[a:b, a:b]) for a, b in pairwise(self.edges)]
 
-    n = rows.f_col.shape[0]
-    m = 5 + (16 if has_wall else 0)
-    col, val = np.empty((n, m), dtype=np.int32), np.empty((n, m))
-    col[:, :4], val[:, :4] = rows.f_col, rows.f_val
-    if has_wall:
-        col[:, 4:20], val[:, 4:20] = rows.w_col, rows.w_val
-    col[:, -1], val[:, -1] = rows.g_col, rows.g_val
-    return sparse.csr_array((val.ravel(), col.ravel(), np.arange(n + 1, dtype=np.int32) * m),
-                            shape=(n, p))
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        """H⁻¹·b (b shape (p,) or (p, m))."""
+        L, e = self.L, self.edges
+        y = np.array(b, dtype=np.float64)
+        for k, (i, j) in enumerate(pairwise(e)):          # L·y = b
+            if i:
+                y[i:j] -= L[i:j, :i] @ y[:i]
+            y[i:j] = self.inv[k] @ y[i:j]
+        for k in range(len(e) - 2, -1, -1):                 # Lᵀ·x = y
+            i, j = e[k], e[k + 1]
+            if j < L.shape[0]:
+                y[i:j] -= L[j:, i:j].T @ y[j:]
+            y[i:j] = self.inv[k].T @ y[i:j]
+        return y
 
 
 @dataclass(frozen=True)
@@ -247,29 +378,21 @@ class Fit:
     design: Design
     rows: Rows
     beta: np.ndarray
-    chol: Any               # scipy.linalg.cho_factor of H
+    chol: Cholesky          # the factor of H
     weights: np.ndarray
     resid: np.ndarray
     scale: float
     H: np.ndarray           # the normal matrix (dense, penalty included)
-    normal: Normal          # the rows as one sparse matrix (B), for the scores
+    normal: Normal          # the rows' normal equations, products and cluster scores
 
     def solve(self, b: np.ndarray) -> np.ndarray:
         """H⁻¹·b (b shape (p,) or (p, m))."""
-        from scipy.linalg import cho_solve
-
-        return cho_solve(self.chol, b)
+        return self.chol.solve(b)
 
 
-def factor(H: np.ndarray):
+def factor(H: np.ndarray) -> Cholesky:
     """Dense Cholesky of the normal matrix; IlluminationError when it is not positive."""
-    from scipy.linalg import LinAlgError, cho_factor
-
-    try:
-        return cho_factor(H, lower=True, check_finite=False)
-    except LinAlgError:
-        raise IlluminationError("illumination: the normal equations are singular (too few "
-                                "usable pixels for the wall and falloff model)") from None
+    return Cholesky(H)
 
 
 def irls(s, design: Design, *, lam_f: float, lam_w: float, n_iter: int = 3,
@@ -311,9 +434,7 @@ def irls(s, design: Design, *, lam_f: float, lam_w: float, n_iter: int = 3,
         H = normal.matrix(w) + P * scale ** 2
         chol = factor(H)
         beta_prev = beta
-        from scipy.linalg import cho_solve
-
-        beta = cho_solve(chol, normal.tdot(w * y))
+        beta = chol.solve(normal.tdot(w * y))
         r = y - normal.dot(beta)
         if it == n_iter:
             break

@@ -56,7 +56,11 @@ def test_normal_matrix_is_the_dense_product(n_sides, has_wall):
     b = np.arange(d.n_params) * 0.01
     np.testing.assert_allclose(normal.dot(b), A @ b, atol=1e-12)
     np.testing.assert_allclose(normal.tdot(w), A.T @ w, atol=1e-10)
-    np.testing.assert_allclose(normal.B.toarray(), A, atol=0)
+    key = np.random.default_rng(2).integers(0, 7, s.theta.size)
+    one_hot = np.eye(7)[key].T                                  # (keys, rows)
+    Z = np.random.default_rng(3).normal(size=(d.n_params, 5))
+    np.testing.assert_allclose(normal.scores(key, 7, w, Z), one_hot @ (w[:, None] * A) @ Z,
+                               rtol=1e-10, atol=1e-10)
     np.testing.assert_allclose(rows.dot(np.arange(d.n_params) * 0.01), A @ (np.arange(
         d.n_params) * 0.01), atol=1e-12)
     np.testing.assert_allclose(rows.tdot(w, d.n_params), A.T @ w, atol=1e-10)
@@ -198,3 +202,37 @@ def test_infinite_pixels_are_not_good():
     b = _bin_one(_Plane(data, ~bad, 0.0, 0.0, 1.0), 0, cam, {}, **kw)
     assert np.array_equal(a.n, b.n) and np.array_equal(a.nbad, b.nbad)
     np.testing.assert_array_equal(a.mean, b.mean)
+
+
+def test_cholesky_solves_as_scipys():
+    """The numpy Cholesky with block substitution equals scipy's cho_solve; a matrix that
+    is not positive definite is an IlluminationError."""
+    from scipy.linalg import cho_factor, cho_solve
+
+    from measure.errors import IlluminationError
+    from measure.illumination.solve import Cholesky
+
+    rng = np.random.default_rng(5)
+    X = rng.normal(size=(900, 250))
+    H = X.T @ X + 1e-3 * np.eye(250)
+    b = rng.normal(size=(250, 3))
+    ref = cho_solve(cho_factor(H, lower=True), b)
+    for block in (96, 7, 250):
+        np.testing.assert_allclose(Cholesky(H, block=block).solve(b), ref, rtol=1e-9,
+                                   atol=1e-12)
+    np.testing.assert_allclose(Cholesky(H).solve(b[:, 0]), ref[:, 0], rtol=1e-9, atol=1e-12)
+    with pytest.raises(IlluminationError, match="singular"):
+        Cholesky(H - 2 * np.eye(250) * np.abs(H).max())
+
+
+@pytest.mark.parametrize("nu", [1, 2, 3])
+def test_spline_derivative_is_scipys(nu):
+    """The falloff spline's derivatives (the PSF term) as scipy's BSpline evaluates them."""
+    from measure.illumination.design import spline_derivative
+
+    t = falloff_knots(math.radians(90.3), math.radians(4), math.radians(0.25), math.radians(6))
+    c = np.random.default_rng(nu).normal(size=len(t) - 4)
+    x = np.r_[np.random.default_rng(0).uniform(t[0], t[-1], 3000), t[3:-3]]
+    ref = BSpline(t, c, 3, extrapolate=False).derivative(nu)(x)
+    got = spline_derivative(t, c, x, nu)
+    np.testing.assert_allclose(got, ref, rtol=1e-9, atol=1e-9 * np.abs(ref).max())
