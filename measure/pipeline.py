@@ -1034,7 +1034,7 @@ def _write_tables(out_dir: Path, ctx, prof, results) -> None:
     if ctx.mapping is not None and ctx.mapping.source == "board":
         atomic_write_csv(out_dir / "board.csv", ctx.mapping.posterior.table)
     if prof is not None:
-        atomic_write_csv(out_dir / "illumination.csv", prof.table)
+        atomic_write_csv(out_dir / "illumination.csv", prof.table_columns)
 
 
 def _render_report(ctx, results, prof, stages, notes) -> str:

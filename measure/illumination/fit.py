@@ -40,7 +40,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import pandas as pd
 
 from measure.errors import IlluminationError
 from measure.illumination.binning import (
@@ -70,6 +69,7 @@ from measure.illumination.profile import (
     reference_ftheta,
 )
 from measure.illumination.solve import Fit, gains, irls
+from measure.table import Columns
 
 __all__ = ["BIN_SCALE_FROM_F_PX", "CORE_FIELD_DEG", "EXTRA_MARGIN_PX", "HORIZON_BAND_DEG",
            "MAX_EXTRAPOLATION_DEG", "NONRAW_SYSTEMATIC", "STOP_TOLERANCE_DEG",
@@ -478,10 +478,10 @@ def _profile(est: dict, halves: dict, wall: WallMap | None, g: np.ndarray, corre
              diagnostics: dict) -> IlluminationProfile:
     """The stage's result: the table, the results.json block, the profile."""
     grid_deg, reach_deg, ang_ex = est["grid_deg"], math.degrees(reach_rad), est["ang_ex"]
-    table = pd.DataFrame({"theta_deg": grid_deg, "value": est["F"],
-                          "ci68_lo": est["ci68"][:, 0], "ci68_hi": est["ci68"][:, 1],
-                          "ci95_lo": est["ci95"][:, 0], "ci95_hi": est["ci95"][:, 1],
-                          "left": halves["left"], "right": halves["right"]})
+    table = Columns({"theta_deg": grid_deg, "value": est["F"],
+                     "ci68_lo": est["ci68"][:, 0], "ci68_hi": est["ci68"][:, 1],
+                     "ci95_lo": est["ci95"][:, 0], "ci95_hi": est["ci95"][:, 1],
+                     "left": halves["left"], "right": halves["right"]})
     method = ("joint log-linear fit over all pans: wall (tensor cubic B-spline in azimuth and "
               f"elevation, knots {opt.knot_wall_deg:g} deg) x radial falloff (cubic B-spline, "
               f"knots {opt.knot_falloff_deg:g} deg, F(0)=1, F'(0)=0) x gain per image; Cauchy "
@@ -504,6 +504,6 @@ def _profile(est: dict, halves: dict, wall: WallMap | None, g: np.ndarray, corre
         theta_deg=grid_deg, relative=est["F"], ci68=est["ci68"], ci95=est["ci95"],
         left=halves["left"], right=halves["right"], reach_deg=reach_deg,
         at_angles=est["at_angles"], left_right_difference=halves["lr_diff"], wall=wall,
-        gains=g, table=table, block=block, notes=tuple(notes), cos4=reference_cos4(grid),
+        gains=g, table_columns=table, block=block, notes=tuple(notes), cos4=reference_cos4(grid),
         ftheta=reference_ftheta(grid), corrected=corrected, method=method,
         diagnostics=diagnostics)

@@ -7,11 +7,13 @@ added to the interval.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 
 import numpy as np
-import pandas as pd
+
+from measure.table import Columns
 
 __all__ = ["CORE_FIELD_DEG", "MAX_EXTRAPOLATION_DEG", "NONRAW_SYSTEMATIC", "STOP_TOLERANCE_DEG",
            "IlluminationProfile", "WallMap", "reference_cos4", "reference_ftheta"]
@@ -76,8 +78,10 @@ class IlluminationProfile:
         The wall's estimated relative radiance (None for an uncorrected result).
     gains : ndarray, shape (N,)
         Per-image gains g_i (geometric mean 1).
-    table : pandas.DataFrame
+    table_columns : measure.table.Columns
         ``illumination.csv``: theta_deg, value, ci68_lo, ci68_hi, ci95_lo, ci95_hi, left, right.
+        The same as a DataFrame is :attr:`table` (made on first use: a run never imports
+        pandas).
     block : dict
         The ``illumination`` block of results.json (CONTRACT.md, plus left_right_difference,
         gains, method, corrected).
@@ -103,7 +107,7 @@ class IlluminationProfile:
     left_right_difference: dict
     wall: WallMap | None
     gains: np.ndarray
-    table: pd.DataFrame
+    table_columns: Columns
     block: dict
     notes: tuple
     cos4: np.ndarray
@@ -111,6 +115,14 @@ class IlluminationProfile:
     corrected: bool = True
     method: str = ""
     diagnostics: dict = field(default_factory=dict)
+
+    @functools.cached_property
+    def table(self):
+        """:attr:`table_columns` as a pandas DataFrame."""
+        return self.table_columns.to_frame()
+
+    def __getstate__(self):  # pickled without the DataFrame (a cache entry needs no pandas)
+        return {k: v for k, v in self.__dict__.items() if k != "table"}
 
 
 def reference_cos4(theta_rad):

@@ -497,7 +497,9 @@ def illumination_inputs(prof, session=None) -> IlluminationInputs:
         names = [sh.file for sh in shots] if len(shots) == len(g) else [
             f"image {i + 1}" for i in range(len(g))]
         gains = dict(zip(names, (float(v) for v in g), strict=True))
-    return IlluminationInputs(table=prof.table, wall=wall, wall_extent_deg=ext,
+    table = getattr(prof, "table_columns", None)
+    table = prof.table if table is None else table
+    return IlluminationInputs(table=table, wall=wall, wall_extent_deg=ext,
                               wall_labels=("wall azimuth ψ (°; to the left positive, "
                                            "as seen from the camera)", "elevation (°)"),
                               gains=gains,
