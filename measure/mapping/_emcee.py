@@ -6,7 +6,8 @@ module level (inside ``try/except ImportError``, falling back to ``gaussian_kde 
 interpolate, spatial and special), more than the whole posterior run, and measure never
 uses the KDE move (its moves: the independence move, DEMove, DESnookerMove). So emcee is
 imported here with ``scipy.stats`` made unavailable to that one import, through emcee's
-own fallback. Only the importing thread is affected, only for the duration of the
+own fallback (scipy itself is refused with it, so a run leaves no scipy module loaded at
+all). Only the importing thread is affected, only for the duration of the
 import, and only if ``scipy.stats`` is not loaded already (then emcee simply uses it);
 any later ``import scipy.stats`` works as usual. Constructing ``emcee.moves.KDEMove``
 after this raises emcee's own ImportError-derived message, which no code path does.
@@ -22,14 +23,15 @@ __all__ = ["emcee"]
 
 
 class _NoStatsFor(importlib.abc.MetaPathFinder):
-    """A finder that refuses ``scipy.stats`` (and its submodules) to one thread."""
+    """A finder that refuses scipy (the package too, whose ``__init__`` the KDE move's
+    ``from scipy.stats import`` would load first: a run imports no scipy) to one thread."""
 
     def __init__(self, thread_id: int):
         self.thread_id = thread_id
 
     def find_spec(self, fullname, path=None, target=None):
         if threading.get_ident() == self.thread_id and (
-                fullname == "scipy.stats" or fullname.startswith("scipy.stats.")):
+                fullname == "scipy" or fullname.startswith("scipy.")):
             raise ImportError(f"{fullname} is not imported with emcee (its KDE move only)")
         return None
 

@@ -15,10 +15,10 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from scipy import optimize
 
 from measure.errors import StageError
 from measure.mapping.forward import ALPHA_BOUNDS, Geometry, predict, signed_theta
+from measure.numerics import least_squares
 
 __all__ = ["MATCH_TOLERANCE_SQUARES", "PhaseLayout", "assign", "edge_arrays", "index_edges",
            "index_images", "phase_layout", "share_known_pans"]
@@ -136,10 +136,20 @@ def assign(s, pol, x, geo: Geometry, kmin: int, kmax: int):
     return k, ok
 
 
+def _alpha_of(q: float) -> float:
+    """α from q = α·|α|, the variable the indexing fit moves (see :func:`_ls_one`)."""
+    return math.copysign(math.sqrt(abs(q)), q)
+
+
 def _ls_one(s, sig, k, x0, geo: Geometry, fixed_phase: float | None = None):
-    """Robust least squares of (f_px, α, s_c, phase) for one image; returns x, z-scores."""
+    """Robust least squares of (f_px, α, s_c, phase) for one image; returns x, z-scores.
+
+    The fit moves q = α·|α| in α's place: the mapping depends on α through q (the radius is
+    f·θ·S(q·θ²), measure.model), so at α = 0, where every start begins, ∂r/∂α vanishes and
+    a Gauss–Newton step cannot tell which way α goes; ∂r/∂q does not vanish. The optimum is
+    the same point."""
     def unpack(p):
-        return (p[0], p[1], p[2], fixed_phase if fixed_phase is not None else p[3])
+        return (p[0], _alpha_of(p[1]), p[2], fixed_phase if fixed_phase is not None else p[3])
 
     def res(p):
         return (s - predict(k, unpack(p), geo)) / sig
@@ -148,12 +158,14 @@ def _ls_one(s, sig, k, x0, geo: Geometry, fixed_phase: float | None = None):
         return np.append(res(p), p[2] / START_CENTRE_PRIOR_PX)
 
     p0 = list(x0) if fixed_phase is None else list(x0[:3])
-    lo = [1e-9, ALPHA_BOUNDS[0], -np.inf] + ([-np.inf] if fixed_phase is None else [])
-    hi = [np.inf, ALPHA_BOUNDS[1], np.inf] + ([np.inf] if fixed_phase is None else [])
-    p0[1] = float(np.clip(p0[1], lo[1] + 1e-6, hi[1] - 1e-6))
+    q_lo, q_hi = (a * abs(a) for a in ALPHA_BOUNDS)
+    lo = [1e-9, q_lo, -np.inf] + ([-np.inf] if fixed_phase is None else [])
+    hi = [np.inf, q_hi, np.inf] + ([np.inf] if fixed_phase is None else [])
+    a0 = float(np.clip(p0[1], ALPHA_BOUNDS[0] + 1e-6, ALPHA_BOUNDS[1] - 1e-6))
+    p0[1] = a0 * abs(a0)
     sc = float(np.median(np.abs(res(np.array(p0)))))
-    sol = optimize.least_squares(res_prior, p0, bounds=(lo, hi), loss="soft_l1",
-                                 f_scale=max(3.0, 3 * sc), x_scale="jac", max_nfev=200)
+    sol = least_squares(res_prior, p0, bounds=(lo, hi), loss="soft_l1",
+                        f_scale=max(3.0, 3 * sc), x_scale="jac", max_nfev=200)
     return np.array(unpack(sol.x), float), res(sol.x)
 
 

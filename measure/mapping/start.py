@@ -12,12 +12,12 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import optimize
 
 from measure.mapping.forward import ALPHA_BOUNDS, Geometry, signed_theta
 from measure.mapping.indexing import PhaseLayout
 from measure.mapping.likelihood import OUTLIER_WIDTH_SQUARES, WALK_BOUND_RADII, Nuisances
 from measure.model import radius
+from measure.numerics import least_squares
 
 __all__ = ["Start", "least_squares_start", "rig_values", "stray_widths", "walk_evidence"]
 
@@ -129,7 +129,7 @@ def least_squares_start(per, data, lay: PhaseLayout, nuis: Nuisances, geo: Geome
             r = ((y - _pred_all(v, data, lay, nuis, geo)) / sig)[w_ok]
             return np.concatenate([r, *_prior_residuals(v, lay, nuis, centre_prior_px,
                                                          lam_start)])
-        sol = optimize.least_squares(res, v0, bounds=(lo, hi), x_scale="jac", max_nfev=300)
+        sol = least_squares(res, v0, bounds=(lo, hi), x_scale="jac", max_nfev=300)
         v0 = sol.x
         z = (y - _pred_all(v0, data, lay, nuis, geo)) / sig
         scale = max(1.4826 * float(np.median(np.abs(z[w_ok]))), 1e-3)
@@ -191,7 +191,7 @@ def _laplace(start: Start, data, lay: PhaseLayout, nuis: Nuisances, geo: Geometr
         return np.concatenate([r, *_prior_residuals(v, lay, nuis, centre_prior_px, 1.0)])
 
     v_start = np.clip(start.v, lo + 1e-12, hi - 1e-12)
-    sol = optimize.least_squares(res, v_start, bounds=(lo, hi), x_scale="jac", max_nfev=200)
+    sol = least_squares(res, v_start, bounds=(lo, hi), x_scale="jac", max_nfev=200)
     r = sol.fun
     h = sol.jac.T @ sol.jac
     _sign, logdet = np.linalg.slogdet(h)

@@ -26,7 +26,8 @@ import contextlib
 from typing import NamedTuple
 
 import numpy as np
-from scipy.special import erf
+
+from measure.numerics import erf, erf_and_gauss
 
 __all__ = ["N_PARAMS", "StepFit", "fit_steps", "model_and_jacobian", "size_groups", "step_model",
            "step_terms"]
@@ -85,13 +86,10 @@ def step_terms(u, w, foot):
     half = 0.5 * foot
     up, um = u + half, u - half
     rw = 1.0 / (_SQRT2 * w)
-    xp, xm = up * rw, um * rw
-    ep, em = erf(xp), erf(xm)
-    # exp(−½(u/w)²) = exp(−(u·rw)²)
-    xp *= xp
-    xm *= xm
-    gd = np.exp(-xp)
-    gd -= np.exp(-xm)
+    # erf and exp(−½(u/w)²) = exp(−(u·rw)²) together (measure.numerics: no scipy.special)
+    ep, gd = erf_and_gauss(up * rw)
+    em, gm = erf_and_gauss(um * rw)
+    gd -= gm
     big_b = up * ep
     big_b -= um * em
     big_b += (_SQRT2_PI * w) * gd
