@@ -29,6 +29,7 @@ against 1.59 s before (same loaded box).
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -223,14 +224,20 @@ def _bin_one(item, k: int, camera, geos: dict, *, r_keep: float | None, bin_px: 
     b = geo.b
     hb, wb = geo.rmax.shape
     d = data[:hb * b, :wb * b].astype(np.float32, copy=False)
-    good = d > 0                                    # NaN compares false
+    dz, good, bad = _buffers(d.shape)
+    # good ⇔ finite, valid and > 0; dz the value there, 0 elsewhere (fmax drops NaN)
+    np.fmax(d, np.float32(0), out=dz)
     if valid is not None:
-        good &= valid[:hb * b, :wb * b]
-    dz = np.where(good, d, np.float32(0))           # good ⇔ dz > 0
+        np.multiply(dz, valid[:hb * b, :wb * b], out=dz)
+    np.greater(dz, 0, out=good)
     sums = _block_sums(dz, b)
     if not np.isfinite(sums).all():                 # +inf pixels (rare): not good either
+        np.greater(d, 0, out=good)
         good &= d < np.inf
-        dz = np.where(good, d, np.float32(0))
+        if valid is not None:
+            good &= valid[:hb * b, :wb * b]
+        np.copyto(dz, 0)
+        np.copyto(dz, d, where=good)
         sums = _block_sums(dz, b)
     del d
     nb = _block_counts(good, b)
@@ -244,17 +251,34 @@ def _bin_one(item, k: int, camera, geos: dict, *, r_keep: float | None, bin_px: 
                                 "(all dark, saturated or outside the mapped field)")
     level = float(np.median(mean[central]))
     threshold = np.float32(dark_fraction * level)
-    bad = dz < threshold if threshold > 0 else ~good       # not good, or dark
-    del good
+    if threshold > 0:                                      # not good, or dark
+        np.less(dz, threshold, out=bad)
+    else:
+        np.logical_not(good, out=bad)
     nbad = _block_counts(bad, b)
     nbad = np.where(np.isfinite(geo.theta), nbad, b * b)
     if geo.r_keep is None:  # the first picture: its own zone's start, two blocks inside
         r0 = zone_radius([(geo.rmax, nbad, b)], camera, zone_deg)[0] - 2 * b * step
         geo.keep_zone(r0 if r_keep is None else r_keep, camera)
         geos.setdefault(key, geo)
-    zi = geo.z_index
-    z_value = dz.ravel()[zi]
-    return _Binned(geo, level, mean, nb, nbad, z_value, z_value > 0, bad.ravel()[zi])
+    z_value = np.take(dz.ravel(), geo.z_index)
+    z_good = z_value > 0
+    z_bad = z_value < threshold if threshold > 0 else ~z_good
+    return _Binned(geo, level, mean, nb, nbad, z_value, z_good, z_bad)
+
+
+_LOCAL = threading.local()
+
+
+def _buffers(shape) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """This thread's picture-sized scratch arrays (values float32, two masks), reused
+    from picture to picture: a fresh 10 MB array costs ~2.5 µs a page in faults on a
+    loaded box (np.where's result took 6.6 ms of a picture's 22)."""
+    buf = getattr(_LOCAL, "buf", None)
+    if buf is None or buf[0].shape != shape:
+        buf = (np.empty(shape, np.float32), np.empty(shape, bool), np.empty(shape, bool))
+        _LOCAL.buf = buf
+    return buf
 
 
 def _block_sums(x: np.ndarray, b: int) -> np.ndarray:
@@ -319,18 +343,31 @@ def zone_radius(blocks, camera, zone_deg: float) -> tuple[float, float, float]:
 
 
 def _profile(imgs, r_z: float, r_frame: float, *, ring_px: float, sector_px: float):
-    """The pooled radial profile of the zone pixels (relative to each picture's level)."""
+    """The pooled radial profile of the zone pixels (relative to each picture's level).
+
+    The pictures of one geometry share their zone pixels' bins, so their values (over
+    each level) and good flags are added up pixel by pixel first and binned once: one
+    ``np.bincount`` a geometry, not two a picture (0.19 → 0.02 s on the bench session).
+    """
     n_bins = int(r_frame / _PROFILE_BIN_PX) + 4
     prof_sum, prof_n = np.zeros(n_bins), np.zeros(n_bins)
+    by_geo: dict = {}
     for im in imgs:
-        geo = im.geo
+        by_geo.setdefault(id(im.geo), []).append(im)
+    for group in by_geo.values():
+        geo = group[0].geo
         key = ("profile_bin", r_z, n_bins)
         if key not in geo.polar:    # every kept pixel's bin; those inside r_z in the last
             pb = np.minimum((geo.z_r / _PROFILE_BIN_PX).astype(np.int64), n_bins - 1)
             geo.polar[key] = np.where(geo.z_r >= r_z, pb, n_bins)
         pb = geo.polar[key]
-        prof_sum += np.bincount(pb, weights=im.z_value, minlength=n_bins + 1)[:n_bins] / im.level
-        prof_n += np.bincount(pb, weights=im.z_good, minlength=n_bins + 1)[:n_bins]
+        v = np.zeros(pb.size)
+        n = np.zeros(pb.size, dtype=np.int64)
+        for im in group:
+            v += im.z_value / im.level
+            n += im.z_good
+        prof_sum += np.bincount(pb, weights=v, minlength=n_bins + 1)[:n_bins]
+        prof_n += np.bincount(pb, weights=n, minlength=n_bins + 1)[:n_bins]
     return prof_sum, prof_n
 
 
@@ -566,6 +603,7 @@ def bin_pictures(planes, rotations_rad, camera, *, bin_px: float, band_rad: floa
                            tile_px=tile_px)
 
     per_image = _map(rows_of, list(range(len(imgs))))
+    _LOCAL.__dict__.pop("buf", None)            # the first picture's scratch arrays
     cat = [np.concatenate([cols[c] for cols, _ in per_image]) for c in range(8)]
     cluster = _renumbered(cat[6].astype(np.int64))
     samples = Samples(log_value=cat[0], theta=cat[1], psi=cat[2], elev=cat[3],

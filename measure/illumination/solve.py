@@ -79,37 +79,38 @@ class _Cells:
         cell = rows.cell[self.order]
         self.starts = np.r_[0, np.flatnonzero(cell[1:] != cell[:-1]) + 1, n]
         self.w_val = np.ascontiguousarray(rows.w_val[self.order])
+        self.w_val_t = np.ascontiguousarray(self.w_val.T)                  # (16, N)
         self.w_cols = rows.w_col[self.order[self.starts[:-1]]] - n_f      # (n_cells, 16)
         self.ww_idx = (self.w_cols[:, :, None] * n_w + self.w_cols[:, None, :]).ravel()
         self._keys = None
 
     def key_layout(self, key: np.ndarray, n_key: int):
-        """The rows in (cell, ``key``) order: that order, each row's (cell, key) segment,
-        their number, the wall values in that order transposed (16, N), each segment's
-        key and each cell's first segment; the last layout kept."""
+        """The rows' (cell, ``key``) segments: each row's segment (rows in cell order),
+        their number, each segment's key and each cell's first segment (a cell's segments
+        are consecutive: numbered in (cell, key) order); the last layout kept."""
         if self._keys is not None and self._keys[0] is key:
             return self._keys[1]
         st = self.starts
         cell = np.repeat(np.arange(st.size - 1), np.diff(st))
         seg, n_seg = _dense_ids(cell * n_key + key[self.order])
-        within = _stable_order(seg)
-        order = self.order[within]
-        seg = seg[within]
-        first = np.flatnonzero(np.r_[True, seg[1:] != seg[:-1]])
-        seg_cell = cell[within[first]]
-        seg_start = np.searchsorted(seg_cell, np.arange(st.size))
-        val_t = np.ascontiguousarray(self.w_val[within].T)
-        self._keys = (key, (order, seg, n_seg, val_t, key[order[first]], seg_start))
+        first = np.empty(n_seg, dtype=np.int64)
+        first[seg] = np.arange(seg.size)
+        seg_start = np.searchsorted(cell[first], np.arange(st.size))
+        self._keys = (key, (seg, n_seg, key[self.order[first]], seg_start))
         return self._keys[1]
 
-    def gram(self, ws: np.ndarray) -> np.ndarray:
+    def weighted(self, ws: np.ndarray) -> np.ndarray:
+        """The wall values times the weights ``ws`` (in cell order), (N, 16)."""
+        return np.multiply(self.w_val, ws[:, None])
+
+    def gram(self, wv: np.ndarray) -> np.ndarray:
         """Σ over each cell's rows of w·v vᵀ (the wall × wall blocks), (n_cells·256,);
-        ``ws``: the weights in cell order."""
+        ``wv``: :meth:`weighted`."""
         st, v = self.starts, self.w_val
         out = np.empty((st.size - 1, 16, 16))
         for k in range(st.size - 1):
             a, b = st[k], st[k + 1]
-            np.matmul(v[a:b].T, v[a:b] * ws[a:b, None], out=out[k])
+            np.matmul(v[a:b].T, wv[a:b], out=out[k])
         return out.ravel()
 
 
@@ -135,15 +136,16 @@ class _Local:
         self.flat = (i[:, None] * self.width[cell][:, None] + local).ravel()
         self.idx = (c_of[:, None] * p + off_w + cells.w_cols[g_of]).ravel()
 
-    def products(self, cells: _Cells, ws: np.ndarray) -> np.ndarray:
-        """Σ over each cell's rows of w·(f, g)ᵀ v (v: the wall values), concatenated."""
-        st, v, val, flat = cells.starts, cells.w_val, self.val, self.flat
+    def products(self, cells: _Cells, wv: np.ndarray) -> np.ndarray:
+        """Σ over each cell's rows of w·(f, g)ᵀ v (``wv``: the wall values times the
+        weights, :meth:`_Cells.weighted`), concatenated."""
+        st, val, flat = cells.starts, self.val, self.flat
         out = []
         for k in range(st.size - 1):
             a, b = st[k], st[k + 1]
             m = (b - a) * int(self.width[k])
             R = np.bincount(flat[5 * a:5 * b], val[5 * a:5 * b], minlength=m)
-            out.append((R.reshape(b - a, -1).T @ (v[a:b] * ws[a:b, None])).ravel())
+            out.append((R.reshape(b - a, -1).T @ wv[a:b]).ravel())
         return np.concatenate(out)
 
 
@@ -278,9 +280,9 @@ class Normal:
             out += Sg.reshape(n_key, self.n_g) @ Z[o_g:]
         if self.has_wall:
             c = self._cells
-            order, seg, n_seg, val_t, seg_key, seg_start = c.key_layout(key, n_key)
-            vs = v[order]
-            sums = np.stack([np.bincount(seg, val_t[k] * vs, minlength=n_seg)
+            seg, n_seg, seg_key, seg_start = c.key_layout(key, n_key)
+            vs = v[c.order]
+            sums = np.stack([np.bincount(seg, c.w_val_t[k] * vs, minlength=n_seg)
                              for k in range(16)], axis=1)                # (n_seg, 16)
             Zw = Z[self.off_w:o_g]
             T = np.empty((n_seg, m))
@@ -299,23 +301,23 @@ class Normal:
         fg = np.r_[0:n_f, o_g:p]
         H[np.ix_(fg, fg)] = C
         H[o_g:, :n_f] = C[:n_f, n_f:].T
-        ws = None
+        wv = None
         if self.has_wall:
-            ws = w[self._cells.order]
-            B = np.bincount(self._local.idx, self._local.products(self._cells, ws),
+            wv = self._cells.weighted(w[self._cells.order])
+            B = np.bincount(self._local.idx, self._local.products(self._cells, wv),
                             minlength=p * p).reshape(p, p)   # (f, g) rows × w columns
             H[:, o_w:o_g] += B[:, o_w:o_g]
             H[o_w:o_g, :] += B[:, o_w:o_g].T
-        ww, gg = self._lower_block(w, ws)
+        ww, gg = self._lower_block(w, wv)
         if ww is not None:
             H[o_w:o_g, o_w:o_g] += ww
         g = np.arange(o_g, p)
         H[g, g] += gg
         return H
 
-    def _lower_block(self, w: np.ndarray, ws: np.ndarray | None):
+    def _lower_block(self, w: np.ndarray, wv: np.ndarray | None):
         """The wall × wall block and the gain × gain diagonal of AᵀWA (the last ones kept
-        for a reuse); ``ws``: the weights in cell order."""
+        for a reuse); ``wv``: the weighted wall values (:meth:`_Cells.weighted`)."""
         if self._lower is not None and np.array_equal(self._lower[0], w):
             return self._lower[1], self._lower[2]
         r = self.rows
@@ -324,7 +326,7 @@ class Normal:
         if self.has_wall:
             n_w = self.off_g - self.off_w
             c = self._cells
-            ww = np.bincount(c.ww_idx, c.gram(ws), minlength=n_w * n_w).reshape(n_w, n_w)
+            ww = np.bincount(c.ww_idx, c.gram(wv), minlength=n_w * n_w).reshape(n_w, n_w)
         self._lower = (w.copy(), ww, gg)
         return ww, gg
 
