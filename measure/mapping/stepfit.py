@@ -220,8 +220,9 @@ def fit_steps(p0, s, t, z, wt, sc, hw, foot, s_prev, s_next, free, n_iter=30, mu
     The edges are fitted in a few groups of similar window size (:func:`size_groups`), each
     padded only to its own largest window: on the bench frames a third of the padded pixels
     of a single batch were padding. Within a group all edges take the first step together;
-    then an edge whose step has become tiny (|Δs0| < 1e-5 px, |Δ log w| < 1e-4) is left
-    where it is and only the others are evaluated. Positions move by less than 1e-4 of
+    then an edge whose step has become tiny (|Δs0| < 1e-5 px, |Δ log w| < 1e-4) takes it
+    (unevaluated, when the damping is below 0.1: 5.4 → 4.4 evaluations an edge on s28) and
+    is left there, and only the others are evaluated. Positions move by less than 1e-4 of
     their σ against one batch run to the end.
     """
     mult = np.ones(p0.shape[0]) if mult is None else np.asarray(mult)
@@ -256,25 +257,33 @@ def _fit_group(p0, s, t, z, wt, sc, hw, foot, s_prev, s_next, free, n_iter, mult
         act = np.arange(n_e) if it < 1 else np.flatnonzero(~done)
         if act.size == 0:
             break
-        full = act.size == n_e
-
-        def take(a, act=act, full=full):
-            return a if full else a[act]
-
-        dp = _lm_step(take(jac), take(res), take(mu), free, take(hw))
-        p_new = take(p) + dp
-        m_new, j_new = _model_and_columns(p_new, win if full else win.take(act), foot)
-        r_new = take(zw) - m_new
+        sel = slice(None) if act.size == n_e else act
+        dp = _lm_step(jac[sel], res[sel], mu[sel], free, hw[sel])
+        tiny = (np.abs(dp[:, 0]) < 1e-5) & (np.abs(dp[:, 2]) < 1e-4)
+        # a tiny step in the Gauss–Newton regime (damping below 0.1) is taken unevaluated:
+        # its evaluation would only confirm it (the model, Jacobian and cost stay those of
+        # the point it left, a change below 1e-5 px in s0 away)
+        settled = tiny & (mu[sel] < 0.1)
+        if settled.any():
+            p[act[settled]] += dp[settled]
+            done[act[settled]] = True
+            act, dp, tiny = act[~settled], dp[~settled], tiny[~settled]
+            if act.size == 0:
+                break
+            sel = act
+        p_new = p[sel] + dp
+        m_new, j_new = _model_and_columns(p_new, win if act.size == n_e else win.take(act),
+                                          foot)
+        r_new = zw[sel] - m_new
         c_new = np.einsum("en,en->e", r_new, r_new)
-        c_old = take(cost)
+        c_old = cost[sel]
         better = np.isfinite(c_new) & (c_new <= c_old)
         b_idx = act[better]
         p[b_idx] = p_new[better]
         model[b_idx], jac[b_idx], res[b_idx] = m_new[better], j_new[better], r_new[better]
         rel = (c_old - c_new) / np.maximum(c_old, 1e-300)
         cost[b_idx] = c_new[better]
-        mu[act] = np.clip(np.where(better, take(mu) * 0.3, take(mu) * 10.0), 1e-7, 1e7)
-        tiny = (np.abs(dp[:, 0]) < 1e-5) & (np.abs(dp[:, 2]) < 1e-4)
+        mu[act] = np.clip(np.where(better, mu[act] * 0.3, mu[act] * 10.0), 1e-7, 1e7)
         done[act] |= tiny & (better | (np.abs(rel) < 1e-9))
         if done.all():
             break
