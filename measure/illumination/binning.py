@@ -205,6 +205,7 @@ class _Binned:
     z_value: np.ndarray     # the zone pixels' values, float32 (as the plane; 0 where not good)
     z_good: np.ndarray      # bool: finite, valid, > 0
     z_bad: np.ndarray       # bool: not good, or dark
+    dark: float             # the dark level: bad ⇔ value < dark (dark > 0), else not good
 
     @property
     def b(self) -> int:
@@ -264,7 +265,7 @@ def _bin_one(item, k: int, camera, geos: dict, *, r_keep: float | None, bin_px: 
     z_value = np.take(dz.ravel(), geo.z_index)
     z_good = z_value > 0
     z_bad = z_value < threshold if threshold > 0 else ~z_good
-    return _Binned(geo, level, mean, nb, nbad, z_value, z_good, z_bad)
+    return _Binned(geo, level, mean, nb, nbad, z_value, z_good, z_bad, float(threshold))
 
 
 _LOCAL = threading.local()
@@ -482,7 +483,8 @@ def _prefix_bins(im: _Binned, z: dict, margin_px: float, r_stop: float | None):
     sel, starts = z["s_sel"], z["sec_starts"]
     ends = np.r_[starts[1:], sel.size]
     # each sector's first bad pixel is its first in (sector, radius) order
-    bad_at = np.flatnonzero(np.take(im.z_bad, sel))
+    zs = np.take(im.z_value, sel)                 # one gather: bad ⇔ below the dark level
+    bad_at = np.flatnonzero(zs < im.dark if im.dark > 0 else zs <= 0)
     k = np.searchsorted(bad_at, starts)
     first = bad_at[np.minimum(k, max(bad_at.size - 1, 0))] if bad_at.size else ends
     r_bad = np.where((k < bad_at.size) & (first < ends),
@@ -495,7 +497,9 @@ def _prefix_bins(im: _Binned, z: dict, margin_px: float, r_stop: float | None):
     s, e = z["bin_start"], np.minimum(z["bin_end"], cut[z["bin_sec"]])
     e = np.maximum(e, s)
     # (the values are 0 where not good)
-    cum_v = np.r_[0.0, np.cumsum(np.take(im.z_value, sel), dtype=np.float64)]
+    cum_v = np.empty(sel.size + 1)
+    cum_v[0] = 0.0
+    np.cumsum(zs, dtype=np.float64, out=cum_v[1:])
     n_bins = z["n_sec"] * z["n_ring"]
 
     def per_bin(cum):

@@ -46,10 +46,13 @@ def _basis_by_row(x: np.ndarray, t: np.ndarray):
     j = _span_index(x, t) - k
     coef, h = _span_polynomials(t)                    # (4 powers, 4 functions, n_spans)
     s = (x - np.take(t, j + k)) / np.take(h, j)
-    val = np.take(coef[3], j, axis=1)                 # shape (4, N): Horner along N
-    for m in (2, 1, 0):
-        val *= s
-        val += np.take(coef[m], j, axis=1)
+    val = np.empty((4, x.size))                       # Horner along N, a function a row
+    for f in range(4):                                # (1-D takes from small tables)
+        v = val[f]
+        np.take(coef[3, f], j, out=v)
+        for m in (2, 1, 0):
+            v *= s
+            v += np.take(coef[m, f], j)
     return j, val
 
 

@@ -78,8 +78,9 @@ class _Cells:
         self.order = _stable_order(rows.cell)
         cell = rows.cell[self.order]
         self.starts = np.r_[0, np.flatnonzero(cell[1:] != cell[:-1]) + 1, n]
-        self.w_val = np.ascontiguousarray(rows.w_val[self.order])
-        self.w_val_t = np.ascontiguousarray(self.w_val.T)                  # (16, N)
+        # the wall values in cell order, transposed (16, N): products with a weight a row
+        # then broadcast along the contiguous axis (4 ms, against 17 ms for (N, 16))
+        self.w_val_t = np.ascontiguousarray(rows.w_val.T[:, self.order])
         self.w_cols = rows.w_col[self.order[self.starts[:-1]]] - n_f      # (n_cells, 16)
         self.ww_idx = (self.w_cols[:, :, None] * n_w + self.w_cols[:, None, :]).ravel()
         self._keys = None
@@ -100,17 +101,17 @@ class _Cells:
         return self._keys[1]
 
     def weighted(self, ws: np.ndarray) -> np.ndarray:
-        """The wall values times the weights ``ws`` (in cell order), (N, 16)."""
-        return np.multiply(self.w_val, ws[:, None])
+        """The wall values times the weights ``ws`` (in cell order), transposed (16, N)."""
+        return np.multiply(self.w_val_t, ws[None, :])
 
     def gram(self, wv: np.ndarray) -> np.ndarray:
         """Σ over each cell's rows of w·v vᵀ (the wall × wall blocks), (n_cells·256,);
         ``wv``: :meth:`weighted`."""
-        st, v = self.starts, self.w_val
+        st, v = self.starts, self.w_val_t
         out = np.empty((st.size - 1, 16, 16))
         for k in range(st.size - 1):
             a, b = st[k], st[k + 1]
-            np.matmul(v[a:b].T, wv[a:b], out=out[k])
+            np.matmul(v[:, a:b], wv[:, a:b].T, out=out[k])
         return out.ravel()
 
 
@@ -145,7 +146,7 @@ class _Local:
             a, b = st[k], st[k + 1]
             m = (b - a) * int(self.width[k])
             R = np.bincount(flat[5 * a:5 * b], val[5 * a:5 * b], minlength=m)
-            out.append((R.reshape(b - a, -1).T @ wv[a:b]).ravel())
+            out.append((R.reshape(b - a, -1).T @ wv[:, a:b].T).ravel())
         return np.concatenate(out)
 
 
@@ -168,6 +169,7 @@ class _Spans:
         self.ff_idx = np.concatenate(ff + ffm)
         self.mirror = [k for k, (a, b) in enumerate(self.pairs) if a != b]
         self.fv = np.ascontiguousarray(rows.f_val.T)                    # (4, N)
+        self.fc = np.ascontiguousarray(rows.f_col.T)
         self.g_local = rows.g_col - off_g
         self.g_val = rows.g_val
         self.n_g = n_g
@@ -233,28 +235,30 @@ class Normal:
 
     def dot(self, beta: np.ndarray) -> np.ndarray:
         """A·β (β shape (p,))."""
-        r = self.rows
-        out = np.einsum("ij,ij->i", r.f_val, beta[r.f_col]) + r.g_val * beta[r.g_col]
+        r, sp = self.rows, self._spans
+        out = r.g_val * beta[r.g_col]
+        for a in range(4):
+            out += sp.fv[a] * beta[sp.fc[a]]
         if self.has_wall:
             c = self._cells
-            st, v, bw = c.starts, c.w_val, beta[self.off_w + c.w_cols]   # (n_cells, 16)
+            st, v, bw = c.starts, c.w_val_t, beta[self.off_w + c.w_cols]  # (n_cells, 16)
             ws = np.empty(out.size)
             for k in range(st.size - 1):
-                np.matmul(v[st[k]:st[k + 1]], bw[k], out=ws[st[k]:st[k + 1]])
+                np.matmul(bw[k], v[:, st[k]:st[k + 1]], out=ws[st[k]:st[k + 1]])
             out[c.order] += ws
         return out
 
     def tdot(self, v: np.ndarray) -> np.ndarray:
         """Aᵀ·v (v shape (N,))."""
-        r, p = self.rows, self.p
-        out = np.bincount(r.f_col.ravel(), (r.f_val * v[:, None]).ravel(), minlength=p)
+        r, p, sp = self.rows, self.p, self._spans
+        out = np.bincount(sp.fc.ravel(), (sp.fv * v).ravel(), minlength=p)
         out += np.bincount(r.g_col, r.g_val * v, minlength=p)
         if self.has_wall:
             c = self._cells
-            st, val, vs = c.starts, c.w_val, v[c.order]
+            st, val, vs = c.starts, c.w_val_t, v[c.order]
             per = np.empty((st.size - 1, 16))
             for k in range(st.size - 1):
-                np.matmul(vs[st[k]:st[k + 1]], val[st[k]:st[k + 1]], out=per[k])
+                np.matmul(val[:, st[k]:st[k + 1]], vs[st[k]:st[k + 1]], out=per[k])
             out += np.bincount((self.off_w + c.w_cols).ravel(), per.ravel(), minlength=p)
         return out
 
@@ -271,8 +275,9 @@ class Normal:
         r, n_f, o_g = self.rows, self.n_f, self.off_g
         Z = np.asarray(Z, dtype=np.float64).reshape(self.p, -1)
         m = Z.shape[1]
-        Sf = np.bincount((key[:, None] * n_f + r.f_col).ravel(),
-                         (r.f_val * v[:, None]).ravel(), minlength=n_key * n_f)
+        sp = self._spans
+        Sf = np.bincount((key * n_f + sp.fc).ravel(), (sp.fv * v).ravel(),
+                         minlength=n_key * n_f)
         out = Sf.reshape(n_key, n_f) @ Z[:n_f]
         if self.n_g:
             g = r.g_col - o_g
