@@ -49,6 +49,33 @@ def _central_spacing(s: np.ndarray, pol: np.ndarray) -> float:
     return u
 
 
+def _local_poly(ms, ss, mt: int, deg: int) -> tuple[float, float]:
+    """The least-squares polynomial of degree 1 or 2 through the points (m, s), its value
+    and its |slope| at ``mt``: ``np.polyfit``'s fit to rounding, in plain floats (the walk
+    asks for one at every step; np.polyfit's own checks and scaling were 60 % of it)."""
+    n = len(ms)
+    m_bar = sum(ms) / n
+    x = [m - m_bar for m in ms]
+    y_bar = sum(ss) / n
+    y = [v - y_bar for v in ss]
+    sxx = sum(v * v for v in x)
+    sxy = sum(a * b for a, b in zip(x, y, strict=True))
+    xt = mt - m_bar
+    if deg == 1:
+        slope = sxy / sxx
+        return y_bar + slope * xt, abs(slope)
+    # centred: s = y_bar + c0 + c1·x + c2·x², normal equations in (c0, c1, c2)
+    s3 = sum(v**3 for v in x)
+    s4 = sum(v**4 for v in x)
+    sx2y = sum(a * a * b for a, b in zip(x, y, strict=True))
+    # Cramer on the rows [n, 0, sxx | 0], [0, sxx, s3 | sxy], [sxx, s3, s4 | sx2y]
+    det = n * (sxx * s4 - s3 * s3) - sxx**3
+    c0 = sxx * (sxy * s3 - sxx * sx2y) / det
+    c1 = (n * (sxy * s4 - s3 * sx2y) - sxx * sxx * sxy) / det
+    c2 = n * (sxx * sx2y - sxy * s3) / det
+    return y_bar + c0 + c1 * xt + c2 * xt * xt, abs(c1 + 2.0 * c2 * xt)
+
+
 def _grow(s: np.ndarray, pol: np.ndarray, u: float, seed: int, max_gap: int = 12):
     """Walk outward from edge ``seed`` assigning consecutive indices m (m increases with s).
 
@@ -62,18 +89,14 @@ def _grow(s: np.ndarray, pol: np.ndarray, u: float, seed: int, max_gap: int = 12
     taken = np.zeros(s.size, bool)
     taken[seed] = True
     for direction in (+1, -1):
-        ms, ss = [0], [s[seed]]
+        ms, ss = [0], [float(s[seed])]
         cur = 0
         while True:
             found = False
             for step in range(1, max_gap + 1):
                 mt = cur + direction * step
                 if len(ms) >= 4:
-                    deg = 2 if len(ms) >= 5 else 1
-                    cm, cs = np.array(ms[-6:], float), np.array(ss[-6:], float)
-                    c = np.polyfit(cm, cs, deg)
-                    pred = np.polyval(c, mt)
-                    loc = abs(np.polyval(np.polyder(c), mt))
+                    pred, loc = _local_poly(ms[-6:], ss[-6:], mt, 2 if len(ms) >= 5 else 1)
                 elif len(ms) >= 2:
                     loc = abs(ss[-1] - ss[-2]) / max(abs(ms[-1] - ms[-2]), 1)
                     pred = ss[-1] + direction * loc * abs(mt - ms[-1])
@@ -91,7 +114,7 @@ def _grow(s: np.ndarray, pol: np.ndarray, u: float, seed: int, max_gap: int = 12
                         m[j] = mt
                         taken[j] = True
                         ms.append(mt)
-                        ss.append(s[j])
+                        ss.append(float(s[j]))
                         cur = mt
                         found = True
                         break
