@@ -1,4 +1,5 @@
-"""emcee is imported without scipy.stats (its KDE move only), and still samples."""
+"""emcee is imported without scipy (its KDE move only), and still samples; the tape
+stage imports no scipy."""
 
 import subprocess
 import sys
@@ -12,6 +13,17 @@ def test_the_posterior_modules_do_not_import_scipy_stats():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True).stdout.split()
     assert out == ["False", "True"]
+
+
+def test_the_tape_stage_imports_no_scipy_at_all():
+    """A tape session's mapping modules (edges, geometry, the posterior with its indexing,
+    start and step fit) leave no scipy module loaded (issue 14: import cost)."""
+    code = ("import sys, measure.mapping.posterior, measure.mapping.edges,"
+            " measure.mapping.geometry, measure.mapping.lateral;"
+            "print(sorted(m for m in sys.modules if m.split('.')[0] == 'scipy'))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout.strip()
+    assert out == "[]"
 
 
 def test_scipy_stats_imports_as_usual_afterwards():
