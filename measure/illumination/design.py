@@ -159,23 +159,34 @@ class Rows:
     """The non-zeros of the design's rows: f (N, 4), w (N, 16; None without a wall), γ (N,).
 
     ``cell`` is each row's wall cell (ψ interval × e interval: the rows of one cell share
-    their 16 wall columns), −1 without a wall. ``f_basis`` is ``bspline_rows(θ, t_f)``,
-    from which the f part was made (another design with the same knots reuses it).
+    their 16 wall columns), −1 without a wall; a row's wall columns are ``w_first + cell +
+    w_offsets`` (:attr:`w_col`, made on use: the (N, 16) index array is never needed by the
+    fit). ``w_val`` is a transposed view of a (16, N) array. ``f_basis`` is
+    ``bspline_rows(θ, t_f)``, from which the f part was made (another design with the
+    same knots reuses it).
     """
 
     f_col: np.ndarray
     f_val: np.ndarray
-    w_col: np.ndarray | None
     w_val: np.ndarray | None
     cell: np.ndarray
     g_col: np.ndarray
     g_val: np.ndarray
     f_basis: tuple | None = None
+    w_first: int = 0
+    w_offsets: np.ndarray | None = None
+
+    @property
+    def w_col(self) -> np.ndarray | None:
+        """The wall columns of each row, (N, 16) (None without a wall)."""
+        if self.w_val is None:
+            return None
+        return self.w_first + self.cell[:, None] + self.w_offsets[None, :]
 
     def dot(self, beta: np.ndarray) -> np.ndarray:
         """A·β, shape (N,)."""
         out = np.einsum("ij,ij->i", self.f_val, beta[self.f_col])
-        if self.w_col is not None:
+        if self.w_val is not None:
             out += np.einsum("ij,ij->i", self.w_val, beta[self.w_col])
         return out + self.g_val * beta[self.g_col]
 
@@ -183,7 +194,7 @@ class Rows:
         """Aᵀ·v, shape (n_params,)."""
         out = np.bincount(self.f_col.ravel(), (self.f_val * v[:, None]).ravel(),
                           minlength=n_params)
-        if self.w_col is not None:
+        if self.w_val is not None:
             out += np.bincount(self.w_col.ravel(), (self.w_val * v[:, None]).ravel(),
                                minlength=n_params)
         return out + np.bincount(self.g_col, self.g_val * v, minlength=n_params)
@@ -245,14 +256,17 @@ class Design:
         return out
 
     def wall_rows(self, psi: np.ndarray, elev: np.ndarray):
-        """Columns (within the w block), values and cell of the wall part, (N, 16)."""
+        """The wall part: the 16 columns' offsets from a row's cell (within the w block),
+        the values (N, 16; a transposed view of a (16, N) array) and each row's cell."""
         jp, vp = _basis_by_row(psi, self.t_psi)
         je, ve = _basis_by_row(elev, self.t_e)
         n_e = len(self.t_e) - 4
         cell = jp * n_e + je
         offsets = (np.arange(4)[:, None] * n_e + np.arange(4)[None, :]).ravel()
-        vw = (vp[:, None, :] * ve[None, :, :]).reshape(16, -1).T
-        return cell[:, None] + offsets[None, :], np.ascontiguousarray(vw), cell
+        vw = np.empty((16, cell.size))
+        for a in range(4):
+            np.multiply(vp[a], ve, out=vw[4 * a:4 * a + 4])
+        return offsets, vw.T, cell
 
     def rows(self, s, wall: tuple | None = None, f_basis: tuple | None = None) -> Rows:
         """The rows of the samples ``s`` (``wall``: :meth:`wall_rows` already computed for
@@ -262,18 +276,18 @@ class Design:
             f_basis = bspline_rows(s.theta, self.t_f)
         cf, vf = self.f_rows(s.theta, side, f_basis)
         off = self.n_f
+        w_first, offsets = off, None
         if self.has_wall:
-            cw, vw, cell = wall if wall is not None else self.wall_rows(s.psi, s.elev)
-            cw = cw + off
+            offsets, vw, cell = wall if wall is not None else self.wall_rows(s.psi, s.elev)
             off += self.n_w
             g = s.image - 1
             gv = (g >= 0).astype(np.float64)
         else:
-            cw = vw = None
+            vw = None
             cell = np.full(s.theta.size, -1, dtype=np.int64)
             g = s.image
             gv = np.ones(s.theta.size)
-        return Rows(cf, vf, cw, vw, cell, np.maximum(g, 0) + off, gv, f_basis)
+        return Rows(cf, vf, vw, cell, np.maximum(g, 0) + off, gv, f_basis, w_first, offsets)
 
     def penalty(self, lam_f: float, lam_w: float) -> np.ndarray:
         """The second-difference penalty, dense (n_params, n_params)."""

@@ -449,7 +449,7 @@ def _halves(fit: Fit, s_fit: Samples, grid, reach_rad: float, reach_side, ang,
     wall = None
     if corrected:
         r = fit.rows
-        wall = (r.w_col - fit.design.n_f, r.w_val, r.cell)
+        wall = (r.w_offsets, r.w_val, r.cell)
     basis = fit.rows.f_basis if np.array_equal(d_lr.t_f, fit.design.t_f) else None
     fit_lr = irls(s_fit, d_lr, lam_f=opt.smooth_falloff, lam_w=opt.smooth_wall, n_iter=0,
                   init_weights=fit.weights, init_scale=fit.scale, wall=wall,

@@ -55,14 +55,17 @@ def _stable_order(key: np.ndarray) -> np.ndarray:
 def _present_columns(group: np.ndarray, cols: np.ndarray, n_groups: int, n_cols: int):
     """For entries (group, column) (``cols`` shape (N, m), ``group`` (N,)): each group's
     columns present, as (group, column) pairs in order, and each entry's place among its
-    group's columns; ``np.bincount`` over the pairs, no sort."""
-    key = group[:, None] * n_cols + cols
+    group's columns; ``np.bincount`` over the pairs, no sort (int32 where it fits)."""
+    it = np.int32 if n_groups * n_cols < np.iinfo(np.int32).max else np.int64
+    key = group.astype(it)[:, None] * it(n_cols) + cols.astype(it, copy=False)
     present = np.bincount(key.ravel(), minlength=n_groups * n_cols) > 0
-    rank = np.cumsum(present) - 1
+    rank = (np.cumsum(present) - 1).astype(it)
     width = present.reshape(n_groups, n_cols).sum(axis=1)
-    base = np.cumsum(width) - width
+    base = (np.cumsum(width) - width).astype(it)
     g_of, c_of = np.nonzero(present.reshape(n_groups, n_cols))
-    return g_of, c_of, rank[key] - base[group][:, None], width
+    local = np.take(rank, key)
+    local -= base[group][:, None]
+    return g_of, c_of, local, width
 
 
 class _Cells:
@@ -80,8 +83,9 @@ class _Cells:
         self.starts = np.r_[0, np.flatnonzero(cell[1:] != cell[:-1]) + 1, n]
         # the wall values in cell order, transposed (16, N): products with a weight a row
         # then broadcast along the contiguous axis (4 ms, against 17 ms for (N, 16))
-        self.w_val_t = np.ascontiguousarray(rows.w_val.T[:, self.order])
-        self.w_cols = rows.w_col[self.order[self.starts[:-1]]] - n_f      # (n_cells, 16)
+        self.w_val_t = np.take(rows.w_val.T, self.order, axis=1)
+        first = rows.cell[self.order[self.starts[:-1]]]                   # each cell's
+        self.w_cols = first[:, None] + rows.w_first - n_f + rows.w_offsets[None, :]
         self.ww_idx = (self.w_cols[:, :, None] * n_w + self.w_cols[:, None, :]).ravel()
         self._keys = None
 
@@ -128,13 +132,16 @@ class _Local:
     def __init__(self, rows: Rows, cells: _Cells, p: int, off_w: int):
         o, st = cells.order, cells.starts
         n_cells = st.size - 1
-        cols = np.concatenate([rows.f_col, rows.g_col[:, None]], axis=1)[o]     # (N, 5)
-        self.val = np.ascontiguousarray(
-            np.concatenate([rows.f_val, rows.g_val[:, None]], axis=1)[o]).ravel()
-        cell = np.repeat(np.arange(n_cells), np.diff(st))
+        n = o.size
+        cols, val = np.empty((n, 5), dtype=np.int32), np.empty((n, 5))   # in cell order
+        cols[:, :4], cols[:, 4] = np.take(rows.f_col, o, axis=0), np.take(rows.g_col, o)
+        val[:, :4], val[:, 4] = np.take(rows.f_val, o, axis=0), np.take(rows.g_val, o)
+        self.val = val.ravel()
+        cell = np.repeat(np.arange(n_cells, dtype=np.int32), np.diff(st))
         g_of, c_of, local, self.width = _present_columns(cell, cols, n_cells, p)
-        i = np.arange(cell.size) - st[cell]                      # the row within its cell
-        self.flat = (i[:, None] * self.width[cell][:, None] + local).ravel()
+        i = np.arange(n, dtype=np.int32) - st[cell].astype(np.int32)   # row within its cell
+        local += (i * self.width[cell].astype(np.int32))[:, None]
+        self.flat = local.ravel()
         self.idx = (c_of[:, None] * p + off_w + cells.w_cols[g_of]).ravel()
 
     def products(self, cells: _Cells, wv: np.ndarray) -> np.ndarray:
@@ -221,7 +228,7 @@ class Normal:
         self.rows, self.p = rows, design.n_params
         self.n_f, self.off_w, self.off_g = design.n_f, design.n_f, design.n_f + design.n_wcols
         self.n_g = design.n_g
-        self.has_wall = rows.w_col is not None
+        self.has_wall = rows.w_val is not None
         self._lower = None
         self._cells = None
         if self.has_wall:
