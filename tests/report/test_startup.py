@@ -52,3 +52,20 @@ def test_a_cached_rerun_replays_without_heavy_imports(pipeline_report):
     doc = json.loads((out / "results.json").read_text())
     assert set(doc["stages"].values()) == {"cached"}
     assert (out / "report.html").read_bytes() == before
+
+
+#: a run that computes every stage imports none of these: SciPy (1.2 s of CPU to import,
+#: 2.2 s of GIL-held time in a cold run's profile) and pandas (0.5 s) were replaced by
+#: measure.numerics and measure.table; matplotlib and Dask were never a run's
+COLD_RUN_FREE_OF = ("scipy", "pandas", "matplotlib", "dask")
+
+
+def test_a_cold_run_computes_every_stage_without_scipy_or_pandas(tmp_path):
+    probe = _PROBE.replace("set(%r)", f"set({COLD_RUN_FREE_OF!r})")
+    proc = subprocess.run([sys.executable, "-c", probe, "run", str(SAMPLE), "--out",
+                           str(tmp_path / "out"), "--no-cache", "-q"],
+                          capture_output=True, text=True, timeout=600)
+    line = [x for x in proc.stdout.splitlines() if x.startswith("HEAVY")][-1].split()
+    assert line[1] == "EXIT" and line[-1] == "0", (line, proc.stderr[-2000:])
+    doc = json.loads((tmp_path / "out" / "results.json").read_text())
+    assert set(doc["stages"].values()) == {"ran"}
