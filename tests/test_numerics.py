@@ -169,3 +169,31 @@ def test_least_squares_rejects_bad_input():
         nm.least_squares(res, [1.0, 0.5, 0.1], loss="cauchy")
     stopped = nm.least_squares(res, [1.0, 0.5, 0.1], max_nfev=1)
     assert stopped.status == 0 and not stopped.success and stopped.nfev == 1
+
+
+def test_least_squares_on_a_dark_edge_step():
+    """The field stop's blurred step (illumination/binning.py): trend × ½·erfc + floor,
+    soft_l1 with a small f_scale, bounds on the edge, its blur and the floor."""
+    rng = np.random.default_rng(4)
+    r_dark = 900.0
+    rw = np.arange(r_dark - 32.0, r_dark + 12.0, 0.5)
+    x = (rw - r_dark) / 16.0
+    truth = (math.log(0.8), -0.05, -0.01, r_dark - 3.0, math.log(2.5), 0.004)
+
+    def model(q, erfc):
+        a0, a1, a2, re, ls, fl = q
+        return np.exp(a0 + a1 * x + a2 * x * x) * 0.5 * erfc((rw - re) / (
+            math.sqrt(2) * math.exp(ls))) + fl
+
+    pw = model(truth, special.erfc) + 0.002 * rng.standard_normal(rw.size)
+    pw[::23] += 0.05
+    q0 = np.array([math.log(0.8), 0.0, 0.0, r_dark - 1.0, 0.0, 0.0])
+    kw = dict(bounds=([-np.inf] * 3 + [r_dark - 30.0, math.log(0.2), -1.0],
+                      [np.inf] * 3 + [r_dark + 10.0, math.log(20.0), 1.0]),
+              loss="soft_l1", f_scale=0.01)
+    want = optimize.least_squares(lambda q: (model(q, special.erfc) - pw) / 0.8, q0, **kw)
+    got = nm.least_squares(lambda q: (model(q, nm.erfc) - pw) / 0.8, q0, **kw)
+    assert want.success and got.success
+    sd = np.sqrt(np.diag(np.linalg.inv(want.jac.T @ want.jac)))
+    assert np.max(np.abs(got.x - want.x) / sd) < 1e-3
+    assert got.cost == pytest.approx(want.cost, rel=1e-8)
