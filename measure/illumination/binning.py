@@ -378,7 +378,10 @@ def stop_margin_px(prof_sum: np.ndarray, prof_n: np.ndarray, *, dark_fraction: f
 
     Near the first radius where P falls below ``dark_fraction`` the profile is fitted with
     a smooth trend (quadratic in log r over a short window, so the lens's own steep falloff
-    is the trend) times a blurred step ½·erfc((r − r_e)/(√2σ)) plus a floor.
+    is the trend) times a blurred step ½·erfc((r − r_e)/(√2σ)) plus a floor, fitted by
+    :func:`measure.numerics.least_squares` (soft-L1 loss) with the model's analytic
+    Jacobian: scipy's ``least_squares`` and ``erfc`` cost a fresh process ~0.9 s of
+    imports, and the finite-difference Jacobian tripled the fit's 16 ms.
 
     Returns
     -------
@@ -411,17 +414,30 @@ def stop_margin_px(prof_sum: np.ndarray, prof_n: np.ndarray, *, dark_fraction: f
     p_in = float(np.median(pw[inner])) if inner.any() else float(pw.max())
     x = (rw - r_dark) / 16.0
 
-    def model(q):
-        a0, a1, a2, re, ls, fl = q
-        trend = np.exp(a0 + a1 * x + a2 * x * x)
-        return trend * 0.5 * erfc((rw - re) / (math.sqrt(2) * math.exp(ls))) + fl
+    scale = max(p_in, 1e-6)
 
-    q0 = np.array([math.log(max(p_in, 1e-6)), 0.0, 0.0, r_dark - 1.0, 0.0, 0.0])
+    def parts(q):
+        a0, a1, a2, re, ls = q[:5]
+        trend = np.exp(a0 + a1 * x + a2 * x * x)
+        u = (rw - re) / (math.sqrt(2) * math.exp(ls))
+        return trend, u, 0.5 * erfc(u)
+
+    def resid(q):
+        trend, _, step = parts(q)
+        return (trend * step + q[5] - pw) / scale
+
+    def jac(q):                # the model's derivatives (d erfc(u)/du = −2/√π·e^(−u²))
+        trend, u, step = parts(q)
+        ts, g = trend * step, trend * np.exp(-u * u) / math.sqrt(math.pi)
+        J = np.stack([ts, ts * x, ts * x * x, g / (math.sqrt(2) * math.exp(q[4])), g * u,
+                      np.ones_like(x)], axis=1)
+        return J / scale
+
+    q0 = np.array([math.log(scale), 0.0, 0.0, r_dark - 1.0, 0.0, 0.0])
     lo = [-np.inf, -np.inf, -np.inf, r_dark - 30.0, math.log(0.2), -1.0]
     hi = [np.inf, np.inf, np.inf, r_dark + 10.0, math.log(20.0), 1.0]
     try:
-        res = least_squares(lambda q: (model(q) - pw) / max(p_in, 1e-6), q0,
-                            bounds=(lo, hi), loss="soft_l1", f_scale=0.01)
+        res = least_squares(resid, q0, jac, bounds=(lo, hi), loss="soft_l1", f_scale=0.01)
     except (ValueError, np.linalg.LinAlgError):
         return out
     re, sig = float(res.x[3]), float(math.exp(res.x[4]))

@@ -76,11 +76,21 @@ class _Cells:
     samples and wall knots (the symmetric fit and the halves).
     """
 
-    def __init__(self, rows: Rows, n_f: int, n_w: int):
+    def __init__(self, rows: Rows, n_f: int, n_w: int, chunk_rows: int = 300):
         n = rows.cell.size
-        self.order = _stable_order(rows.cell)
+        # cell order, and within a cell falloff-span order (two stable counting sorts)
+        by_span = _stable_order(rows.f_col[:, 3])
+        self.order = by_span[_stable_order(rows.cell[by_span])]
         cell = rows.cell[self.order]
         self.starts = np.r_[0, np.flatnonzero(cell[1:] != cell[:-1]) + 1, n]
+        # each cell cut into runs of ~chunk_rows rows: a run spans about half the cell's
+        # falloff columns, so its (falloff, gain) × wall product is ~1.8× smaller
+        n_c = np.diff(self.starts)
+        parts = np.maximum(1, np.round(n_c / chunk_rows)).astype(np.int64)
+        self.chunk_cell = np.repeat(np.arange(n_c.size), parts)
+        k = np.arange(self.chunk_cell.size) - np.repeat(np.cumsum(parts) - parts, parts)
+        self.chunks = np.r_[self.starts[self.chunk_cell]
+                            + (n_c[self.chunk_cell] * k) // parts[self.chunk_cell], n]
         # the wall values in cell order, transposed (16, N): products with a weight a row
         # then broadcast along the contiguous axis (4 ms, against 17 ms for (N, 16))
         self.w_val_t = np.take(rows.w_val.T, self.order, axis=1)
@@ -120,34 +130,38 @@ class _Cells:
 
 
 class _Local:
-    """Each cell's falloff and gain columns as a small dense matrix (rows × the columns
-    present), for the (falloff, gain) × wall blocks as one BLAS product a cell.
+    """Each run of a cell's rows (:class:`_Cells`) with its falloff and gain columns as a
+    small dense matrix (rows × the columns present), for the (falloff, gain) × wall
+    blocks as one BLAS product a run.
 
-    A cell's rows cover ~44 falloff columns and ~11 images (28-image bench session), so
-    the product costs 16 × 55 multiply-adds a row, at BLAS speed: on this box's memory
-    bandwidth that is faster than ``np.bincount`` over the 64 (falloff, wall) pairs of
-    non-zeros a row, and than segment sums of their products.
+    A cell's rows cover ~44 falloff columns and ~11 images (28-image bench session); a
+    run of ~300 of them in span order ~29 columns, so the product costs 16 × 29
+    multiply-adds a row, at BLAS speed: on this box's memory bandwidth that is faster
+    than ``np.bincount`` over the 64 (falloff, wall) pairs of non-zeros a row, and than
+    segment sums of their products (runs of 300 rows: 26 ms a product on s28, whole
+    cells 32 ms, runs of 120 rows 34 ms: the loop's overhead).
     """
 
     def __init__(self, rows: Rows, cells: _Cells, p: int, off_w: int):
-        o, st = cells.order, cells.starts
-        n_cells = st.size - 1
+        o, st = cells.order, cells.chunks
+        n_runs = st.size - 1
         n = o.size
         cols, val = np.empty((n, 5), dtype=np.int32), np.empty((n, 5))   # in cell order
         cols[:, :4], cols[:, 4] = np.take(rows.f_col, o, axis=0), np.take(rows.g_col, o)
         val[:, :4], val[:, 4] = np.take(rows.f_val, o, axis=0), np.take(rows.g_val, o)
         self.val = val.ravel()
-        cell = np.repeat(np.arange(n_cells, dtype=np.int32), np.diff(st))
-        g_of, c_of, local, self.width = _present_columns(cell, cols, n_cells, p)
-        i = np.arange(n, dtype=np.int32) - st[cell].astype(np.int32)   # row within its cell
-        local += (i * self.width[cell].astype(np.int32))[:, None]
+        run = np.repeat(np.arange(n_runs, dtype=np.int32), np.diff(st))
+        g_of, c_of, local, self.width = _present_columns(run, cols, n_runs, p)
+        i = np.arange(n, dtype=np.int32) - st[run].astype(np.int32)     # row within its run
+        local += (i * self.width[run].astype(np.int32))[:, None]
         self.flat = local.ravel()
-        self.idx = (c_of[:, None] * p + off_w + cells.w_cols[g_of]).ravel()
+        self.idx = (c_of[:, None] * p + off_w
+                    + cells.w_cols[cells.chunk_cell[g_of]]).ravel()
 
     def products(self, cells: _Cells, wv: np.ndarray) -> np.ndarray:
-        """Σ over each cell's rows of w·(f, g)ᵀ v (``wv``: the wall values times the
+        """Σ over each run's rows of w·(f, g)ᵀ v (``wv``: the wall values times the
         weights, :meth:`_Cells.weighted`), concatenated."""
-        st, val, flat = cells.starts, self.val, self.flat
+        st, val, flat = cells.chunks, self.val, self.flat
         out = []
         for k in range(st.size - 1):
             a, b = st[k], st[k + 1]
