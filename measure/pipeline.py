@@ -670,9 +670,9 @@ class _Warmup:
                         importlib.import_module(name)
                 if group == "report" and self._camera:
                     with self.gate:
-                        from measure.export.lensfun import known_camera
+                        from measure.export.lensfun import look_up_in_background
 
-                        known_camera(self._camera)
+                        look_up_in_background(self._camera)
             except Exception:  # the stage imports it again and says why
                 pass
             finally:

@@ -22,10 +22,16 @@ version 2 in the ``real-focal`` attribute of ``<distortion>``.
 
 from __future__ import annotations
 
+import atexit
+import contextlib
 import functools
+import json
 import math
 import re
+import subprocess
+import sys
 from collections.abc import Sequence
+from dataclasses import dataclass
 from xml.sax.saxutils import escape, quoteattr
 
 import numpy as np
@@ -108,6 +114,16 @@ def _known_camera(m: Measurement):
     return known_camera(m.camera)
 
 
+@dataclass(frozen=True)
+class LensfunCamera:
+    """What the exports read of lensfun's entry for a camera."""
+
+    maker: str
+    model: str
+    mount: str
+    crop_factor: float
+
+
 @functools.lru_cache(maxsize=1)
 def _database():
     import lensfunpy
@@ -115,23 +131,85 @@ def _database():
     return lensfunpy.Database()
 
 
-@functools.lru_cache(maxsize=64)
-def known_camera(model: str):
-    """lensfun's entry for the camera ``model`` (None: unknown to lensfun), looked up once
-    a process in a database loaded once a process.
+_LOOKUP = """
+import json, sys
+try:
+    import lensfunpy
+except ImportError:
+    print("null")
+    raise SystemExit(0)
+cams = lensfunpy.Database().find_cameras(None, sys.argv[1])
+c = cams[0] if cams else None
+print(json.dumps(None if c is None else [c.maker, c.model, str(c.mount), c.crop_factor]))
+"""
+_pending: dict[str, subprocess.Popen] = {}
 
-    Loading lensfun's database (4 MB of XML) takes 0.23 s, and every export asked twice
-    (mount, crop factor). A part of the database is not a shortcut: lensfun's search
-    without a maker gives different answers over a part of its cameras (measured: 511 of
-    its 933 models differ), so the whole is loaded, once. ``measure.run`` looks the
-    session's camera up in the background while the images decode.
+
+def look_up_in_background(model: str | None) -> None:
+    """Start looking the camera ``model`` up in lensfun's database in a child process;
+    :func:`known_camera` takes its answer.
+
+    lensfun parses its database (4 MB of XML) holding the GIL: 0.21 s of a cold run's
+    GIL-held time, plus 0.10 s importing ``xml`` (py-spy ``--gil`` on s28), beside the
+    GIL-bound stages. A child does the same lookup on the other core (0.6 s of its own CPU,
+    most of it importing numpy, for lensfunpy), the same answer; ``measure.run`` starts it
+    while the mapping is fitted."""
+    if not model or model in _pending:
+        return
+    with contextlib.suppress(OSError):  # no child: known_camera looks it up here
+        _pending[model] = subprocess.Popen([sys.executable, "-c", _LOOKUP, model],
+                                           stdout=subprocess.PIPE,
+                                           stderr=subprocess.DEVNULL, text=True)
+
+
+@atexit.register
+def _reap() -> None:
+    for proc in _pending.values():
+        proc.kill()
+        proc.wait()
+    _pending.clear()
+
+
+def _from_child(model: str) -> tuple[bool, LensfunCamera | None]:
+    """(answered, camera) from the background lookup of ``model``, if one was started."""
+    proc = _pending.pop(model, None)
+    if proc is None:
+        return False, None
+    try:
+        out, _ = proc.communicate(timeout=120)
+        found = json.loads(out) if proc.returncode == 0 else False
+    except (subprocess.TimeoutExpired, ValueError):
+        proc.kill()
+        proc.wait()
+        return False, None
+    if found is False:
+        return False, None
+    return True, (None if found is None else LensfunCamera(*found))
+
+
+@functools.lru_cache(maxsize=64)
+def known_camera(model: str) -> LensfunCamera | None:
+    """lensfun's entry for the camera ``model`` (None: unknown to lensfun), looked up once
+    a process: the background lookup's answer (:func:`look_up_in_background`) where one
+    was started, else in a database loaded once a process.
+
+    Loading lensfun's database takes 0.23 s, and every export asked twice (mount, crop
+    factor). A part of the database is not a shortcut: lensfun's search without a maker
+    gives different answers over a part of its cameras (measured: 511 of its 933 models
+    differ), so the whole is loaded, once.
     """
+    answered, cam = _from_child(model)
+    if answered:
+        return cam
     try:
         db = _database()
     except ImportError:  # pragma: no cover - a dependency; without it declare the camera
         return None
     cams = db.find_cameras(None, model)
-    return cams[0] if cams else None
+    if not cams:
+        return None
+    c = cams[0]
+    return LensfunCamera(c.maker, c.model, str(c.mount), c.crop_factor)
 
 
 def _camera_mount(m: Measurement) -> tuple[str, str | None]:
