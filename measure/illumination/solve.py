@@ -98,6 +98,7 @@ class _Cells:
         self.w_cols = first[:, None] + rows.w_first - n_f + rows.w_offsets[None, :]
         self.ww_idx = (self.w_cols[:, :, None] * n_w + self.w_cols[:, None, :]).ravel()
         self._keys = None
+        self._wv = None
 
     def key_layout(self, key: np.ndarray, n_key: int):
         """The rows' (cell, ``key``) segments: each row's segment (rows in cell order),
@@ -115,8 +116,12 @@ class _Cells:
         return self._keys[1]
 
     def weighted(self, ws: np.ndarray) -> np.ndarray:
-        """The wall values times the weights ``ws`` (in cell order), transposed (16, N)."""
-        return np.multiply(self.w_val_t, ws[None, :])
+        """The wall values times the weights ``ws`` (in cell order), transposed (16, N),
+        into one array kept for the next call (a fresh 26 MB array cost ~25 ms of page
+        faults a call on the loaded box, the product itself ~4 ms)."""
+        if self._wv is None:
+            self._wv = np.empty_like(self.w_val_t)
+        return np.multiply(self.w_val_t, ws[None, :], out=self._wv)
 
     def gram(self, wv: np.ndarray) -> np.ndarray:
         """Σ over each cell's rows of w·v vᵀ (the wall × wall blocks), (n_cells·256,);
@@ -191,6 +196,7 @@ class _Spans:
         self.mirror = [k for k, (a, b) in enumerate(self.pairs) if a != b]
         self.fv = np.ascontiguousarray(rows.f_val.T)                    # (4, N)
         self.fc = np.ascontiguousarray(rows.f_col.T)
+        self._scratch = np.empty_like(self.fv)
         self.g_local = rows.g_col - off_g
         self.g_val = rows.g_val
         self.n_g = n_g
@@ -200,11 +206,16 @@ class _Spans:
             self.fg_idx = np.concatenate([(fc[:, a][:, None] * q + n_f + g[None, :]).ravel()
                                           for a in range(4)])
 
+    def times(self, v: np.ndarray) -> np.ndarray:
+        """The falloff values times a value a row, (4, N), in one array kept for the next
+        call (no fresh 6.6 MB array, no page faults, a call)."""
+        return np.multiply(self.fv, v, out=self._scratch)
+
     def corner(self, w: np.ndarray) -> np.ndarray:
         """The falloff × falloff block of AᵀWA (both triangles) with the falloff × gain
         block (falloff rows only), (q, q) with q = n_f + n_g (the gain diagonal not in)."""
         fv, q = self.fv, self.q
-        wf = fv * w
+        wf = self.times(w)
         s = [np.bincount(self.sid, wf[a] * fv[b], minlength=self.n_s) for a, b in self.pairs]
         out = np.bincount(self.ff_idx, np.concatenate(s + [s[k] for k in self.mirror]),
                           minlength=q * q)
@@ -272,7 +283,7 @@ class Normal:
     def tdot(self, v: np.ndarray) -> np.ndarray:
         """Aᵀ·v (v shape (N,))."""
         r, p, sp = self.rows, self.p, self._spans
-        out = np.bincount(sp.fc.ravel(), (sp.fv * v).ravel(), minlength=p)
+        out = np.bincount(sp.fc.ravel(), sp.times(v).ravel(), minlength=p)
         out += np.bincount(r.g_col, r.g_val * v, minlength=p)
         if self.has_wall:
             c = self._cells
@@ -297,7 +308,7 @@ class Normal:
         Z = np.asarray(Z, dtype=np.float64).reshape(self.p, -1)
         m = Z.shape[1]
         sp = self._spans
-        Sf = np.bincount((key * n_f + sp.fc).ravel(), (sp.fv * v).ravel(),
+        Sf = np.bincount((key * n_f + sp.fc).ravel(), sp.times(v).ravel(),
                          minlength=n_key * n_f)
         out = Sf.reshape(n_key, n_f) @ Z[:n_f]
         if self.n_g:
