@@ -64,6 +64,12 @@ class Samples:
                        _renumbered(self.cluster[m]), self.n_blocks,
                        self.weight[m])
 
+    def take(self, order: np.ndarray) -> Samples:
+        """The rows in ``order`` (a permutation; clusters and images keep their ids)."""
+        return Samples(self.log_value[order], self.theta[order], self.psi[order],
+                       self.elev[order], self.left[order], self.image[order],
+                       self.cluster[order], self.n_blocks, self.weight[order])
+
     def remap_images(self, used: np.ndarray) -> Samples:
         """Image indices renumbered 0 … len(used) − 1 over the images ``used``."""
         pos = np.full(int(self.image.max()) + 1 if self.image.size else 1, -1, dtype=np.int64)

@@ -268,6 +268,20 @@ class Design:
             np.multiply(vp[a], ve, out=vw[4 * a:4 * a + 4])
         return offsets, vw.T, cell
 
+    def row_order(self, s) -> np.ndarray:
+        """The samples in wall-cell order, and within a cell in falloff-span order (the
+        order :class:`measure.illumination.solve.Normal` works in: rows given in it need
+        no gathers there); two stable counting sorts."""
+        k = 3
+        jp = _span_index(np.clip(s.psi, self.t_psi[k], self.t_psi[-k - 1]), self.t_psi)
+        je = _span_index(np.clip(s.elev, self.t_e[k], self.t_e[-k - 1]), self.t_e)
+        cell = (jp - k) * (len(self.t_e) - 4) + (je - k)
+        span = _span_index(np.clip(s.theta, self.t_f[k], self.t_f[-k - 1]), self.t_f)
+        by_span = np.argsort(span.astype(np.int16), kind="stable")
+        key = cell[by_span]
+        key = key.astype(np.int16) if key.max() < np.iinfo(np.int16).max else key
+        return by_span[np.argsort(key, kind="stable")]
+
     def rows(self, s, wall: tuple | None = None, f_basis: tuple | None = None) -> Rows:
         """The rows of the samples ``s`` (``wall``: :meth:`wall_rows` already computed for
         the same wall knots, ``f_basis``: ``bspline_rows(s.theta, t_f)``, both reused)."""

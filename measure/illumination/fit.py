@@ -270,7 +270,8 @@ def fit_illumination(planes: Sequence, rotations_rad: Sequence[float], camera, *
         s, reach_rad, reach_side = _measured_reach(s, opt.min_samples_at_reach)
         used = np.unique(s.image)
         s_fit = s.remap_images(used)
-        fit, corrected, confounding = _fit_symmetric(s_fit, rot, used, reach_rad, opt, notes)
+        fit, corrected, confounding, s_fit = _fit_symmetric(s_fit, rot, used, reach_rad, opt,
+                                                            notes)
         t_fit = time.perf_counter() - t0 - t_collect
         clusters = cluster_ids(s_fit, math.radians(opt.wall_cell_deg))
         est = _estimates(fit, s_fit, camera, reach_rad, reach_side, ang, edge, opt, clusters)
@@ -326,9 +327,10 @@ def _measured_reach(s: Samples, min_samples: int):
 
 
 def _fit_symmetric(s_fit: Samples, rot, used, reach_rad: float, opt: _Options,
-                   notes: list[str]) -> tuple[Fit, bool, float]:
+                   notes: list[str]) -> tuple[Fit, bool, float, Samples]:
     """The fit with one falloff; the wall assumed uniform (if allowed) where the pans cannot
-    tell it from the lens. Returns (fit, corrected, the wall's confounding factor)."""
+    tell it from the lens. Returns (fit, corrected, the wall's confounding factor, the
+    samples as fitted: in the normal equations' row order, :meth:`Design.row_order`)."""
     why = ""
     if used.size < 2:
         why = f"only {used.size} usable image"
@@ -338,10 +340,11 @@ def _fit_symmetric(s_fit: Samples, rot, used, reach_rad: float, opt: _Options,
     kw = opt.design_kw(reach_rad, used.size)
     if not why:
         design = make_design(s_fit, n_sides=1, has_wall=True, **kw)
+        s_fit = s_fit.take(design.row_order(s_fit))
         fit = irls(s_fit, design, lam_f=opt.smooth_falloff, lam_w=opt.smooth_wall)
         why, confounding = _separable(fit, math.degrees(reach_rad), opt.max_model_sd, notes)
     if not why:
-        return fit, True, confounding
+        return fit, True, confounding, s_fit
     if not opt.allow_uncorrected:
         raise IlluminationError(f"illumination: {why}; pan the camera between several "
                                 "overlapping shots, or pass allow_uncorrected=True for a "
@@ -349,8 +352,8 @@ def _fit_symmetric(s_fit: Samples, rot, used, reach_rad: float, opt: _Options,
     notes.append(f"UNCORRECTED: {why}; the wall is assumed uniform, so its unevenness "
                  "is in the falloff and the intervals hold noise only")
     design = make_design(s_fit, n_sides=1, has_wall=False, **kw)
-    return irls(s_fit, design, lam_f=opt.smooth_falloff, lam_w=opt.smooth_wall), False, \
-        confounding
+    return (irls(s_fit, design, lam_f=opt.smooth_falloff, lam_w=opt.smooth_wall), False,
+            confounding, s_fit)
 
 
 def _separable(fit: Fit, reach_deg: float, max_model_sd: float, notes: list[str]):

@@ -81,7 +81,9 @@ class _Cells:
         # cell order, and within a cell falloff-span order (two stable counting sorts)
         by_span = _stable_order(rows.f_col[:, 3])
         self.order = by_span[_stable_order(rows.cell[by_span])]
-        cell = rows.cell[self.order]
+        # rows already in that order (fit_illumination sorts the samples): no gathers
+        self.identity = bool(np.array_equal(self.order, np.arange(n)))
+        cell = self.sorted(rows.cell)
         self.starts = np.r_[0, np.flatnonzero(cell[1:] != cell[:-1]) + 1, n]
         # each cell cut into runs of ~chunk_rows rows: a run spans about half the cell's
         # falloff columns, so its (falloff, gain) × wall product is ~1.8× smaller
@@ -93,12 +95,17 @@ class _Cells:
                             + (n_c[self.chunk_cell] * k) // parts[self.chunk_cell], n]
         # the wall values in cell order, transposed (16, N): products with a weight a row
         # then broadcast along the contiguous axis (4 ms, against 17 ms for (N, 16))
-        self.w_val_t = np.take(rows.w_val.T, self.order, axis=1)
+        self.w_val_t = (np.ascontiguousarray(rows.w_val.T) if self.identity
+                        else np.take(rows.w_val.T, self.order, axis=1))
         first = rows.cell[self.order[self.starts[:-1]]]                   # each cell's
         self.w_cols = first[:, None] + rows.w_first - n_f + rows.w_offsets[None, :]
         self.ww_idx = (self.w_cols[:, :, None] * n_w + self.w_cols[:, None, :]).ravel()
         self._keys = None
         self._wv = None
+
+    def sorted(self, v: np.ndarray) -> np.ndarray:
+        """A value a row, in cell order."""
+        return v if self.identity else v[self.order]
 
     def key_layout(self, key: np.ndarray, n_key: int):
         """The rows' (cell, ``key``) segments: each row's segment (rows in cell order),
@@ -108,7 +115,7 @@ class _Cells:
             return self._keys[1]
         st = self.starts
         cell = np.repeat(np.arange(st.size - 1), np.diff(st))
-        seg, n_seg = _dense_ids(cell * n_key + key[self.order])
+        seg, n_seg = _dense_ids(cell * n_key + self.sorted(key))
         first = np.empty(n_seg, dtype=np.int64)
         first[seg] = np.arange(seg.size)
         seg_start = np.searchsorted(cell[first], np.arange(st.size))
@@ -152,8 +159,12 @@ class _Local:
         n_runs = st.size - 1
         n = o.size
         cols, val = np.empty((n, 5), dtype=np.int32), np.empty((n, 5))   # in cell order
-        cols[:, :4], cols[:, 4] = np.take(rows.f_col, o, axis=0), np.take(rows.g_col, o)
-        val[:, :4], val[:, 4] = np.take(rows.f_val, o, axis=0), np.take(rows.g_val, o)
+        if cells.identity:
+            cols[:, :4], cols[:, 4], val[:, :4], val[:, 4] = (rows.f_col, rows.g_col,
+                                                              rows.f_val, rows.g_val)
+        else:
+            cols[:, :4], cols[:, 4] = np.take(rows.f_col, o, axis=0), np.take(rows.g_col, o)
+            val[:, :4], val[:, 4] = np.take(rows.f_val, o, axis=0), np.take(rows.g_val, o)
         self.val = val.ravel()
         run = np.repeat(np.arange(n_runs, dtype=np.int32), np.diff(st))
         g_of, c_of, local, self.width = _present_columns(run, cols, n_runs, p)
@@ -277,7 +288,10 @@ class Normal:
             ws = np.empty(out.size)
             for k in range(st.size - 1):
                 np.matmul(bw[k], v[:, st[k]:st[k + 1]], out=ws[st[k]:st[k + 1]])
-            out[c.order] += ws
+            if c.identity:
+                out += ws
+            else:
+                out[c.order] += ws
         return out
 
     def tdot(self, v: np.ndarray) -> np.ndarray:
@@ -287,7 +301,7 @@ class Normal:
         out += np.bincount(r.g_col, r.g_val * v, minlength=p)
         if self.has_wall:
             c = self._cells
-            st, val, vs = c.starts, c.w_val_t, v[c.order]
+            st, val, vs = c.starts, c.w_val_t, c.sorted(v)
             per = np.empty((st.size - 1, 16))
             for k in range(st.size - 1):
                 np.matmul(val[:, st[k]:st[k + 1]], vs[st[k]:st[k + 1]], out=per[k])
@@ -318,7 +332,7 @@ class Normal:
         if self.has_wall:
             c = self._cells
             seg, n_seg, seg_key, seg_start = c.key_layout(key, n_key)
-            vs = v[c.order]
+            vs = c.sorted(v)
             sums = np.stack([np.bincount(seg, c.w_val_t[k] * vs, minlength=n_seg)
                              for k in range(16)], axis=1)                # (n_seg, 16)
             Zw = Z[self.off_w:o_g]
@@ -340,7 +354,7 @@ class Normal:
         H[o_g:, :n_f] = C[:n_f, n_f:].T
         wv = None
         if self.has_wall:
-            wv = self._cells.weighted(w[self._cells.order])
+            wv = self._cells.weighted(self._cells.sorted(w))
             B = np.bincount(self._local.idx, self._local.products(self._cells, wv),
                             minlength=p * p).reshape(p, p)   # (f, g) rows × w columns
             H[:, o_w:o_g] += B[:, o_w:o_g]
