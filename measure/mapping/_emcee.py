@@ -7,10 +7,11 @@ interpolate, spatial and special), more than the whole posterior run, and measur
 uses the KDE move (its moves: the independence move, DEMove, DESnookerMove). So emcee is
 imported here with ``scipy.stats`` made unavailable to that one import, through emcee's
 own fallback (scipy itself is refused with it, so a run leaves no scipy module loaded at
-all). Only the importing thread is affected, only for the duration of the
-import, and only if ``scipy.stats`` is not loaded already (then emcee simply uses it);
-any later ``import scipy.stats`` works as usual. Constructing ``emcee.moves.KDEMove``
-after this raises emcee's own ImportError-derived message, which no code path does.
+all; and tqdm, which its progress bar would import, likewise). Only the importing thread
+is affected, only for the duration of the import, and only if ``scipy.stats`` is not
+loaded already (then emcee simply uses it); any later ``import scipy.stats`` or ``import
+tqdm`` works as usual. Constructing ``emcee.moves.KDEMove`` after this raises emcee's own
+ImportError-derived message, which no code path does.
 """
 
 from __future__ import annotations
@@ -22,17 +23,23 @@ import threading
 __all__ = ["emcee"]
 
 
+#: What emcee's import is refused: scipy (its KDE move's only) and tqdm (its progress bar's,
+#: 0.06–0.10 s CPU; measure never asks emcee for a progress bar, and emcee falls back to
+#: none without it).
+_REFUSED = frozenset({"scipy", "tqdm"})
+
+
 class _NoStatsFor(importlib.abc.MetaPathFinder):
-    """A finder that refuses scipy (the package too, whose ``__init__`` the KDE move's
-    ``from scipy.stats import`` would load first: a run imports no scipy) to one thread."""
+    """A finder that refuses :data:`_REFUSED` (scipy: the package too, whose ``__init__`` the
+    KDE move's ``from scipy.stats import`` would load first) to one thread."""
 
     def __init__(self, thread_id: int):
         self.thread_id = thread_id
 
     def find_spec(self, fullname, path=None, target=None):
-        if threading.get_ident() == self.thread_id and (
-                fullname == "scipy" or fullname.startswith("scipy.")):
-            raise ImportError(f"{fullname} is not imported with emcee (its KDE move only)")
+        if threading.get_ident() == self.thread_id and fullname.split(".")[0] in _REFUSED:
+            raise ImportError(f"{fullname} is not imported with emcee (see measure.mapping."
+                              "_emcee)")
         return None
 
 

@@ -17,10 +17,10 @@ def test_the_posterior_modules_do_not_import_scipy_stats():
 
 def test_the_tape_stage_imports_no_scipy_at_all():
     """A tape session's mapping modules (edges, geometry, the posterior with its indexing,
-    start and step fit) leave no scipy module loaded (issue 14: import cost)."""
+    start and step fit) leave no scipy module loaded, nor tqdm (issue 14: import cost)."""
     code = ("import sys, measure.mapping.posterior, measure.mapping.edges,"
             " measure.mapping.geometry, measure.mapping.lateral;"
-            "print(sorted(m for m in sys.modules if m.split('.')[0] == 'scipy'))")
+            "print(sorted(m for m in sys.modules if m.split('.')[0] in ('scipy', 'tqdm')))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True).stdout.strip()
     assert out == "[]"
