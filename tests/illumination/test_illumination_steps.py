@@ -236,3 +236,46 @@ def test_spline_derivative_is_scipys(nu):
     ref = BSpline(t, c, 3, extrapolate=False).derivative(nu)(x)
     got = spline_derivative(t, c, x, nu)
     np.testing.assert_allclose(got, ref, rtol=1e-9, atol=1e-9 * np.abs(ref).max())
+
+
+def test_the_stage_imports_no_scipy():
+    """A fit of small wall pictures in a fresh interpreter leaves no scipy module: the
+    stage's imports cost a cold run nothing of SciPy's ~1.2 s."""
+    import subprocess
+    import sys
+
+    code = """
+import math, sys
+import numpy as np
+from dataclasses import dataclass
+from measure.illumination.fit import fit_illumination
+from measure.model import CameraModel
+
+@dataclass(frozen=True)
+class P:
+    data: object
+    valid: object
+    x0_px: float
+    y0_px: float
+    step_px: float
+
+w, h = 400, 262
+cam = CameraModel((w - 1) / 2 + 1.3, (h - 1) / 2 - 0.7, 0.01, 200.0, 0.4)
+yy, xx = np.mgrid[0:h, 0:w].astype(float)
+d = cam.directions(xx, yy)
+th = np.arccos(np.clip(d[..., 2], -1, 1))
+F = np.where(th < math.radians(88), np.cos(th * 0.6) ** 2, 0.0)
+rng = np.random.default_rng(3)
+pans = (-40, -20, 0, 20, 40)
+planes = []
+for p in pans:
+    psi = math.radians(p) + np.arctan2(-d[..., 0], d[..., 2])
+    v = 0.5 * (1 + 0.1 * np.cos(1.5 * psi)) * F + 0.001 + rng.normal(size=F.shape) * 0.002
+    planes.append(P(np.clip(v, 0, 1).astype(np.float32), None, 0.0, 0.0, 1.0))
+prof = fit_illumination(planes, np.radians(pans), cam, angles_deg=(40, 60))
+assert prof.at_angles["40"] is not None
+print(sorted(m for m in sys.modules if m.split(".")[0] == "scipy"))
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=120, check=True)
+    assert out.stdout.strip() == "[]", out.stdout
