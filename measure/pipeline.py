@@ -71,10 +71,12 @@ class RunResult:
 
     @property
     def edges(self):
-        return getattr(self.mapping, "edges", None)
+        """edges.csv as a pandas DataFrame (made when first asked for)."""
+        return getattr(getattr(self.mapping, "posterior", None), "edges", None)
 
     @property
     def illumination_curve(self):
+        """illumination.csv as a pandas DataFrame (made when first asked for)."""
         return getattr(self.illumination, "table", None)
 
 
@@ -640,7 +642,8 @@ class _Warmup:
     module). :attr:`gate` is held during each import: a fork (the figure workers) takes
     it, so no child inherits a module lock held by this thread. An import that fails here
     is left to the stage, which imports it again and reports its error as before. The
-    report's group also looks the camera up in lensfun's database (the Exports section).
+    report's group also starts lensfun's camera lookup (the Exports section) in a child
+    process.
     """
 
     def __init__(self, groups, camera_model: str | None = None):
