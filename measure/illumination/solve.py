@@ -396,7 +396,7 @@ class Cholesky:
     Raises IlluminationError when H is not positive definite.
     """
 
-    def __init__(self, H: np.ndarray, block: int = 96):
+    def __init__(self, H: np.ndarray, block: int = 64):
         try:
             L = np.linalg.cholesky(H)
         except np.linalg.LinAlgError:
