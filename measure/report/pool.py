@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import hashlib
 import pickle
-from concurrent.futures.process import BrokenProcessPool
+from concurrent.futures import BrokenExecutor  # BrokenProcessPool's base: no 70 ms import
 from typing import Any
 
 from measure.report.markup import _note
@@ -75,7 +75,7 @@ class _Page:
                 return token
             try:
                 fut = self.executor.submit(draw, number, make, args, kwargs)
-            except (BrokenProcessPool, RuntimeError, AssertionError, OSError):
+            except (BrokenExecutor, RuntimeError, AssertionError, OSError):
                 # no pool (broken, shut down, or this process may not fork): draw here
                 self.executor = None
             else:
@@ -103,7 +103,7 @@ class _Page:
             try:
                 try:
                     svgs[token] = fut.result()
-                except BrokenProcessPool:  # a worker died (memory): draw it here instead
+                except BrokenExecutor:  # a worker died (memory): draw it here instead
                     svgs[token] = draw(*call)
             except _FIGURE_ERRORS as exc:
                 self.problems.append(f"figure “{what}” could not be drawn: "
@@ -152,12 +152,13 @@ def figure_pool(workers: int | None = None):
     are forked, not spawned: a spawned worker re-imports the caller's main script, which
     breaks a script that calls :func:`measure.run` without a ``__main__`` guard.
     """
-    import concurrent.futures
-    import multiprocessing
     import os
 
     if not workers or (os.cpu_count() or 1) < 2:
         return None
+    import concurrent.futures
+    import multiprocessing
+
     if multiprocessing.current_process().daemon:
         return None
     if "fork" not in multiprocessing.get_all_start_methods():
