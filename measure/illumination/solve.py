@@ -189,7 +189,8 @@ class _Local:
 
 class _Spans:
     """The rows grouped by falloff span (one set of 4 columns a group): the falloff ×
-    (falloff, gain) blocks from ``np.bincount`` over the groups, scattered once into the
+    falloff blocks one 4 × 4 BLAS product a span (the rows kept in span order), the
+    falloff × gain blocks by ``np.bincount`` over (span, image), scattered once into the
     (falloff + gain)² corner of H."""
 
     def __init__(self, rows: Rows, n_f: int, off_g: int, n_g: int):
@@ -198,16 +199,15 @@ class _Spans:
         first[self.sid] = np.arange(self.sid.size)
         fc = rows.f_col[first]                                    # (n_s, 4)
         self.n_s, self.q = n_s, n_f + n_g                  # the corner: f, then g columns
-        self.pairs = [(a, b) for a in range(4) for b in range(a, 4)]
         q = self.q
-        # each pair's entry (a, b) and its mirror (b, a); the diagonal once
-        ff = [fc[:, a] * q + fc[:, b] for a, b in self.pairs]
-        ffm = [fc[:, b] * q + fc[:, a] for a, b in self.pairs if a != b]
-        self.ff_idx = np.concatenate(ff + ffm)
-        self.mirror = [k for k, (a, b) in enumerate(self.pairs) if a != b]
+        self.ff_idx = (fc[:, :, None] * q + fc[:, None, :]).ravel()      # (n_s, 4, 4)
         self.fv = np.ascontiguousarray(rows.f_val.T)                    # (4, N)
         self.fc = np.ascontiguousarray(rows.f_col.T)
         self._scratch = np.empty_like(self.fv)
+        self.by_span = _stable_order(self.sid)
+        self.span_starts = np.searchsorted(self.sid[self.by_span], np.arange(n_s + 1))
+        self.fv_s = np.take(self.fv, self.by_span, axis=1)        # (4, N) in span order
+        self._scratch_s = np.empty_like(self.fv_s)
         self.g_local = rows.g_col - off_g
         self.g_val = rows.g_val
         self.n_g = n_g
@@ -225,11 +225,12 @@ class _Spans:
     def corner(self, w: np.ndarray) -> np.ndarray:
         """The falloff × falloff block of AᵀWA (both triangles) with the falloff × gain
         block (falloff rows only), (q, q) with q = n_f + n_g (the gain diagonal not in)."""
-        fv, q = self.fv, self.q
-        wf = self.times(w)
-        s = [np.bincount(self.sid, wf[a] * fv[b], minlength=self.n_s) for a, b in self.pairs]
-        out = np.bincount(self.ff_idx, np.concatenate(s + [s[k] for k in self.mirror]),
-                          minlength=q * q)
+        fv, q, st, v = self.fv, self.q, self.span_starts, self.fv_s
+        wvs = np.multiply(v, w[self.by_span], out=self._scratch_s)
+        blocks = np.empty((self.n_s, 4, 4))
+        for k in range(self.n_s):
+            np.matmul(v[:, st[k]:st[k + 1]], wvs[:, st[k]:st[k + 1]].T, out=blocks[k])
+        out = np.bincount(self.ff_idx, blocks.ravel(), minlength=q * q)
         if self.n_g:
             m = self.n_s * self.n_g
             wg = w * self.g_val
