@@ -32,7 +32,7 @@ import subprocess
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
-from xml.sax.saxutils import escape, quoteattr
+from html import escape as _escape_html
 
 import numpy as np
 
@@ -44,6 +44,12 @@ from measure.export.residuals import (
     theta_grid,
 )
 from measure.model import radius
+
+
+def escape(text: str) -> str:
+    """``&``, ``<`` and ``>`` escaped for XML text, as ``xml.sax.saxutils.escape`` does
+    (whose import pulls in urllib.request, http and ssl: 0.1 s of CPU a run)."""
+    return _escape_html(text, quote=False)
 
 __all__ = ["DIAGONAL_35MM", "crop_factor_of", "fit_poly5", "fit_vignetting", "write_lensfun"]
 
@@ -328,6 +334,6 @@ def _document(best, sessions, version, cf, ar, k1, k2, f_nom, vig_lines, comment
             f'    <focal value="{f_nom:g}"/>\n    <aperture min="{a_lo:g}" max="{a_hi:g}"/>\n'
             f"    <type>fisheye</type>\n    <cropfactor>{cf:.6g}</cropfactor>\n"
             f"    <aspect-ratio>{ar:.6g}</aspect-ratio>\n"
-            f"    <center x={quoteattr(f'{cx:.6g}')} y={quoteattr(f'{cy:.6g}')}/>\n"
+            f"    <center x=\"{cx:.6g}\" y=\"{cy:.6g}\"/>\n"
             f"    <calibration>\n{dist}\n" + "".join(v + "\n" for v in vig_lines)
             + "    </calibration>\n  </lens>\n</lensdatabase>\n")
