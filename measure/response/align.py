@@ -17,6 +17,14 @@ than by −d (see :func:`frame_shifts`). The shifts are chained and rounded to w
 and every frame is cropped to the common window, so the codes stay the camera's own (an
 interpolated code is not the code of the interpolated radiance). A pair that cannot be
 compared (a frame with no usable texture) is taken as unshifted, and said so.
+
+Each frame's windowed spectrum is computed once (:func:`_spectrum`) and every pair's
+correlation from the two spectra (:func:`_phase_correlation`, ``cv2.phaseCorrelate``'s
+method step by step): the quick look compares 13 pairs of 8 frames, and
+``cv2.phaseCorrelate`` transformed both frames of each pair again (26 forward transforms
+for 8 frames; 0.12 of the 0.19 s CPU the registration of s28's bracket took). A shift too
+small to count is not tested against −d (``min_px`` of :func:`_shift`): its answer would
+be thrown away.
 """
 
 from __future__ import annotations
@@ -45,10 +53,12 @@ def _texture(plane: np.ndarray, zmax: int, scale: int) -> np.ndarray:
         z = z.astype(np.float32)
     if scale > 1:
         z = cv2.resize(z, (w2, h2), interpolation=cv2.INTER_AREA)
-    z = z.astype(np.float32)
     # black and saturated areas are flat, so they carry no high-pass; masking them instead
     # put the mask's own edges into the picture (measured: shifts 3× too large at 1/4)
-    lz = cv2.log(z * (1.0 / max(zmax, 1)) + 1.0 / 256.0)
+    if z.dtype in (np.uint8, np.uint16) and zmax < 2 ** 16:
+        lz = _log_table(zmax, z.dtype)[z]  # the same values per code, one gather
+    else:
+        lz = cv2.log(z.astype(np.float32) * (1.0 / max(zmax, 1)) + 1.0 / 256.0)
     hp = lz - cv2.GaussianBlur(lz, (0, 0), _HP_SIGMA_PX / scale)
     # the central part of a size of small prime factors (where phase correlation is fastest)
     hh = next((h for h in range(h2, max(h2 - 64, 0), -1) if cv2.getOptimalDFTSize(h) == h), h2)
@@ -57,13 +67,75 @@ def _texture(plane: np.ndarray, zmax: int, scale: int) -> np.ndarray:
     return np.ascontiguousarray(hp[y0:y0 + hh, x0:x0 + ww])
 
 
-def _shift(a: np.ndarray, b: np.ndarray, win) -> tuple[float, float] | None:
-    """(dx, dy) of b against a when the symmetric correlation test passes."""
+def _log_table(zmax: int, dtype) -> np.ndarray:
+    """ln(code / zmax + 1/256) in float32 for every code of ``dtype``, as ``cv2.log`` gives it
+    on the frame (the same float32 operations, code by code)."""
+    import cv2
+
+    key = (int(zmax), np.dtype(dtype).str)
+    table = _LOG_TABLES.get(key)
+    if table is None:
+        z = np.arange(np.iinfo(dtype).max + 1, dtype=np.float32).reshape(1, -1)
+        table = cv2.log(z * (1.0 / max(zmax, 1)) + 1.0 / 256.0).ravel()
+        _LOG_TABLES[key] = table
+    return table
+
+
+_LOG_TABLES: dict = {}
+
+
+def _spectrum(tex: np.ndarray, win: np.ndarray) -> np.ndarray:
+    """The windowed texture's half spectrum, padded to the DFT size ``cv2.phaseCorrelate``
+    pads to (zeros below and to the right)."""
+    import cv2
+
+    M, N = cv2.getOptimalDFTSize(tex.shape[0]), cv2.getOptimalDFTSize(tex.shape[1])
+    return np.fft.rfft2((tex * win).astype(np.float64), s=(M, N))
+
+
+def _phase_correlation(fa: np.ndarray, fb: np.ndarray, n_cols: int
+                       ) -> tuple[tuple[float, float], float]:
+    """((dx, dy), response) of frame b against frame a from their spectra (:func:`_spectrum`),
+    as ``cv2.phaseCorrelate(a, b, window)`` computes it (Kuglin & Hines 1975; OpenCV's
+    phasecorr.cpp): the cross-power spectrum P = Fa·conj(Fb) normalised as
+    P·|P| / (|P|² + FLT_EPSILON) (the real entries of the packed spectrum, DC and Nyquist, as
+    P / (|P| + FLT_EPSILON)), its inverse unscaled and centred (``np.fft.fftshift``: OpenCV 5
+    centres odd sizes so too), the peak, and
+    the weighted centroid of the 5×5 pixels about it (clamped at the borders); the response
+    is their sum over the number of pixels."""
+    eps = float(np.finfo(np.float32).eps)
+    p = fa * np.conj(fb)
+    mag = np.abs(p)
+    c = p * (mag / (mag * mag + eps))
+    M = fa.shape[0]
+    real = [(0, 0), (0, fa.shape[1] - 1)] if n_cols % 2 == 0 else [(0, 0)]
+    real += [(M // 2, j) for _, j in real] if M % 2 == 0 else []
+    for i, j in real:
+        c[i, j] = p[i, j].real / (abs(p[i, j].real) + eps)
+    corr = np.fft.fftshift(np.fft.irfft2(c, s=(M, n_cols)) * (M * n_cols))
+    py, px = np.unravel_index(int(np.argmax(corr)), corr.shape)
+    y0, y1 = max(py - 2, 0), min(py + 2, M - 1)
+    x0, x1 = max(px - 2, 0), min(px + 2, n_cols - 1)
+    box = corr[y0:y1 + 1, x0:x1 + 1]
+    total = float(box.sum())
+    cx = float(np.sum(box.sum(axis=0) * np.arange(x0, x1 + 1)))
+    cy = float(np.sum(box.sum(axis=1) * np.arange(y0, y1 + 1)))
+    den = total + float(np.finfo(np.float64).eps)
+    return (n_cols / 2.0 - cx / den, M / 2.0 - cy / den), total / (M * n_cols)
+
+
+def _shift(a: np.ndarray, b: np.ndarray, fa: np.ndarray, fb: np.ndarray, *,
+           min_px: float = 0.0) -> tuple[float, float] | None:
+    """(dx, dy) of b against a (textures ``a``, ``b``, their spectra ``fa``, ``fb``) when
+    the symmetric correlation test passes; None too for a shift shorter than ``min_px``
+    (the callers would not count it, so it is not tested)."""
     import cv2
 
     m = max(4, min(a.shape) // 8)  # the largest shift believed: 1/8 of the frame
-    (dx, dy), resp = cv2.phaseCorrelate(a, b, win)
+    (dx, dy), resp = _phase_correlation(fa, fb, cv2.getOptimalDFTSize(a.shape[1]))
     if not (math.isfinite(dx) and math.isfinite(dy)) or max(abs(dx), abs(dy)) >= m:
+        return None
+    if math.hypot(dx, dy) < min_px:
         return None
     if resp >= _MIN_RESPONSE and _ncc(a, b, dx, dy, m) >= _ncc(a, b, -dx, -dy, m) + _MIN_GAIN:
         return dx, dy
@@ -93,13 +165,14 @@ def _moved(planes: Sequence[np.ndarray], order: Sequence[int], zmax: int) -> boo
     if min(tex[0].shape) < 32:
         return False
     win = cv2.createHanningWindow(tex[0].shape[::-1], cv2.CV_32F)
+    spec = [_spectrum(t, win) if np.any(t) else None for t in tex]
     for gap in (1, 2):
         for k in range(gap, len(tex)):
-            a, b = tex[k - gap], tex[k]
-            if not (np.any(a) and np.any(b)):
+            if spec[k - gap] is None or spec[k] is None:
                 continue
-            d = _shift(a, b, win)
-            if d is not None and _QUICK_SCALE * math.hypot(d[0], d[1]) >= 0.75:
+            d = _shift(tex[k - gap], tex[k], spec[k - gap], spec[k],
+                       min_px=0.75 / _QUICK_SCALE)
+            if d is not None:
                 return True
     return False
 
@@ -143,7 +216,8 @@ def frame_shifts(planes: Sequence[np.ndarray], order: Sequence[int], zmax: int
     if min(tex[0].shape) < 32:
         return pos, weak
     win = cv2.createHanningWindow(tex[0].shape[::-1], cv2.CV_32F)
-    fine: dict[int, np.ndarray] = {}
+    spec = [_spectrum(t, win) for t in tex]
+    fine: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     win_f = None
     acc = np.zeros(2)
     for k in range(1, P):
@@ -152,16 +226,17 @@ def frame_shifts(planes: Sequence[np.ndarray], order: Sequence[int], zmax: int
             weak.append(int(order[k]))
             pos[order[k]] = acc
             continue
-        coarse = _shift(a, b, win)
-        if coarse is not None and _SCALE * math.hypot(coarse[0], coarse[1]) >= 0.75:
+        coarse = _shift(a, b, spec[k - 1], spec[k], min_px=0.75 / _SCALE)
+        if coarse is not None:
             # moved: measured again at full resolution (the coarse subpixel estimate is
             # biased by the blur of the reduction: 3.0 px there for 1.1 px here)
             for kk in (k - 1, k):
                 if kk not in fine:
-                    fine[kk] = _texture(planes[order[kk]], zmax, 1)
-            if win_f is None:
-                win_f = cv2.createHanningWindow(fine[k].shape[::-1], cv2.CV_32F)
-            full = _shift(fine[k - 1], fine[k], win_f)
+                    t_f = _texture(planes[order[kk]], zmax, 1)
+                    if win_f is None:
+                        win_f = cv2.createHanningWindow(t_f.shape[::-1], cv2.CV_32F)
+                    fine[kk] = (t_f, _spectrum(t_f, win_f))
+            full = _shift(fine[k - 1][0], fine[k][0], fine[k - 1][1], fine[k][1])
             if full is not None:
                 acc = acc + np.array(full)
         pos[order[k]] = acc

@@ -1,0 +1,49 @@
+"""The response stage's own numerical kernels against the library routines they replace."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from measure.response import align
+
+
+def _pair(shape, shift, seed=0):
+    rng = np.random.default_rng(seed)
+    h, w = shape
+    base = cv2.GaussianBlur(rng.random((h + 20, w + 20)).astype(np.float32), (0, 0), 1.5)
+    a = np.ascontiguousarray(base[10:10 + h, 10:10 + w])
+    b = np.ascontiguousarray(base[10 - shift[1]:10 - shift[1] + h,
+                                  10 - shift[0]:10 - shift[0] + w])
+    return a, b
+
+
+@pytest.mark.parametrize("shape", [(240, 320), (243, 375), (225, 250), (250, 251)])
+@pytest.mark.parametrize("shift", [(3, -3), (0, 0), (-7, 2)])
+def test_phase_correlation_is_cv2_phase_correlate(shape, shift):
+    a, b = _pair(shape, shift)
+    win = cv2.createHanningWindow(a.shape[::-1], cv2.CV_32F)
+    (rx, ry), r_resp = cv2.phaseCorrelate(a, b, win)
+    (gx, gy), g_resp = align._phase_correlation(align._spectrum(a, win), align._spectrum(b, win),
+                                                cv2.getOptimalDFTSize(a.shape[1]))
+    # OpenCV transforms in float32, we in float64: they agree to its rounding
+    assert abs(gx - rx) < 2e-5 and abs(gy - ry) < 2e-5
+    assert abs(g_resp - r_resp) < 2e-5
+
+
+def test_phase_correlation_pads_as_cv2_does():
+    a, b = _pair((203, 311), (2, 1), seed=3)   # 203 and 311 are no DFT sizes: zero-padded
+    win = cv2.createHanningWindow(a.shape[::-1], cv2.CV_32F)
+    (rx, ry), r_resp = cv2.phaseCorrelate(a, b, win)
+    (gx, gy), g_resp = align._phase_correlation(align._spectrum(a, win), align._spectrum(b, win),
+                                                cv2.getOptimalDFTSize(a.shape[1]))
+    assert abs(gx - rx) < 2e-5 and abs(gy - ry) < 2e-5 and abs(g_resp - r_resp) < 2e-5
+
+
+def test_texture_log_table_is_cv2_log():
+    rng = np.random.default_rng(2)
+    for dtype, zmax in ((np.uint8, 255), (np.uint16, 65535), (np.uint16, 4095)):
+        z = rng.integers(0, zmax + 1, size=(97, 131)).astype(dtype)
+        want = cv2.log(z.astype(np.float32) * (1.0 / zmax) + 1.0 / 256.0)
+        np.testing.assert_array_equal(align._log_table(zmax, dtype)[z], want)
