@@ -17,13 +17,17 @@ pooled dark blocks give the zone's start as before (:func:`zone_radius`), the po
 profile the field stop's edge (:func:`stop_margin_px`), and the polar bins are cut
 ``margin`` short of each sector's first dark pixel (:func:`zone_rows`).
 
-The per-pixel work is a few whole-picture passes: one mask, one masked copy, block sums
+The per-pixel work is a few whole-picture passes into scratch arrays reused from picture
+to picture (:func:`_buffers`): the masked values (``fmax`` then the valid mask), block sums
 (each block row of ``b`` pixels by one float32 BLAS product, the rows in float64; block
-means within 5e-8 of a float64 sum) and block counts (eight mask bytes a 64-bit word).
-The polar bins share one (sector, radius) order of the zone pixels, made once, so a
-picture's bins are differences of running sums over each sector's pixels up to its cut.
-On the 28-image bench session (18 wall pictures 2000×1312) binning took 0.96 s of CPU
-against 1.59 s before (same loaded box).
+means within 5e-8 of a float64 sum), the good and dark masks and their block counts
+(eight mask bytes a 64-bit word), one gather of the zone pixels. The polar bins share one
+(sector, radius) order of the zone pixels, made once, so a picture's bins are differences
+of running sums over each sector's pixels up to its cut. On the 28-image bench session
+(18 wall pictures 2000×1312) a picture costs ~20 ms of CPU to bin (4.4 ms ``fmax``, 2.9 ms
+the valid mask, 2.8 ms block sums, 3.5 ms counts, 3 ms the two compares, 2.8 ms the zone
+gather: memory-bound passes on this box) and ~11 ms for its polar bins and rows; binning
+in all 0.72 s single-threaded against 1.04 s before this round.
 """
 
 from __future__ import annotations
