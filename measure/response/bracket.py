@@ -130,17 +130,22 @@ def check_order(codes, valid, uj, t_sorted, n_sorted, zmax) -> None:
         A frame darker than a shorter one (out of order, or a wrong time), or two frames
         at different times with the same codes.
     """
+    pairs = [(a, b) for a, b in itertools.pairwise(uj) if t_sorted[b] / t_sorted[a] >= 1.05]
+    if not pairs:
+        return
+    ia, ib = (np.asarray(x) for x in zip(*pairs, strict=True))
+    # every pair at once, one frame pair a column (the counts as the per-pair masks gave them)
+    both = valid[:, ia] & valid[:, ib]
+    d = codes[:, ib] - codes[:, ia]
+    step = max(2, int(0.01 * zmax))  # a change beyond the noise
+    clear = (np.abs(d) >= step) & both
+    n_both, n_clear = both.sum(axis=0), clear.sum(axis=0)
+    n_up, n_down = (clear & (d > 0)).sum(axis=0), (clear & (d < 0)).sum(axis=0)
     mean_code = codes.mean(axis=0)
-    for a, b in itertools.pairwise(uj):
-        if t_sorted[b] / t_sorted[a] < 1.05:
-            continue
-        both = valid[:, a] & valid[:, b]
-        d = codes[both, b] - codes[both, a]
-        step = max(2, int(0.01 * zmax))  # a change beyond the noise
-        clear = np.abs(d) >= step
-        up = (d[clear] > 0).mean() if clear.sum() >= 50 else np.nan
-        down = (d[clear] < 0).mean() if clear.sum() >= 50 else np.nan
-        changed = clear.mean() if both.sum() >= 50 else np.nan
+    for k, (a, b) in enumerate(pairs):
+        up = n_up[k] / n_clear[k] if n_clear[k] >= 50 else np.nan
+        down = n_down[k] / n_clear[k] if n_clear[k] >= 50 else np.nan
+        changed = n_clear[k] / n_both[k] if n_both[k] >= 50 else np.nan
         darker = (down > up) if np.isfinite(up) else (mean_code[b] < mean_code[a])
         if darker:
             raise ResponseError(f"bracket: {n_sorted[b]} ({fmt_s(t_sorted[b])}) is darker "

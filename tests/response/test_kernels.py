@@ -47,3 +47,16 @@ def test_texture_log_table_is_cv2_log():
         z = rng.integers(0, zmax + 1, size=(97, 131)).astype(dtype)
         want = cv2.log(z.astype(np.float32) * (1.0 / zmax) + 1.0 / 256.0)
         np.testing.assert_array_equal(align._log_table(zmax, dtype)[z], want)
+
+
+def test_binned_median_is_np_median_per_bin():
+    from measure.response.solve import _binned_median
+
+    rng = np.random.default_rng(4)
+    r = np.round(rng.normal(size=5000), 2)          # ties, as residuals of 8-bit codes have
+    bi = rng.integers(0, 64, size=r.size)
+    bi[bi == 7] = 8                                  # an empty bin
+    cnt = np.bincount(bi, minlength=64)
+    got = _binned_median(r, bi, cnt)
+    want = [np.median(r[bi == k]) if cnt[k] else np.nan for k in range(64)]
+    np.testing.assert_array_equal(got, want)
