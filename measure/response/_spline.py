@@ -82,12 +82,18 @@ class Spline:
 
 
 def bounded_lstsq(A: np.ndarray, b: np.ndarray, bounded: np.ndarray,
-                  max_iter: int | None = None) -> np.ndarray:
+                  max_iter: int | None = None, start: np.ndarray | None = None) -> np.ndarray:
     """min ‖A x − b‖ subject to x_j ≥ 0 where ``bounded[j]`` (the others free).
 
     Active sets (Lawson & Hanson 1974, ch. 23, with the free unknowns always passive): the
     bounded unknown whose gradient most wants to grow joins the passive set; a step that
     would take a passive bounded unknown below zero stops there and drops it.
+
+    ``start`` (a solution of a nearby problem, e.g. the last reweighting round's): its
+    positive unknowns are tried as the passive set first; where the solution on them is
+    feasible the iterations go on from there (one least squares instead of about one per
+    unknown). The answer is the same: the final x is the least squares on the optimal
+    passive set either way, which a full-rank problem has only one of.
     """
     A = np.asarray(A, dtype=np.float64)
     b = np.asarray(b, dtype=np.float64)
@@ -102,7 +108,14 @@ def bounded_lstsq(A: np.ndarray, b: np.ndarray, bounded: np.ndarray,
         return z
 
     passive = ~bounded
-    x = solve_on(passive)
+    x = None
+    if start is not None:
+        warm = ~bounded | (np.asarray(start) > 0)
+        z = solve_on(warm)
+        if np.all(z[warm & bounded] > 0):
+            passive, x = warm, z
+    if x is None:
+        x = solve_on(passive)
     for _ in range(max_iter or 3 * n + 10):
         w = A.T @ (b - A @ x)
         grow = bounded & ~passive & (w > tol)

@@ -85,43 +85,68 @@ _LOG_TABLES: dict = {}
 
 
 def _spectrum(tex: np.ndarray, win: np.ndarray) -> np.ndarray:
-    """The windowed texture's half spectrum, padded to the DFT size ``cv2.phaseCorrelate``
-    pads to (zeros below and to the right)."""
+    """The windowed texture's spectrum in OpenCV's packed real form (CCS), padded to the
+    DFT size ``cv2.phaseCorrelate`` pads to (zeros below and to the right): what that
+    function computes of each frame, once a frame here."""
     import cv2
 
     M, N = cv2.getOptimalDFTSize(tex.shape[0]), cv2.getOptimalDFTSize(tex.shape[1])
-    return np.fft.rfft2((tex * win).astype(np.float64), s=(M, N))
+    x = tex * win
+    if x.shape != (M, N):
+        x = cv2.copyMakeBorder(x, 0, M - x.shape[0], 0, N - x.shape[1], cv2.BORDER_CONSTANT,
+                               value=0)
+    return cv2.dft(x, flags=cv2.DFT_REAL_OUTPUT)
 
 
-def _phase_correlation(fa: np.ndarray, fb: np.ndarray, n_cols: int
-                       ) -> tuple[tuple[float, float], float]:
-    """((dx, dy), response) of frame b against frame a from their spectra (:func:`_spectrum`),
-    as ``cv2.phaseCorrelate(a, b, window)`` computes it (Kuglin & Hines 1975; OpenCV's
-    phasecorr.cpp): the cross-power spectrum P = Fa·conj(Fb) normalised as
-    P·|P| / (|P|² + FLT_EPSILON) (the real entries of the packed spectrum, DC and Nyquist, as
-    P / (|P| + FLT_EPSILON)), its inverse unscaled and centred (``np.fft.fftshift``: OpenCV 5
-    centres odd sizes so too), the peak, and
-    the weighted centroid of the 5×5 pixels about it (clamped at the borders); the response
-    is their sum over the number of pixels."""
+def _unit_ccs(p: np.ndarray) -> np.ndarray:
+    """A packed (CCS) cross-power spectrum P normalised as P·|P| / (|P|² + FLT_EPSILON), its
+    real entries (DC and Nyquist) as P / (|P| + FLT_EPSILON): OpenCV's magSpectrums and
+    divSpectrums in phasecorr.cpp (products in double, stored in float32)."""
     eps = float(np.finfo(np.float32).eps)
-    p = fa * np.conj(fb)
-    mag = np.abs(p)
-    c = p * (mag / (mag * mag + eps))
-    M = fa.shape[0]
-    real = [(0, 0), (0, fa.shape[1] - 1)] if n_cols % 2 == 0 else [(0, 0)]
-    real += [(M // 2, j) for _, j in real] if M % 2 == 0 else []
-    for i, j in real:
-        c[i, j] = p[i, j].real / (abs(p[i, j].real) + eps)
-    corr = np.fft.fftshift(np.fft.irfft2(c, s=(M, n_cols)) * (M * n_cols))
+    M, N = p.shape
+    c = np.empty_like(p)
+
+    def pairs(re, im, out_re, out_im):
+        re, im = re.astype(np.float64), im.astype(np.float64)
+        mag = np.sqrt(re * re + im * im).astype(np.float32).astype(np.float64)
+        f = mag / (mag * mag + eps)
+        out_re[...] = re * f
+        out_im[...] = im * f
+
+    j1 = N - 1 if N % 2 == 0 else N     # columns 1 … j1-1 hold (re, im) pairs of every row
+    pairs(p[:, 1:j1:2], p[:, 2:j1:2], c[:, 1:j1:2], c[:, 2:j1:2])
+    for j in ([0, N - 1] if N % 2 == 0 else [0]):  # the real columns' own packed DFT
+        real_rows = [0, M - 1] if M % 2 == 0 else [0]
+        for i in real_rows:
+            v = float(p[i, j])
+            c[i, j] = v / (abs(v) + eps)
+        last = M - 1 if M % 2 == 0 else M
+        pairs(p[1:last:2, j], p[2:last:2, j], c[1:last:2, j], c[2:last:2, j])
+    return c
+
+
+def _phase_correlation(fa: np.ndarray, fb: np.ndarray) -> tuple[tuple[float, float], float]:
+    """((dx, dy), response) of frame b against frame a from their packed spectra
+    (:func:`_spectrum`), as ``cv2.phaseCorrelate(a, b, window)`` computes it (Kuglin &
+    Hines 1975; OpenCV's phasecorr.cpp): the cross-power spectrum Fa·conj(Fb)
+    (``cv2.mulSpectrums``) normalised to unit magnitude (:func:`_unit_ccs`), its inverse
+    unscaled and centred (``np.fft.fftshift``: OpenCV 5 centres odd sizes so too), the
+    peak, and the weighted centroid of the 5×5 pixels about it (clamped at the borders);
+    the response is their sum over the number of pixels."""
+    import cv2
+
+    c = _unit_ccs(cv2.mulSpectrums(fa, fb, 0, conjB=True))
+    M, N = c.shape
+    corr = np.fft.fftshift(cv2.idft(c, flags=cv2.DFT_REAL_OUTPUT))
     py, px = np.unravel_index(int(np.argmax(corr)), corr.shape)
     y0, y1 = max(py - 2, 0), min(py + 2, M - 1)
-    x0, x1 = max(px - 2, 0), min(px + 2, n_cols - 1)
-    box = corr[y0:y1 + 1, x0:x1 + 1]
+    x0, x1 = max(px - 2, 0), min(px + 2, N - 1)
+    box = corr[y0:y1 + 1, x0:x1 + 1].astype(np.float64)
     total = float(box.sum())
     cx = float(np.sum(box.sum(axis=0) * np.arange(x0, x1 + 1)))
     cy = float(np.sum(box.sum(axis=1) * np.arange(y0, y1 + 1)))
     den = total + float(np.finfo(np.float64).eps)
-    return (n_cols / 2.0 - cx / den, M / 2.0 - cy / den), total / (M * n_cols)
+    return (N / 2.0 - cx / den, M / 2.0 - cy / den), total / (M * N)
 
 
 def _shift(a: np.ndarray, b: np.ndarray, fa: np.ndarray, fb: np.ndarray, *,
@@ -129,10 +154,8 @@ def _shift(a: np.ndarray, b: np.ndarray, fa: np.ndarray, fb: np.ndarray, *,
     """(dx, dy) of b against a (textures ``a``, ``b``, their spectra ``fa``, ``fb``) when
     the symmetric correlation test passes; None too for a shift shorter than ``min_px``
     (the callers would not count it, so it is not tested)."""
-    import cv2
-
     m = max(4, min(a.shape) // 8)  # the largest shift believed: 1/8 of the frame
-    (dx, dy), resp = _phase_correlation(fa, fb, cv2.getOptimalDFTSize(a.shape[1]))
+    (dx, dy), resp = _phase_correlation(fa, fb)
     if not (math.isfinite(dx) and math.isfinite(dy)) or max(abs(dx), abs(dy)) >= m:
         return None
     if math.hypot(dx, dy) < min_px:

@@ -64,6 +64,13 @@ def _log_density_slope(z: np.ndarray, lo: int, hi: int, at: np.ndarray) -> np.nd
     return np.interp(at, centres, slope)
 
 
+def _row_sums(x: np.ndarray) -> np.ndarray:
+    """Sums over the frames (axis 1) of an (M, P) array as one matrix-vector product: a
+    reduction along a short axis of 8 costs numpy ~10× more (0.3 against 0.03 ms on
+    10 000 × 8)."""
+    return x @ np.ones(x.shape[1])
+
+
 def _group_mean(values: np.ndarray, w: np.ndarray, starts: np.ndarray, grp: np.ndarray,
                 W: np.ndarray) -> np.ndarray:
     """Per-pixel weighted mean of ``values`` (rows grouped by pixel), broadcast to rows."""
@@ -101,7 +108,6 @@ class _Design:
     codes: np.ndarray       # (M, P)
     valid: np.ndarray       # (M, P)
     zc: np.ndarray          # codes clipped to lo … hi, (M, P)
-    s: np.ndarray           # warped codes (M, P)
     u: np.ndarray           # (U,) the distinct clipped codes
     s_u: np.ndarray         # (U,) their warped codes
     inv: np.ndarray         # (M, P) index of each observation's code in u
@@ -119,10 +125,18 @@ class _Design:
     K: int
     s_lo: float
     s_hi: float
+    vflat: np.ndarray       # (n,) the valid observations' flat indices in (M, P), in order
+    vrow: np.ndarray        # (n,) their pixels (rows)
+    inv_v: np.ndarray       # (n,) their codes' indices in u
+    dA_u: np.ndarray        # (U, nd) d/dcode of the spline columns at u: g'(u) = dA_u · d
 
     def per_obs(self, table: np.ndarray) -> np.ndarray:
         """A per-code table (U,) at every valid observation."""
-        return table[self.inv[self.valid]]
+        return table[self.inv_v]
+
+    def at_valid(self, x: np.ndarray) -> np.ndarray:
+        """An (M, P) array at the valid observations (``x[valid]``), by their indices."""
+        return x.ravel().take(self.vflat)
 
 
 def _distinct(zc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -161,6 +175,9 @@ def _design(samples: Samples, log_t, free, n_segments) -> _Design:
     B = basis(s_u, knots, 3)  # shape (U, K)
     A = np.cumsum(B[:, ::-1], axis=1)[:, ::-1][:, 1:]  # c_k = c0 + sum_{m<=k} d_m; drop c0
     nd = K - 1
+    dB = basis(np.clip(s_u, s_lo, s_hi), knots, 3, nu=1) * _dwarp(u, zmax)[:, None]
+    dA = np.cumsum(dB[:, ::-1], axis=1)[:, ::-1][:, 1:]  # shape (U, nd)
+    vflat = np.flatnonzero(valid)
     # the (code, frame) cells that occur (8-bit: ≤ 256·P; deeper codes: ≤ the observations)
     occupied, cell = _distinct(inv * P + np.arange(P))
     occupied = occupied.astype(np.int64)
@@ -175,8 +192,8 @@ def _design(samples: Samples, log_t, free, n_segments) -> _Design:
     pen = np.hstack([D2 @ T, np.zeros((K - 2, nf))])
     lb = np.r_[np.zeros(nd), np.full(nf, -np.inf)]
     ub = np.full(nd + nf, np.inf)
-    return _Design(codes, valid, zc, s_u[inv], u, s_u, inv, cell, Xc, A[inv], b, knots, T, pen,
-                   lb, ub, fidx, nd, K, s_lo, s_hi)
+    return _Design(codes, valid, zc, u, s_u, inv, cell, Xc, A[inv], b, knots, T, pen,
+                   lb, ub, fidx, nd, K, s_lo, s_hi, vflat, vflat // P, inv.ravel()[vflat], dA)
 
 
 def _normal_equations(d: _Design, w, b2) -> tuple[np.ndarray, np.ndarray]:
@@ -186,22 +203,25 @@ def _normal_equations(d: _Design, w, b2) -> tuple[np.ndarray, np.ndarray]:
     cell = d.cell.ravel()
     cw = np.bincount(cell, weights=w.ravel(), minlength=ncell)
     cb = np.bincount(cell, weights=(w * b2).ravel(), minlength=ncell)
-    W = w.sum(axis=1)  # shape (M,)
+    W = _row_sums(w)  # shape (M,)
     S = np.empty((w.shape[0], d.Xc.shape[1]))
     S[:, :d.nd] = np.einsum("mp,mpk->mk", w, d.A3)  # per-pixel weighted sums of the columns
     S[:, d.nd:] = -w[:, d.fidx]
-    sb = (w * b2).sum(axis=1)
+    sb = _row_sums(w * b2)
     G = (d.Xc * cw[:, None]).T @ d.Xc - (S / W[:, None]).T @ S
     h = d.Xc.T @ cb - S.T @ (sb / W)
     return G, h
 
 
-def _solve(d: _Design, w, b2, smoothing, zmax):
+def _solve(d: _Design, w, b2, smoothing, zmax, start=None):
     """One weighted solve with the pixels' ln E eliminated (per-pixel weighted centring).
 
-    Returns ``(sol, R, r, spl, dgf)``: the solution, the Cholesky factor of the normal
+    ``start``: the last solve's solution, whose active set the bounded solve tries first
+    (the same optimum; the IRLS rounds rarely change the active set).
+
+    Returns ``(sol, R, r, spl, dgf, gp_u)``: the solution, the Cholesky factor of the normal
     matrix, the residuals (M, P) about each pixel's mean, the spline g and its derivative
-    in codes."""
+    in codes, and that derivative at the distinct codes ``d.u``."""
     G, h = _normal_equations(d, w, b2)
     lam = smoothing * w.sum() / d.K
     G += lam * d.pen.T @ d.pen
@@ -209,10 +229,9 @@ def _solve(d: _Design, w, b2, smoothing, zmax):
     # ||M x − rhs||² = ||R x − y||² + const with G = RᵀR
     R = np.linalg.cholesky(G).T
     y = np.linalg.solve(R.T, h)
-    sol = bounded_lstsq(R, y, np.isfinite(d.lb))  # (d.ub: none)
+    sol = bounded_lstsq(R, y, np.isfinite(d.lb), start=start)  # (d.ub: none)
     pred = (d.Xc @ sol)[d.cell] - b2.reshape(d.cell.shape)
-    W = w.sum(axis=1)
-    r = pred - ((w * pred).sum(axis=1) / W)[:, None]  # minus the pixel's mean: ln E_i
+    r = pred - (_row_sums(w * pred) / _row_sums(w))[:, None]  # minus the pixel's mean: ln E_i
     c = d.T @ sol[:d.nd]
     spl = Spline(d.knots, c, 3)  # c0 = 0: the offset is free (absorbed by ln E_i)
     dspl = spl.derivative()
@@ -222,21 +241,20 @@ def _solve(d: _Design, w, b2, smoothing, zmax):
         zz = np.asarray(zz, dtype=np.float64)
         return dspl(np.clip(_warp(zz, zmax), s_lo, s_hi)) * _dwarp(zz, zmax)
 
-    return sol, R, r, spl, dgf
+    return sol, R, r, spl, dgf, d.dA_u @ sol[:d.nd]
 
 
-def _noise_weights(d: _Design, w, r, dgf, bins, huber):
+def _noise_weights(d: _Design, w, r, gp_u, bins, huber):
     """New weights from the residuals: 1 / variance of g(Z) with the code noise measured per
     warped-code bin (floored at the quantisation noise), a Huber cut, capped at 30× the
     median. Returns ``(w, vz_s)`` (vz_s the code-noise variance per valid observation), or
     None where fewer than two bins have 20 observations."""
     bi, centres, nb = bins
-    valid = d.valid
-    W = w.sum(axis=1)
+    W = _row_sums(w)
     # noise in code units from residuals: var(r) = σ²(1 − w/W)
-    hlev = np.clip(w / W[:, None], 0, 0.95)[valid]
-    gp = d.per_obs(np.maximum(dgf(d.u), 1e-12))
-    rv = r[valid]
+    hlev = np.clip(d.at_valid(w) / W[d.vrow], 0, 0.95)
+    gp = d.per_obs(np.maximum(gp_u, 1e-12))
+    rv = d.at_valid(r)
     vz = rv ** 2 / (1.0 - hlev) / gp ** 2
     med = _binned_scale(vz, bi, nb)
     cnt = np.bincount(bi, minlength=nb)
@@ -250,7 +268,7 @@ def _noise_weights(d: _Design, w, r, dgf, bins, huber):
     wv = np.where(zr > huber, wv * huber / np.maximum(zr, 1e-12), wv)
     wv = wv / np.median(wv)
     w = np.zeros_like(w)
-    w[valid] = np.minimum(wv, 30.0)  # no observation may dominate (flat g', tiny σ)
+    w.ravel()[d.vflat] = np.minimum(wv, 30.0)  # no observation may dominate (flat g', tiny σ)
     return w, vz_s
 
 
@@ -326,23 +344,24 @@ def fit(samples: Samples, log_t: np.ndarray, free: np.ndarray, *, n_segments: in
     w = np.maximum(1.0 - np.abs(d.codes - mid) / (0.5 * (hi - lo) + 1.0), 0.02) * d.valid
     nb = 40
     edges = np.linspace(d.s_lo, d.s_hi, nb + 1)
-    bins = (np.clip(np.searchsorted(edges, d.s[d.valid], side="right") - 1, 0, nb - 1),
+    bins = (np.clip(np.searchsorted(edges, d.per_obs(d.s_u), side="right") - 1, 0, nb - 1),
             0.5 * (edges[:-1] + edges[1:]), nb)
     b2 = d.b.reshape(M, P)
     it = 0
+    sol = None
     for it in range(n_iter + 1):
-        sol, R, r, spl, dgf = _solve(d, w, b2, smoothing, zmax)
+        sol, R, r, spl, dgf, gp_u = _solve(d, w, b2, smoothing, zmax, start=sol)
         if it == n_iter:
             break
-        new = _noise_weights(d, w, r, dgf, bins, huber)
+        new = _noise_weights(d, w, r, gp_u, bins, huber)
         if new is None:
             break
         w, vz_s = new
         if debias:
             b2 = _debiased_rhs(d, spl, vz_s, zmax, lo, hi)
 
-    wv = w[d.valid]
-    r = r[d.valid]
+    wv = d.at_valid(w)
+    r = d.at_valid(r)
     se = _free_time_se(d, sol, R, wv, r, M)
     lt = log_t.astype(np.float64).copy()
     lt[d.fidx] = sol[d.nd:]
@@ -351,5 +370,5 @@ def fit(samples: Samples, log_t: np.ndarray, free: np.ndarray, *, n_segments: in
     def g(zz, spl=spl):
         return spl(np.clip(_warp(zz, zmax), s_lo, s_hi))
 
-    return MethodFit(g=g, dg=dgf, log_t=lt, log_t_se=se, obs_codes=d.codes[d.valid],
+    return MethodFit(g=g, dg=dgf, log_t=lt, log_t_se=se, obs_codes=d.at_valid(d.codes),
                      obs_residual=r, obs_weight=wv, iterations=it)

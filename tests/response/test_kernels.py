@@ -25,20 +25,17 @@ def test_phase_correlation_is_cv2_phase_correlate(shape, shift):
     a, b = _pair(shape, shift)
     win = cv2.createHanningWindow(a.shape[::-1], cv2.CV_32F)
     (rx, ry), r_resp = cv2.phaseCorrelate(a, b, win)
-    (gx, gy), g_resp = align._phase_correlation(align._spectrum(a, win), align._spectrum(b, win),
-                                                cv2.getOptimalDFTSize(a.shape[1]))
-    # OpenCV transforms in float32, we in float64: they agree to its rounding
-    assert abs(gx - rx) < 2e-5 and abs(gy - ry) < 2e-5
-    assert abs(g_resp - r_resp) < 2e-5
+    (gx, gy), g_resp = align._phase_correlation(align._spectrum(a, win), align._spectrum(b, win))
+    assert abs(gx - rx) < 1e-9 and abs(gy - ry) < 1e-9  # bit-identical on OpenCV 5.1
+    assert abs(g_resp - r_resp) < 1e-9
 
 
 def test_phase_correlation_pads_as_cv2_does():
     a, b = _pair((203, 311), (2, 1), seed=3)   # 203 and 311 are no DFT sizes: zero-padded
     win = cv2.createHanningWindow(a.shape[::-1], cv2.CV_32F)
     (rx, ry), r_resp = cv2.phaseCorrelate(a, b, win)
-    (gx, gy), g_resp = align._phase_correlation(align._spectrum(a, win), align._spectrum(b, win),
-                                                cv2.getOptimalDFTSize(a.shape[1]))
-    assert abs(gx - rx) < 2e-5 and abs(gy - ry) < 2e-5 and abs(g_resp - r_resp) < 2e-5
+    (gx, gy), g_resp = align._phase_correlation(align._spectrum(a, win), align._spectrum(b, win))
+    assert abs(gx - rx) < 1e-9 and abs(gy - ry) < 1e-9 and abs(g_resp - r_resp) < 1e-9
 
 
 def test_texture_log_table_is_cv2_log():
