@@ -173,18 +173,23 @@ class _Local:
         self.flat = local.ravel()
         self.idx = (c_of[:, None] * p + off_w
                     + cells.w_cols[cells.chunk_cell[g_of]]).ravel()
+        self._R = None          # made on the first product
 
     def products(self, cells: _Cells, wv: np.ndarray) -> np.ndarray:
         """Σ over each run's rows of w·(f, g)ᵀ v (``wv``: the wall values times the
         weights, :meth:`_Cells.weighted`), concatenated."""
-        st, val, flat = cells.chunks, self.val, self.flat
-        out = []
-        for k in range(st.size - 1):
-            a, b = st[k], st[k + 1]
-            m = (b - a) * int(self.width[k])
-            R = np.bincount(flat[5 * a:5 * b], val[5 * a:5 * b], minlength=m)
-            out.append((R.reshape(b - a, -1).T @ wv[:, a:b].T).ravel())
-        return np.concatenate(out)
+        st = cells.chunks
+        if self._R is None:     # the runs' matrices (fixed: the weights are in wv), once
+            self._R = [np.bincount(self.flat[5 * a:5 * b], self.val[5 * a:5 * b],
+                                   minlength=(b - a) * int(wd)).reshape(b - a, -1).T
+                       for a, b, wd in zip(st[:-1], st[1:], self.width, strict=True)]
+            ends = np.cumsum(16 * self.width)
+            self._out = np.empty(int(ends[-1]))
+            self._views = [self._out[e - 16 * wd:e].reshape(-1, 16)
+                           for e, wd in zip(ends, self.width, strict=True)]
+        for k, (R, o) in enumerate(zip(self._R, self._views, strict=True)):
+            np.matmul(R, wv[:, st[k]:st[k + 1]].T, out=o)
+        return self._out
 
 
 class _Spans:
