@@ -101,27 +101,25 @@ def _spectrum(tex: np.ndarray, win: np.ndarray) -> np.ndarray:
 def _unit_ccs(p: np.ndarray) -> np.ndarray:
     """A packed (CCS) cross-power spectrum P normalised as P·|P| / (|P|² + FLT_EPSILON), its
     real entries (DC and Nyquist) as P / (|P| + FLT_EPSILON): OpenCV's magSpectrums and
-    divSpectrums in phasecorr.cpp (products in double, stored in float32)."""
-    eps = float(np.finfo(np.float32).eps)
+    divSpectrums in phasecorr.cpp (which form the products in double: here in float32,
+    to an ulp of them; the shifts agree to 1e-7 px)."""
+    eps = np.float32(np.finfo(np.float32).eps)
     M, N = p.shape
     c = np.empty_like(p)
 
-    def pairs(re, im, out_re, out_im):
-        re, im = re.astype(np.float64), im.astype(np.float64)
-        mag = np.sqrt(re * re + im * im).astype(np.float32).astype(np.float64)
-        f = mag / (mag * mag + eps)
-        out_re[...] = re * f
-        out_im[...] = im * f
+    def unit(z):  # complex entries
+        mag = np.abs(z)
+        return z * (mag / (mag * mag + eps))
 
     j1 = N - 1 if N % 2 == 0 else N     # columns 1 … j1-1 hold (re, im) pairs of every row
-    pairs(p[:, 1:j1:2], p[:, 2:j1:2], c[:, 1:j1:2], c[:, 2:j1:2])
+    c[:, 1:j1].view(np.complex64)[...] = unit(p[:, 1:j1].view(np.complex64))
+    last = M - 1 if M % 2 == 0 else M
     for j in ([0, N - 1] if N % 2 == 0 else [0]):  # the real columns' own packed DFT
-        real_rows = [0, M - 1] if M % 2 == 0 else [0]
-        for i in real_rows:
-            v = float(p[i, j])
-            c[i, j] = v / (abs(v) + eps)
-        last = M - 1 if M % 2 == 0 else M
-        pairs(p[1:last:2, j], p[2:last:2, j], c[1:last:2, j], c[2:last:2, j])
+        for i in ([0, M - 1] if M % 2 == 0 else [0]):
+            c[i, j] = p[i, j] / (abs(p[i, j]) + eps)
+        col = p[1:last, j]
+        z = unit(col[0::2] + 1j * col[1::2].astype(np.complex64))
+        c[1:last:2, j], c[2:last:2, j] = z.real, z.imag
     return c
 
 

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from measure.response._common import MethodFit, Samples
-from measure.response._spline import Spline, basis, bounded_lstsq
+from measure.response._spline import Spline, _local, basis, bounded_lstsq
 
 NAME = "debevec1997"
 
@@ -79,13 +79,13 @@ def _group_mean(values: np.ndarray, w: np.ndarray, starts: np.ndarray, grp: np.n
     return (np.add.reduceat(values * w[:, None], starts, axis=0) / W[:, None])[grp]
 
 
-def _binned_scale(v: np.ndarray, bins: np.ndarray, nb: int) -> np.ndarray:
+def _binned_scale(v: np.ndarray, bins: np.ndarray, nb: int, cnt=None) -> np.ndarray:
     """Robust variance per bin from squared normal residuals ``v`` (NaN for empty bins).
 
     exp(mean ln v) is σ²·exp(ψ(½) + ln 2) = 0.2807 σ² for v = σ² χ²(1): a log-mean, not
     swayed much by outliers, and vectorised (bincount) where a median is not.
     """
-    cnt = np.bincount(bins, minlength=nb)
+    cnt = np.bincount(bins, minlength=nb) if cnt is None else cnt
     lv = np.log(np.maximum(v, 1e-30))
     m = np.bincount(bins, weights=lv, minlength=nb) / np.maximum(cnt, 1)
     out = np.exp(m) / 0.2807
@@ -113,7 +113,6 @@ class _Design:
     inv: np.ndarray         # (M, P) index of each observation's code in u
     cell: np.ndarray        # (M, P) its cell's row in Xc
     Xc: np.ndarray          # (C, nd + nf) the design row of each cell
-    A3: np.ndarray          # (M, P, nd) the spline columns of each observation
     b: np.ndarray
     knots: np.ndarray
     T: np.ndarray
@@ -129,14 +128,19 @@ class _Design:
     vrow: np.ndarray        # (n,) their pixels (rows)
     inv_v: np.ndarray       # (n,) their codes' indices in u
     dA_u: np.ndarray        # (U, nd) d/dcode of the spline columns at u: g'(u) = dA_u · d
+    cell_v: np.ndarray      # (n,) the valid observations' cells
+    at4: np.ndarray         # (4·n,) pixel·K + basis index of their 4 non-zero B-splines
+    N4: np.ndarray          # (4, n) those B-splines' values (observations along the rows)
+    L: np.ndarray           # (K, nd) B-spline coefficients → the increments' columns (A = B L)
 
     def per_obs(self, table: np.ndarray) -> np.ndarray:
         """A per-code table (U,) at every valid observation."""
         return table[self.inv_v]
 
     def at_valid(self, x: np.ndarray) -> np.ndarray:
-        """An (M, P) array at the valid observations (``x[valid]``), by their indices."""
-        return x.ravel().take(self.vflat)
+        """An (M, P) array at the valid observations (``x[valid]``), by their indices (an
+        index gather: half a boolean mask's time, a third of ``take``'s)."""
+        return x.ravel()[self.vflat]
 
 
 def _distinct(zc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -179,6 +183,7 @@ def _design(samples: Samples, log_t, free, n_segments) -> _Design:
     dA = np.cumsum(dB[:, ::-1], axis=1)[:, ::-1][:, 1:]  # shape (U, nd)
     vflat = np.flatnonzero(valid)
     # the (code, frame) cells that occur (8-bit: ≤ 256·P; deeper codes: ≤ the observations)
+    knot_i, N_u = _local(np.ascontiguousarray(s_u), knots, 3, 0)  # B's 4 non-zeros a code
     occupied, cell = _distinct(inv * P + np.arange(P))
     occupied = occupied.astype(np.int64)
     Xc = np.zeros((occupied.size, nd + nf))
@@ -192,24 +197,33 @@ def _design(samples: Samples, log_t, free, n_segments) -> _Design:
     pen = np.hstack([D2 @ T, np.zeros((K - 2, nf))])
     lb = np.r_[np.zeros(nd), np.full(nf, -np.inf)]
     ub = np.full(nd + nf, np.inf)
-    return _Design(codes, valid, zc, u, s_u, inv, cell, Xc, A[inv], b, knots, T, pen,
-                   lb, ub, fidx, nd, K, s_lo, s_hi, vflat, vflat // P, inv.ravel()[vflat], dA)
+    inv_v = inv.ravel()[vflat]
+    at4 = np.arange(4)[:, None] + ((vflat // P) * K + knot_i[inv_v] - 3)  # shape (4, n)
+    L = np.ascontiguousarray(np.tril(np.ones((K, K)), -1)[:, :nd])  # A[:, j] = Σ_{k>j} B[:, k]
+    return _Design(codes, valid, zc, u, s_u, inv, cell, Xc, b, knots, T, pen, lb, ub, fidx, nd,
+                   K, s_lo, s_hi, vflat, vflat // P, inv_v, dA, cell.ravel()[vflat],
+                   at4.ravel(), np.ascontiguousarray(N_u[inv_v].T), L)
 
 
 def _normal_equations(d: _Design, w, b2) -> tuple[np.ndarray, np.ndarray]:
     """(G, h) of the weighted problem with the pixels' ln E eliminated: the cells' weighted
     sums of x xᵀ and x b, minus each pixel's S Sᵀ / W (S its weighted sum of rows)."""
-    ncell = d.Xc.shape[0]
-    cell = d.cell.ravel()
-    cw = np.bincount(cell, weights=w.ravel(), minlength=ncell)
-    cb = np.bincount(cell, weights=(w * b2).ravel(), minlength=ncell)
+    ncell, M = d.Xc.shape[0], w.shape[0]
+    wb = w * b2
+    w_v = d.at_valid(w)
+    cw = np.bincount(d.cell_v, weights=w_v, minlength=ncell)
+    cb = np.bincount(d.cell_v, weights=d.at_valid(wb), minlength=ncell)
     W = _row_sums(w)  # shape (M,)
-    S = np.empty((w.shape[0], d.Xc.shape[1]))
-    S[:, :d.nd] = np.einsum("mp,mpk->mk", w, d.A3)  # per-pixel weighted sums of the columns
-    S[:, d.nd:] = -w[:, d.fidx]
-    sb = _row_sums(w * b2)
-    G = (d.Xc * cw[:, None]).T @ d.Xc - (S / W[:, None]).T @ S
-    h = d.Xc.T @ cb - S.T @ (sb / W)
+    # per-pixel weighted sums of the columns, held transposed (St, (nd + nf, M): the
+    # scaling by 1/W runs along the contiguous axis): of the 4 non-zero B-splines of each
+    # observation (one bincount), then A = B L (not the (M, P, nd) product: 2-3× the time)
+    SB = np.bincount(d.at4, weights=(d.N4 * w_v).ravel(), minlength=M * d.K)
+    St = np.empty((d.Xc.shape[1], M))
+    St[:d.nd] = d.L.T @ SB.reshape(M, d.K).T
+    St[d.nd:] = -w[:, d.fidx].T
+    sb = _row_sums(wb)
+    G = (d.Xc * cw[:, None]).T @ d.Xc - (St / W) @ St.T
+    h = d.Xc.T @ cb - St @ (sb / W)
     return G, h
 
 
@@ -247,32 +261,35 @@ def _solve(d: _Design, w, b2, smoothing, zmax, start=None):
 def _noise_weights(d: _Design, w, r, gp_u, bins, huber):
     """New weights from the residuals: 1 / variance of g(Z) with the code noise measured per
     warped-code bin (floored at the quantisation noise), a Huber cut, capped at 30× the
-    median. Returns ``(w, vz_s)`` (vz_s the code-noise variance per valid observation), or
+    median. Returns ``(w, vz_u)`` (vz_u the code-noise variance per distinct code), or
     None where fewer than two bins have 20 observations."""
     bi, centres, nb = bins
     W = _row_sums(w)
     # noise in code units from residuals: var(r) = σ²(1 − w/W)
     hlev = np.clip(d.at_valid(w) / W[d.vrow], 0, 0.95)
-    gp = d.per_obs(np.maximum(gp_u, 1e-12))
+    # what depends on the code alone is formed per distinct code and gathered (the same
+    # values as formed per observation, in a fortieth of the operations)
+    gp2_u = np.maximum(gp_u, 1e-12) ** 2
     rv = d.at_valid(r)
-    vz = rv ** 2 / (1.0 - hlev) / gp ** 2
-    med = _binned_scale(vz, bi, nb)
+    vz = rv ** 2 / (1.0 - hlev) / d.per_obs(gp2_u)
     cnt = np.bincount(bi, minlength=nb)
+    med = _binned_scale(vz, bi, nb, cnt)
     ok = np.isfinite(med) & (cnt >= 20)
     if ok.sum() < 2:
         return None
-    vz_s = d.per_obs(np.maximum(np.interp(d.s_u, centres[ok], med[ok]), 1.0 / 12.0))
-    var = gp ** 2 * vz_s  # quantisation floor above
-    wv = 1.0 / var
-    zr = np.abs(rv) / np.sqrt(var)
-    wv = np.where(zr > huber, wv * huber / np.maximum(zr, 1e-12), wv)
+    vz_u = np.maximum(np.interp(d.s_u, centres[ok], med[ok]), 1.0 / 12.0)
+    var_u = gp2_u * vz_u  # quantisation floor above
+    wv = d.per_obs(1.0 / var_u)
+    zr = np.abs(rv) / d.per_obs(np.sqrt(var_u))
+    cut = np.flatnonzero(zr > huber)
+    wv[cut] = wv[cut] * huber / np.maximum(zr[cut], 1e-12)
     wv = wv / np.median(wv)
     w = np.zeros_like(w)
     w.ravel()[d.vflat] = np.minimum(wv, 30.0)  # no observation may dominate (flat g', tiny σ)
-    return w, vz_s
+    return w, vz_u
 
 
-def _debiased_rhs(d: _Design, spl, vz_s, zmax, lo, hi):
+def _debiased_rhs(d: _Design, spl, vz_u, zmax, lo, hi):
     """The pinned log times minus the second-order bias of averaging ln E·t over the pixels
     seen at code Z, for code noise σ_Z: E[g(Z_true) | Z] ≈ g(Z) + g'σ²·d ln p/dZ (Tweedie)
     + ½ g''σ² (Jensen)."""
@@ -285,6 +302,7 @@ def _debiased_rhs(d: _Design, spl, vz_s, zmax, lo, hi):
     g1 = d.per_obs(d1 * _dwarp(u, zmax))
     g2 = d.per_obs(d2 * _dwarp(u, zmax) ** 2 + d1 * _d2warp(u, zmax))
     psi = d.per_obs(_log_density_slope(d.zc[valid], lo, hi, u))
+    vz_s = d.per_obs(vz_u)
     delta = np.clip(g1 * vz_s * psi + 0.5 * g2 * vz_s, -0.2, 0.2)
     b2 = d.b.reshape(M, P).copy()
     b2[valid] -= delta
@@ -356,9 +374,9 @@ def fit(samples: Samples, log_t: np.ndarray, free: np.ndarray, *, n_segments: in
         new = _noise_weights(d, w, r, gp_u, bins, huber)
         if new is None:
             break
-        w, vz_s = new
+        w, vz_u = new
         if debias:
-            b2 = _debiased_rhs(d, spl, vz_s, zmax, lo, hi)
+            b2 = _debiased_rhs(d, spl, vz_u, zmax, lo, hi)
 
     wv = d.at_valid(w)
     r = d.at_valid(r)
