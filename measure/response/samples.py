@@ -102,9 +102,7 @@ def responds(codes: np.ndarray, valid: np.ndarray, log_t: np.ndarray, zmax: int
         longest of them exceeds that in the shortest by less than max(3, 0.02·zmax).
     """
     n, P = codes.shape
-    frame = np.arange(P)
-    first = np.where(valid, frame, P).min(axis=1)
-    last = np.where(valid, frame, -1).max(axis=1)
+    first, last = _first_last(valid)
     ok = last > first
     f0, f1 = np.clip(first, 0, P - 1), np.clip(last, 0, P - 1)
     rows = np.arange(n)
@@ -112,6 +110,50 @@ def responds(codes: np.ndarray, valid: np.ndarray, log_t: np.ndarray, zmax: int
     span = log_t[f1] - log_t[f0]
     step = max(3.0, 0.02 * zmax)
     return ~(ok & (span >= math.log(4.0) - 1e-6) & (rise < step))
+
+
+def _frame_bits(valid: np.ndarray) -> np.ndarray | None:
+    """Each row's valid frames as the bits of one integer (frame j: bit j), for P ≤ 16;
+    None otherwise. Reductions along the short frame axis cost numpy a loop a row: a
+    packed byte and a table look-up do them in a tenth of the time."""
+    P = valid.shape[1]
+    if P > 16:
+        return None
+    b = np.packbits(valid, axis=1, bitorder="little")
+    return b[:, 0].astype(np.int64) if P <= 8 else b[:, 0] | (b[:, 1].astype(np.int64) << 8)
+
+
+def _bit_tables(P: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(lowest set bit, highest set bit, bits set) of every 8-bit (P ≤ 8) or 16-bit
+    integer (0: −1, −1, 0)."""
+    nbits = 8 if P <= 8 else 16
+    if nbits not in _BIT_TABLES:
+        v = np.arange(2 ** nbits)
+        bits = (v[:, None] >> np.arange(nbits)) & 1
+        low = np.where(v > 0, np.argmax(bits, axis=1), -1)
+        high = np.where(v > 0, nbits - 1 - np.argmax(bits[:, ::-1], axis=1), -1)
+        _BIT_TABLES[nbits] = (low, high, bits.sum(axis=1))
+    return _BIT_TABLES[nbits]
+
+
+_BIT_TABLES: dict = {}
+
+
+def _first_last(valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per row the first and last valid frame (P and −1 where none)."""
+    P = valid.shape[1]
+    v = _frame_bits(valid)
+    if v is None:
+        frame = np.arange(P)
+        return np.where(valid, frame, P).min(axis=1), np.where(valid, frame, -1).max(axis=1)
+    low, high, _ = _bit_tables(P)
+    return np.where(v > 0, low[v], P), high[v]
+
+
+def n_valid(valid: np.ndarray) -> np.ndarray:
+    """Per row the number of valid frames (``valid.sum(axis=1)``)."""
+    v = _frame_bits(valid)
+    return valid.sum(axis=1) if v is None else _bit_tables(valid.shape[1])[2][v]
 
 
 def stratify(key: np.ndarray, eligible: np.ndarray, n_fit: int, rng) -> np.ndarray:
@@ -126,7 +168,7 @@ def stratify(key: np.ndarray, eligible: np.ndarray, n_fit: int, rng) -> np.ndarr
     order = rng.permutation(idx.size)
     b_o = b[order]
     # rank of each candidate within its bin (in random order)
-    sort = np.argsort(b_o, kind="stable")
+    sort = np.argsort(b_o.astype(np.uint8), kind="stable")  # 64 bins: numpy's radix sort
     counts = np.bincount(b_o, minlength=nb)
     starts = np.r_[0, np.cumsum(counts)[:-1]]
     rank = np.empty(idx.size, dtype=np.int64)
@@ -156,18 +198,25 @@ def candidate_codes(planes, chans, order, *, ref, zmax, n_fit, rng, notes):
     c_idx = rng.integers(0, W, size=n_cand)
     # flat indices of each candidate and of its four neighbours, in memory order (the
     # gathers then walk each frame once; ``back`` restores the candidates' order)
-    by_pos = np.argsort(r_idx * W + c_idx, kind="stable")
+    by_pos = np.argsort(r_idx * W + c_idx)  # ties are one pixel: any order of them will do
     back = np.empty_like(by_pos)
     back[by_pos] = np.arange(by_pos.size)
     r_s, c_s = r_idx[by_pos], c_idx[by_pos]
     at = np.stack([r_s * W + c_s,
                    np.clip(r_s - 1, 0, H - 1) * W + c_s, np.clip(r_s + 1, 0, H - 1) * W + c_s,
                    r_s * W + np.clip(c_s - 1, 0, W - 1), r_s * W + np.clip(c_s + 1, 0, W - 1)])
+    P = len(order)
     for c in chans:
-        got = [np.take(np.ravel(planes[c][i]), at) for i in order]  # each (5, n)
-        codes = np.stack([g[0] for g in got], axis=1)[back].astype(np.int64)  # (n, P)
-        nb = np.stack([g[1:].max(axis=0) for g in got], axis=1)[back].astype(np.int64)
-        hist = np.bincount(codes.ravel(), minlength=zmax + 1)
+        # each frame's five codes a candidate, gathered in memory order into one (P, 5, n)
+        # array (``take`` into it, unchecked: the indices are in range), the masks formed
+        # there, then put in the candidates' order as (n, P)
+        got = np.empty((P, 5, n_cand), dtype=np.result_type(*(planes[c][i] for i in order)))
+        for k, i in enumerate(order):
+            np.take(np.ravel(planes[c][i]).astype(got.dtype, copy=False), at, out=got[k],
+                    mode="clip")
+        z, nb = got[:, 0, :], got[:, 1:, :].max(axis=1)  # each (P, n)
+        hist = np.bincount(z.ravel(), minlength=zmax + 1)
+        codes = np.ascontiguousarray(z[:, back].T, dtype=np.int64)  # shape (n, P)
         lo, hi = pileup_limits(hist, zmax)
         floor = black_floor(codes, zmax)
         if floor is not None and floor + 1 > lo:
@@ -175,7 +224,7 @@ def candidate_codes(planes, chans, order, *, ref, zmax, n_fit, rng, notes):
             if c == ref:
                 notes.append(f"black floor: the darkest frames sit at code ~{floor} where the "
                              f"scene is dark (a pedestal); codes ≤ {floor} not used")
-        valid = (codes >= lo) & (codes <= hi) & (nb <= hi)
+        valid = np.ascontiguousarray(((z >= lo) & (z <= hi) & (nb <= hi))[:, back].T)
         cand[c] = (codes, valid, lo, hi)
     return cand
 
@@ -189,7 +238,7 @@ def fit_sample(codes, valid, used, t_sorted, *, hi, zmax, n_fit, rng, notes) -> 
     ResponseError
         Fewer than 50 such pixels.
     """
-    nvalid = (valid & used).sum(axis=1)
+    nvalid = n_valid(valid & used)
     lit = responds(codes, valid & used, np.log(t_sorted), zmax)
     n_unlit = int(((nvalid >= 2) & ~lit).sum())
     if n_unlit > 0.005 * max(int((nvalid >= 2).sum()), 1):

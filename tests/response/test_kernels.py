@@ -57,3 +57,17 @@ def test_binned_median_is_np_median_per_bin():
     got = _binned_median(r, bi, cnt)
     want = [np.median(r[bi == k]) if cnt[k] else np.nan for k in range(64)]
     np.testing.assert_array_equal(got, want)
+
+
+@pytest.mark.parametrize("P", [2, 5, 8, 9, 16, 17])
+def test_frame_counts_from_packed_bits(P):
+    from measure.response.samples import _first_last, n_valid
+
+    rng = np.random.default_rng(P)
+    valid = rng.random((3000, P)) < 0.4
+    valid[:5] = False                               # rows with no valid frame
+    frame = np.arange(P)
+    first, last = _first_last(valid)
+    np.testing.assert_array_equal(first, np.where(valid, frame, P).min(axis=1))
+    np.testing.assert_array_equal(last, np.where(valid, frame, -1).max(axis=1))
+    np.testing.assert_array_equal(n_valid(valid), valid.sum(axis=1))
