@@ -113,7 +113,7 @@ class _Design:
     inv: np.ndarray         # (M, P) index of each observation's code in u
     cell: np.ndarray        # (M, P) its cell's row in Xc
     Xc: np.ndarray          # (C, nd + nf) the design row of each cell
-    b: np.ndarray
+    b: np.ndarray           # (P,) the pinned log times (0 where free), every pixel's right side
     knots: np.ndarray
     T: np.ndarray
     pen: np.ndarray
@@ -129,9 +129,10 @@ class _Design:
     inv_v: np.ndarray       # (n,) their codes' indices in u
     dA_u: np.ndarray        # (U, nd) d/dcode of the spline columns at u: g'(u) = dA_u · d
     cell_v: np.ndarray      # (n,) the valid observations' cells
-    at4: np.ndarray         # (4·n,) pixel·K + basis index of their 4 non-zero B-splines
+    at4: np.ndarray         # (4·n,) basis index·M + pixel of their 4 non-zero B-splines
     N4: np.ndarray          # (4, n) those B-splines' values (observations along the rows)
-    L: np.ndarray           # (K, nd) B-spline coefficients → the increments' columns (A = B L)
+    work4: np.ndarray       # (4, n) scratch for their weighted values (one array a design:
+                            # a fresh 2 MB one a solve cost its page faults, ~1 ms here)
 
     def per_obs(self, table: np.ndarray) -> np.ndarray:
         """A per-code table (U,) at every valid observation."""
@@ -147,8 +148,8 @@ def _distinct(zc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(u, inv): the distinct values of ``zc`` and each entry's index in them (a table for
     integer codes, np.unique otherwise)."""
     lo = float(zc.min()) if zc.size else 0.0
-    if zc.size and np.all(zc == np.floor(zc)) and float(zc.max()) - lo < max(2 ** 17,
-                                                                           4 * zc.size):
+    whole = np.issubdtype(zc.dtype, np.integer) or bool(np.all(zc == np.floor(zc)))
+    if zc.size and whole and float(zc.max()) - lo < max(2 ** 17, 4 * zc.size):
         zi = (zc - lo).astype(np.int64)
         present = np.flatnonzero(np.bincount(zi.ravel()))
         index = np.zeros(int(zi.max()) + 1, dtype=np.int64)
@@ -190,7 +191,7 @@ def _design(samples: Samples, log_t, free, n_segments) -> _Design:
     Xc[:, :nd] = A[occupied // P]
     for k, j in enumerate(fidx):
         Xc[occupied % P == j, nd + k] = -1.0
-    b = np.broadcast_to(np.where(free, 0.0, log_t), (M, P)).ravel().copy()  # shape (M·P,)
+    b = np.where(free, 0.0, log_t).astype(np.float64)  # shape (P,): every pixel's row
     # second-difference penalty on c = T [c0, d]  (c0 drops out of differences)
     D2 = np.diff(np.eye(K), 2, axis=0)
     T = np.tril(np.ones((K, K)))[:, 1:]
@@ -198,11 +199,14 @@ def _design(samples: Samples, log_t, free, n_segments) -> _Design:
     lb = np.r_[np.zeros(nd), np.full(nf, -np.inf)]
     ub = np.full(nd + nf, np.inf)
     inv_v = inv.ravel()[vflat]
-    at4 = np.arange(4)[:, None] + ((vflat // P) * K + knot_i[inv_v] - 3)  # shape (4, n)
-    L = np.ascontiguousarray(np.tril(np.ones((K, K)), -1)[:, :nd])  # A[:, j] = Σ_{k>j} B[:, k]
+    base = (knot_i[inv_v] - 3) * M
+    base += vflat // P
+    at4 = np.empty((4, vflat.size), dtype=np.int64)
+    for j in range(4):
+        np.add(base, j * M, out=at4[j])
     return _Design(codes, valid, zc, u, s_u, inv, cell, Xc, b, knots, T, pen, lb, ub, fidx, nd,
                    K, s_lo, s_hi, vflat, vflat // P, inv_v, dA, cell.ravel()[vflat],
-                   at4.ravel(), np.ascontiguousarray(N_u[inv_v].T), L)
+                   at4.ravel(), np.ascontiguousarray(N_u[inv_v].T), np.empty((4, vflat.size)))
 
 
 def _normal_equations(d: _Design, w, b2) -> tuple[np.ndarray, np.ndarray]:
@@ -216,10 +220,12 @@ def _normal_equations(d: _Design, w, b2) -> tuple[np.ndarray, np.ndarray]:
     W = _row_sums(w)  # shape (M,)
     # per-pixel weighted sums of the columns, held transposed (St, (nd + nf, M): the
     # scaling by 1/W runs along the contiguous axis): of the 4 non-zero B-splines of each
-    # observation (one bincount), then A = B L (not the (M, P, nd) product: 2-3× the time)
-    SB = np.bincount(d.at4, weights=(d.N4 * w_v).ravel(), minlength=M * d.K)
+    # observation (one bincount, (K, M)), then the increments' columns A[:, j] = Σ_{k>j} B
+    # (a cumulative sum; not the (M, P, nd) product of the design: 2-3× the time)
+    np.multiply(d.N4, w_v, out=d.work4)
+    SB = np.bincount(d.at4, weights=d.work4.ravel(), minlength=d.K * M).reshape(d.K, M)
     St = np.empty((d.Xc.shape[1], M))
-    St[:d.nd] = d.L.T @ SB.reshape(M, d.K).T
+    np.cumsum(SB[:0:-1], axis=0, out=St[d.nd - 1::-1])
     St[d.nd:] = -w[:, d.fidx].T
     sb = _row_sums(wb)
     G = (d.Xc * cw[:, None]).T @ d.Xc - (St / W) @ St.T
@@ -244,7 +250,7 @@ def _solve(d: _Design, w, b2, smoothing, zmax, start=None):
     R = np.linalg.cholesky(G).T
     y = np.linalg.solve(R.T, h)
     sol = bounded_lstsq(R, y, np.isfinite(d.lb), start=start)  # (d.ub: none)
-    pred = (d.Xc @ sol)[d.cell] - b2.reshape(d.cell.shape)
+    pred = (d.Xc @ sol)[d.cell] - b2  # b2: (P,) or (M, P)
     r = pred - (_row_sums(w * pred) / _row_sums(w))[:, None]  # minus the pixel's mean: ln E_i
     c = d.T @ sol[:d.nd]
     spl = Spline(d.knots, c, 3)  # c0 = 0: the offset is free (absorbed by ln E_i)
@@ -304,7 +310,7 @@ def _debiased_rhs(d: _Design, spl, vz_u, zmax, lo, hi):
     psi = d.per_obs(_log_density_slope(d.zc[valid], lo, hi, u))
     vz_s = d.per_obs(vz_u)
     delta = np.clip(g1 * vz_s * psi + 0.5 * g2 * vz_s, -0.2, 0.2)
-    b2 = d.b.reshape(M, P).copy()
+    b2 = np.broadcast_to(d.b, (M, P)).copy()
     b2[valid] -= delta
     return b2
 
@@ -356,7 +362,7 @@ def fit(samples: Samples, log_t: np.ndarray, free: np.ndarray, *, n_segments: in
     """
     zmax, lo, hi = samples.zmax, samples.lo_code, samples.hi_code
     d = _design(samples, log_t, free, n_segments)
-    M, P = d.codes.shape
+    M = d.codes.shape[0]
     # hat weights first (Debevec's), in code units
     mid = 0.5 * (lo + hi)
     w = np.maximum(1.0 - np.abs(d.codes - mid) / (0.5 * (hi - lo) + 1.0), 0.02) * d.valid
@@ -364,7 +370,7 @@ def fit(samples: Samples, log_t: np.ndarray, free: np.ndarray, *, n_segments: in
     edges = np.linspace(d.s_lo, d.s_hi, nb + 1)
     bins = (np.clip(np.searchsorted(edges, d.per_obs(d.s_u), side="right") - 1, 0, nb - 1),
             0.5 * (edges[:-1] + edges[1:]), nb)
-    b2 = d.b.reshape(M, P)
+    b2 = d.b  # the pinned log times, every pixel's row (an (M, P) array once debiased)
     it = 0
     sol = None
     for it in range(n_iter + 1):
