@@ -368,7 +368,7 @@ def fit(samples: Samples, log_t: np.ndarray, free: np.ndarray, *, n_segments: in
     w = np.maximum(1.0 - np.abs(d.codes - mid) / (0.5 * (hi - lo) + 1.0), 0.02) * d.valid
     nb = 40
     edges = np.linspace(d.s_lo, d.s_hi, nb + 1)
-    bins = (np.clip(np.searchsorted(edges, d.per_obs(d.s_u), side="right") - 1, 0, nb - 1),
+    bins = (d.per_obs(np.clip(np.searchsorted(edges, d.s_u, side="right") - 1, 0, nb - 1)),
             0.5 * (edges[:-1] + edges[1:]), nb)
     b2 = d.b  # the pinned log times, every pixel's row (an (M, P) array once debiased)
     it = 0

@@ -559,13 +559,24 @@ def _binned_median(r: np.ndarray, bi: np.ndarray, cnt: np.ndarray) -> np.ndarray
     return np.where(cnt > 0, 0.5 * (a + b), np.nan)
 
 
+def _bins_of(z: np.ndarray, edges: np.ndarray, nb: int) -> np.ndarray:
+    """The bin (``searchsorted(edges, z, "right") − 1`` clipped to 0 … nb − 1) of every
+    value of ``z``; for whole-number codes by a search of each distinct code and a gather
+    (the same bins: they depend on the value alone)."""
+    zi = z.astype(np.int64)
+    if z.size and np.array_equal(zi, z) and zi.min() >= 0 and zi.max() < 2 ** 17:
+        table = np.searchsorted(edges, np.arange(zi.max() + 1.0), side="right") - 1
+        return np.clip(table, 0, nb - 1)[zi]
+    return np.clip(np.searchsorted(edges, z, side="right") - 1, 0, nb - 1)
+
+
 def _residual_profile(fitres, lo_c, hi_c, scale) -> ResidualProfile:
     """The fit's residuals in up to 64 code bins: median, rms and count per bin."""
     nb = min(64, hi_c - lo_c + 1)
     edges = np.linspace(lo_c, hi_c + 1, nb + 1)
     zc = fitres.obs_codes
     r = fitres.obs_residual / scale
-    bi = np.clip(np.searchsorted(edges, zc, side="right") - 1, 0, nb - 1)
+    bi = _bins_of(zc, edges, nb)
     cnt = np.bincount(bi, minlength=nb)
     med = _binned_median(r, bi, cnt)
     rms_b = np.sqrt(np.bincount(bi, weights=r ** 2, minlength=nb) / np.maximum(cnt, 1))
