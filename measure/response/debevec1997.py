@@ -64,13 +64,6 @@ def _log_density_slope(z: np.ndarray, lo: int, hi: int, at: np.ndarray) -> np.nd
     return np.interp(at, centres, slope)
 
 
-def _row_sums(x: np.ndarray) -> np.ndarray:
-    """Sums over the frames (axis 1) of an (M, P) array as one matrix-vector product: a
-    reduction along a short axis of 8 costs numpy ~10× more (0.3 against 0.03 ms on
-    10 000 × 8)."""
-    return x @ np.ones(x.shape[1])
-
-
 def _group_mean(values: np.ndarray, w: np.ndarray, starts: np.ndarray, grp: np.ndarray,
                 W: np.ndarray) -> np.ndarray:
     """Per-pixel weighted mean of ``values`` (rows grouped by pixel), broadcast to rows."""
@@ -103,7 +96,12 @@ class _Design:
     are held once per (distinct code, frame) *cell* that occurs (``Xc``, (C, nd + nf)) and each
     observation names its cell (``cell``, shape (M, P)); the normal matrix is the cells'
     weighted sum plus the per-pixel centring. ``b`` the pinned log times; the
-    second-difference penalty ``pen`` on c = T·[c0, d]."""
+    second-difference penalty ``pen`` on c = T·[c0, d].
+
+    The reweighting works on the valid observations alone (n of them, in row-major order:
+    weights, residuals and right sides are (n,) arrays, per-pixel sums bincounts over
+    ``vrow``): the dense (M, P) layout carried a quarter of zero weights through every
+    operation and a gather a round to leave them out."""
 
     codes: np.ndarray       # (M, P)
     valid: np.ndarray       # (M, P)
@@ -133,6 +131,9 @@ class _Design:
     N4: np.ndarray          # (4, n) those B-splines' values (observations along the rows)
     work4: np.ndarray       # (4, n) scratch for their weighted values (one array a design:
                             # a fresh 2 MB one a solve cost its page faults, ~1 ms here)
+    b_v: np.ndarray         # (n,) the pinned log time of each valid observation's frame
+    free_sel: np.ndarray    # the valid observations in free frames …
+    free_at: np.ndarray     # … and their (free time k)·M + pixel
 
     def per_obs(self, table: np.ndarray) -> np.ndarray:
         """A per-code table (U,) at every valid observation."""
@@ -204,20 +205,31 @@ def _design(samples: Samples, log_t, free, n_segments) -> _Design:
     at4 = np.empty((4, vflat.size), dtype=np.int64)
     for j in range(4):
         np.add(base, j * M, out=at4[j])
+    vcol = vflat % P
+    k_of = np.full(P, -1)
+    k_of[fidx] = np.arange(nf)
+    free_sel = np.flatnonzero(k_of[vcol] >= 0)
+    free_at = k_of[vcol[free_sel]] * M + vflat[free_sel] // P
     return _Design(codes, valid, zc, u, s_u, inv, cell, Xc, b, knots, T, pen, lb, ub, fidx, nd,
                    K, s_lo, s_hi, vflat, vflat // P, inv_v, dA, cell.ravel()[vflat],
-                   at4.ravel(), np.ascontiguousarray(N_u[inv_v].T), np.empty((4, vflat.size)))
+                   at4.ravel(), np.ascontiguousarray(N_u[inv_v].T), np.empty((4, vflat.size)),
+                   b[vcol], free_sel, free_at)
 
 
-def _normal_equations(d: _Design, w, b2) -> tuple[np.ndarray, np.ndarray]:
-    """(G, h) of the weighted problem with the pixels' ln E eliminated: the cells' weighted
-    sums of x xᵀ and x b, minus each pixel's S Sᵀ / W (S its weighted sum of rows)."""
-    ncell, M = d.Xc.shape[0], w.shape[0]
-    wb = w * b2
-    w_v = d.at_valid(w)
+def _pixel_sums(d: _Design, x_v: np.ndarray) -> np.ndarray:
+    """Per-pixel sums (M,) of a value of each valid observation."""
+    return np.bincount(d.vrow, weights=x_v, minlength=d.codes.shape[0])
+
+
+def _normal_equations(d: _Design, w_v, b_v) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(G, h, W) of the weighted problem with the pixels' ln E eliminated: the cells'
+    weighted sums of x xᵀ and x b, minus each pixel's S Sᵀ / W (S its weighted sum of rows,
+    W of weights); ``w_v``, ``b_v`` the valid observations' weights and right sides."""
+    ncell, M = d.Xc.shape[0], d.codes.shape[0]
+    wb_v = w_v * b_v
     cw = np.bincount(d.cell_v, weights=w_v, minlength=ncell)
-    cb = np.bincount(d.cell_v, weights=d.at_valid(wb), minlength=ncell)
-    W = _row_sums(w)  # shape (M,)
+    cb = np.bincount(d.cell_v, weights=wb_v, minlength=ncell)
+    W = _pixel_sums(d, w_v)  # shape (M,)
     # per-pixel weighted sums of the columns, held transposed (St, (nd + nf, M): the
     # scaling by 1/W runs along the contiguous axis): of the 4 non-zero B-splines of each
     # observation (one bincount, (K, M)), then the increments' columns A[:, j] = Σ_{k>j} B
@@ -226,32 +238,34 @@ def _normal_equations(d: _Design, w, b2) -> tuple[np.ndarray, np.ndarray]:
     SB = np.bincount(d.at4, weights=d.work4.ravel(), minlength=d.K * M).reshape(d.K, M)
     St = np.empty((d.Xc.shape[1], M))
     np.cumsum(SB[:0:-1], axis=0, out=St[d.nd - 1::-1])
-    St[d.nd:] = -w[:, d.fidx].T
-    sb = _row_sums(wb)
+    if d.fidx.size:
+        St[d.nd:] = -np.bincount(d.free_at, weights=w_v[d.free_sel],
+                                 minlength=d.fidx.size * M).reshape(-1, M)
+    sb = _pixel_sums(d, wb_v)
     G = (d.Xc * cw[:, None]).T @ d.Xc - (St / W) @ St.T
     h = d.Xc.T @ cb - St @ (sb / W)
-    return G, h
+    return G, h, W
 
 
-def _solve(d: _Design, w, b2, smoothing, zmax, start=None):
+def _solve(d: _Design, w_v, b_v, smoothing, zmax, start=None):
     """One weighted solve with the pixels' ln E eliminated (per-pixel weighted centring).
 
     ``start``: the last solve's solution, whose active set the bounded solve tries first
     (the same optimum; the IRLS rounds rarely change the active set).
 
-    Returns ``(sol, R, r, spl, dgf, gp_u)``: the solution, the Cholesky factor of the normal
-    matrix, the residuals (M, P) about each pixel's mean, the spline g and its derivative
-    in codes, and that derivative at the distinct codes ``d.u``."""
-    G, h = _normal_equations(d, w, b2)
-    lam = smoothing * w.sum() / d.K
+    Returns ``(sol, R, r_v, spl, dgf, gp_u)``: the solution, the Cholesky factor of the
+    normal matrix, the valid observations' residuals about their pixel's mean, the spline g
+    and its derivative in codes, and that derivative at the distinct codes ``d.u``."""
+    G, h, W = _normal_equations(d, w_v, b_v)
+    lam = smoothing * w_v.sum() / d.K
     G += lam * d.pen.T @ d.pen
     G[np.diag_indices_from(G)] += 1e-12 * np.trace(G) / G.shape[0]
     # ||M x − rhs||² = ||R x − y||² + const with G = RᵀR
     R = np.linalg.cholesky(G).T
     y = np.linalg.solve(R.T, h)
     sol = bounded_lstsq(R, y, np.isfinite(d.lb), start=start)  # (d.ub: none)
-    pred = (d.Xc @ sol)[d.cell] - b2  # b2: (P,) or (M, P)
-    r = pred - (_row_sums(w * pred) / _row_sums(w))[:, None]  # minus the pixel's mean: ln E_i
+    pred = (d.Xc @ sol)[d.cell_v] - b_v
+    r_v = pred - (_pixel_sums(d, w_v * pred) / W)[d.vrow]  # minus the pixel's mean: ln E_i
     c = d.T @ sol[:d.nd]
     spl = Spline(d.knots, c, 3)  # c0 = 0: the offset is free (absorbed by ln E_i)
     dspl = spl.derivative()
@@ -261,22 +275,21 @@ def _solve(d: _Design, w, b2, smoothing, zmax, start=None):
         zz = np.asarray(zz, dtype=np.float64)
         return dspl(np.clip(_warp(zz, zmax), s_lo, s_hi)) * _dwarp(zz, zmax)
 
-    return sol, R, r, spl, dgf, d.dA_u @ sol[:d.nd]
+    return sol, R, r_v, spl, dgf, d.dA_u @ sol[:d.nd]
 
 
-def _noise_weights(d: _Design, w, r, gp_u, bins, huber):
+def _noise_weights(d: _Design, w_v, rv, gp_u, bins, huber):
     """New weights from the residuals: 1 / variance of g(Z) with the code noise measured per
     warped-code bin (floored at the quantisation noise), a Huber cut, capped at 30× the
-    median. Returns ``(w, vz_u)`` (vz_u the code-noise variance per distinct code), or
+    median. Returns ``(w_v, vz_u)`` (vz_u the code-noise variance per distinct code), or
     None where fewer than two bins have 20 observations."""
     bi, centres, nb = bins
-    W = _row_sums(w)
+    W = _pixel_sums(d, w_v)
     # noise in code units from residuals: var(r) = σ²(1 − w/W)
-    hlev = np.clip(d.at_valid(w) / W[d.vrow], 0, 0.95)
+    hlev = np.clip(w_v / W[d.vrow], 0, 0.95)
     # what depends on the code alone is formed per distinct code and gathered (the same
     # values as formed per observation, in a fortieth of the operations)
     gp2_u = np.maximum(gp_u, 1e-12) ** 2
-    rv = d.at_valid(r)
     vz = rv ** 2 / (1.0 - hlev) / d.per_obs(gp2_u)
     cnt = np.bincount(bi, minlength=nb)
     med = _binned_scale(vz, bi, nb, cnt)
@@ -290,29 +303,23 @@ def _noise_weights(d: _Design, w, r, gp_u, bins, huber):
     cut = np.flatnonzero(zr > huber)
     wv[cut] = wv[cut] * huber / np.maximum(zr[cut], 1e-12)
     wv = wv / np.median(wv)
-    w = np.zeros_like(w)
-    w.ravel()[d.vflat] = np.minimum(wv, 30.0)  # no observation may dominate (flat g', tiny σ)
-    return w, vz_u
+    return np.minimum(wv, 30.0), vz_u  # no observation may dominate (flat g', tiny σ)
 
 
 def _debiased_rhs(d: _Design, spl, vz_u, zmax, lo, hi):
     """The pinned log times minus the second-order bias of averaging ln E·t over the pixels
     seen at code Z, for code noise σ_Z: E[g(Z_true) | Z] ≈ g(Z) + g'σ²·d ln p/dZ (Tweedie)
     + ½ g''σ² (Jensen)."""
-    M, P = d.codes.shape
-    valid = d.valid
     dspl = spl.derivative()
     u, su = d.u, np.clip(d.s_u, d.s_lo, d.s_hi)  # per distinct code, then per observation
     d1 = dspl(su)
     d2 = dspl.derivative()(su)
     g1 = d.per_obs(d1 * _dwarp(u, zmax))
     g2 = d.per_obs(d2 * _dwarp(u, zmax) ** 2 + d1 * _d2warp(u, zmax))
-    psi = d.per_obs(_log_density_slope(d.zc[valid], lo, hi, u))
+    psi = d.per_obs(_log_density_slope(d.at_valid(d.zc), lo, hi, u))
     vz_s = d.per_obs(vz_u)
     delta = np.clip(g1 * vz_s * psi + 0.5 * g2 * vz_s, -0.2, 0.2)
-    b2 = np.broadcast_to(d.b, (M, P)).copy()
-    b2[valid] -= delta
-    return b2
+    return d.b_v - delta
 
 
 def _free_time_se(d: _Design, sol, R, wv, r, n_pixels) -> np.ndarray:
@@ -365,12 +372,13 @@ def fit(samples: Samples, log_t: np.ndarray, free: np.ndarray, *, n_segments: in
     M = d.codes.shape[0]
     # hat weights first (Debevec's), in code units
     mid = 0.5 * (lo + hi)
-    w = np.maximum(1.0 - np.abs(d.codes - mid) / (0.5 * (hi - lo) + 1.0), 0.02) * d.valid
+    codes_v = d.at_valid(d.codes)
+    w = np.maximum(1.0 - np.abs(codes_v - mid) / (0.5 * (hi - lo) + 1.0), 0.02)
     nb = 40
     edges = np.linspace(d.s_lo, d.s_hi, nb + 1)
     bins = (d.per_obs(np.clip(np.searchsorted(edges, d.s_u, side="right") - 1, 0, nb - 1)),
             0.5 * (edges[:-1] + edges[1:]), nb)
-    b2 = d.b  # the pinned log times, every pixel's row (an (M, P) array once debiased)
+    b2 = d.b_v  # the valid observations' pinned log times (less the bias once debiased)
     it = 0
     sol = None
     for it in range(n_iter + 1):
@@ -384,8 +392,7 @@ def fit(samples: Samples, log_t: np.ndarray, free: np.ndarray, *, n_segments: in
         if debias:
             b2 = _debiased_rhs(d, spl, vz_u, zmax, lo, hi)
 
-    wv = d.at_valid(w)
-    r = d.at_valid(r)
+    wv = w
     se = _free_time_se(d, sol, R, wv, r, M)
     lt = log_t.astype(np.float64).copy()
     lt[d.fidx] = sol[d.nd:]
@@ -394,5 +401,5 @@ def fit(samples: Samples, log_t: np.ndarray, free: np.ndarray, *, n_segments: in
     def g(zz, spl=spl):
         return spl(np.clip(_warp(zz, zmax), s_lo, s_hi))
 
-    return MethodFit(g=g, dg=dgf, log_t=lt, log_t_se=se, obs_codes=d.at_valid(d.codes),
+    return MethodFit(g=g, dg=dgf, log_t=lt, log_t_se=se, obs_codes=codes_v,
                      obs_residual=r, obs_weight=wv, iterations=it)
