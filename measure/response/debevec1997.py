@@ -72,6 +72,22 @@ def _group_mean(values: np.ndarray, w: np.ndarray, starts: np.ndarray, grp: np.n
     return (np.add.reduceat(values * w[:, None], starts, axis=0) / W[:, None])[grp]
 
 
+def _table_median(table: np.ndarray, count: np.ndarray, inv: np.ndarray, cut: np.ndarray,
+                  cut_values: np.ndarray) -> float:
+    """``np.median`` of the values ``table[inv]`` with the entries ``cut`` replaced by
+    ``cut_values``, from the table's distinct values and their counts (``count``, of
+    ``inv``): a sort of a few hundred values, not a partition of every observation."""
+    c = count - np.bincount(inv[cut], minlength=table.size)
+    values = np.concatenate([table, cut_values])
+    weights = np.concatenate([c, np.ones(cut.size, dtype=c.dtype)])
+    order = np.argsort(values, kind="stable")
+    rank = np.cumsum(weights[order])  # how many values are ≤ each, in sorted order
+    n = int(rank[-1])
+    lo, hi = np.searchsorted(rank, [(n - 1) // 2, n // 2], side="right")
+    a, b = values[order[lo]], values[order[hi]]
+    return float(a) if n % 2 else float((a + b) / 2.0)
+
+
 def _binned_scale(v: np.ndarray, bins: np.ndarray, nb: int, cnt=None) -> np.ndarray:
     """Robust variance per bin from squared normal residuals ``v`` (NaN for empty bins).
 
@@ -134,6 +150,7 @@ class _Design:
     b_v: np.ndarray         # (n,) the pinned log time of each valid observation's frame
     free_sel: np.ndarray    # the valid observations in free frames …
     free_at: np.ndarray     # … and their (free time k)·M + pixel
+    count_u: np.ndarray     # (U,) valid observations a distinct code
 
     def per_obs(self, table: np.ndarray) -> np.ndarray:
         """A per-code table (U,) at every valid observation."""
@@ -183,10 +200,15 @@ def _design(samples: Samples, log_t, free, n_segments) -> _Design:
     nd = K - 1
     dB = basis(np.clip(s_u, s_lo, s_hi), knots, 3, nu=1) * _dwarp(u, zmax)[:, None]
     dA = np.cumsum(dB[:, ::-1], axis=1)[:, ::-1][:, 1:]  # shape (U, nd)
-    vflat = np.flatnonzero(valid)
+    vrow, vcol = np.nonzero(valid)  # the valid observations, row-major: pixel and frame
+    vflat = vrow * P + vcol
     # the (code, frame) cells that occur (8-bit: ≤ 256·P; deeper codes: ≤ the observations)
     knot_i, N_u = _local(np.ascontiguousarray(s_u), knots, 3, 0)  # B's 4 non-zeros a code
-    occupied, cell = _distinct(inv * P + np.arange(P))
+    cell_key = inv * P + np.arange(P)
+    present = np.flatnonzero(np.bincount(cell_key.ravel(), minlength=u.size * P))
+    index = np.zeros(u.size * P, dtype=np.int64)
+    index[present] = np.arange(present.size)
+    occupied, cell = present, index[cell_key]
     occupied = occupied.astype(np.int64)
     Xc = np.zeros((occupied.size, nd + nf))
     Xc[:, :nd] = A[occupied // P]
@@ -201,19 +223,18 @@ def _design(samples: Samples, log_t, free, n_segments) -> _Design:
     ub = np.full(nd + nf, np.inf)
     inv_v = inv.ravel()[vflat]
     base = (knot_i[inv_v] - 3) * M
-    base += vflat // P
+    base += vrow
     at4 = np.empty((4, vflat.size), dtype=np.int64)
     for j in range(4):
         np.add(base, j * M, out=at4[j])
-    vcol = vflat % P
     k_of = np.full(P, -1)
     k_of[fidx] = np.arange(nf)
     free_sel = np.flatnonzero(k_of[vcol] >= 0)
-    free_at = k_of[vcol[free_sel]] * M + vflat[free_sel] // P
+    free_at = k_of[vcol[free_sel]] * M + vrow[free_sel]
     return _Design(codes, valid, zc, u, s_u, inv, cell, Xc, b, knots, T, pen, lb, ub, fidx, nd,
-                   K, s_lo, s_hi, vflat, vflat // P, inv_v, dA, cell.ravel()[vflat],
+                   K, s_lo, s_hi, vflat, vrow, inv_v, dA, cell.ravel()[vflat],
                    at4.ravel(), np.ascontiguousarray(N_u[inv_v].T), np.empty((4, vflat.size)),
-                   b[vcol], free_sel, free_at)
+                   b[vcol], free_sel, free_at, np.bincount(inv_v, minlength=u.size))
 
 
 def _pixel_sums(d: _Design, x_v: np.ndarray) -> np.ndarray:
@@ -298,11 +319,12 @@ def _noise_weights(d: _Design, w_v, rv, gp_u, bins, huber):
         return None
     vz_u = np.maximum(np.interp(d.s_u, centres[ok], med[ok]), 1.0 / 12.0)
     var_u = gp2_u * vz_u  # quantisation floor above
-    wv = d.per_obs(1.0 / var_u)
+    w_u = 1.0 / var_u
+    wv = d.per_obs(w_u)
     zr = np.abs(rv) / d.per_obs(np.sqrt(var_u))
     cut = np.flatnonzero(zr > huber)
     wv[cut] = wv[cut] * huber / np.maximum(zr[cut], 1e-12)
-    wv = wv / np.median(wv)
+    wv = wv / _table_median(w_u, d.count_u, d.inv_v, cut, wv[cut])
     return np.minimum(wv, 30.0), vz_u  # no observation may dominate (flat g', tiny σ)
 
 

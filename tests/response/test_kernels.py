@@ -71,3 +71,17 @@ def test_frame_counts_from_packed_bits(P):
     np.testing.assert_array_equal(first, np.where(valid, frame, P).min(axis=1))
     np.testing.assert_array_equal(last, np.where(valid, frame, -1).max(axis=1))
     np.testing.assert_array_equal(n_valid(valid), valid.sum(axis=1))
+
+
+@pytest.mark.parametrize("n", [999, 1000, 2])
+def test_table_median_is_np_median(n):
+    from measure.response.debevec1997 import _table_median
+
+    rng = np.random.default_rng(n)
+    table = rng.exponential(size=40)
+    inv = rng.integers(0, 40, size=n)
+    values = table[inv]
+    cut = np.flatnonzero(rng.random(n) < 0.1)
+    values[cut] = values[cut] * rng.random(cut.size)  # the Huber cut's smaller weights
+    got = _table_median(table, np.bincount(inv, minlength=40), inv, cut, values[cut])
+    assert got == np.median(values)
