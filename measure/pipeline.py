@@ -595,12 +595,10 @@ class _Context:
     def warm_figures(self) -> None:
         """Start the report's figure workers now, if any were asked for (idempotent).
 
-        By default one thread of this process: the figures (numpy → SVG, ~0.3 s CPU for a
-        full session) cost less than a fork, and the response's and mapping's figures are
-        drawn in it while the illumination stage's main thread waits on its binning
-        threads. ``MEASURE_FIGURE_WORKERS=1`` draws every figure in turn when the report
-        asks for it; ``MEASURE_FIGURE_WORKERS=N`` (N ≥ 2) forks N workers here, before the
-        stages' threads start, and the figures are drawn ahead in them.
+        By default there are none: the figures (numpy → SVG, ~0.3 s CPU for a full
+        session) are drawn in this process when the report asks for them, cheaper than a
+        fork. ``MEASURE_FIGURE_WORKERS=N`` (N ≥ 2) forks N workers here, before the
+        stages' threads start, and the mapping's figures are drawn ahead in them.
         """
         if self.figure_pool is not None:
             return
@@ -614,10 +612,6 @@ class _Context:
             n = int(os.environ.get("MEASURE_FIGURE_WORKERS", "0") or 0) or None
         except ValueError:
             n = None
-        if n is None:
-            self.figure_pool = ThreadPoolExecutor(max_workers=1,
-                                                  thread_name_prefix="measure-figures")
-            return
         pool = figure_pool(n) if n != 1 else None
         if pool is None:
             self.figure_pool = False
