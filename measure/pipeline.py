@@ -240,23 +240,6 @@ def _camera_entries(cameras, shots) -> list[dict]:
 MIN_TAPE_HALFHEIGHT = 3.0  # plane pixels across half the tape, at least, for the edge fits
 
 
-def _green_posterior(ctx, session, green_sets, geos):
-    """The mapping posterior of the green edges (no lateral colour yet)."""
-    extents = [picture_extent(geo, es) for geo, es in zip(geos, green_sets, strict=True)]
-    p = session.protocol
-    ctx.warm.wait("posterior")
-    from measure.mapping import posterior as fit
-
-    return fit.fit_mapping(
-        green_sets, pixel_pitch_mm=session.pixel_pitch_mm,
-        table_radius_mm=p.table_diameter_m * 500.0, square_deg=p.square_deg,
-        pupil_offset_mm=session.pupil_offset_mm, rig=fit.RigPriors(**session.rig_priors()),
-        rotations_deg=[sh.rotation_deg for sh in session.mapping], seed=ctx.options["seed"],
-        angles_deg=tuple(a for a in p.report_angles_deg if a <= p.compression_angle_deg),
-        picture_extent_px=extents,
-        **{"systematic": fit.IMAGE_SYSTEMATIC, **ctx.options["knobs"].get("fit", {})})
-
-
 def _fit_tape(ctx, session, curve) -> MappingOutcome:
     ctx.warm.wait("mapping")
     from measure.mapping import edges as edg
@@ -302,23 +285,30 @@ def _fit_tape(ctx, session, curve) -> MappingOutcome:
 
     # the pictures are independent: two threads (their numpy and OpenCV work runs without
     # the GIL), each picture's geometry and green edges first; its colour channels start
-    # from its green fit, and are fitted while the green posterior samples (it does not
-    # need them: they give the lateral colour, added at the end, as fit_mapping would)
+    # from its green fit
     with ThreadPoolExecutor(max_workers=min(2, os.cpu_count() or 1)) as pool:
         greens_found = list(pool.map(green_of, range(len(imgs))))
         geos = [geo for geo, _n, _es, _sd in greens_found]
         seeds = [sd for _g, _n, _es, sd in greens_found]
-        colours = {(j, ch): pool.submit(colour_of, (j, ch))
-                   for ch in channels[1:] for j in range(len(imgs))}
-        green = [es for _g, _n, es, _sd in greens_found]
-        post = _green_posterior(ctx, session, green, geos)
-        found = {job: fut.result() for job, fut in colours.items()}
+        jobs = [(j, ch) for ch in channels[1:] for j in range(len(imgs))]
+        found = dict(zip(jobs, pool.map(colour_of, jobs), strict=True))
+    found.update({(j, "green"): es for j, (_g, _n, es, _sd) in enumerate(greens_found)})
     full_notes = [note for _g, note, _es, _sd in greens_found if note]
-    red, blue = ([found[j, ch] for j in range(len(imgs))] for ch in channels[1:])
-    if all(red) and all(blue):
-        from measure.mapping import posterior as fit
+    sets = {ch: [found[j, ch] for j in range(len(imgs))] for ch in channels}
+    extents = [picture_extent(geo, es) for geo, es in zip(geos, sets["green"], strict=True)]
+    p = session.protocol
+    ctx.warm.wait("posterior")
+    from measure.mapping import posterior as fit
 
-        post = fit.with_lateral_color(post, red, blue)
+    post = fit.fit_mapping(
+        sets["green"], pixel_pitch_mm=session.pixel_pitch_mm,
+        table_radius_mm=p.table_diameter_m * 500.0, square_deg=p.square_deg,
+        pupil_offset_mm=session.pupil_offset_mm, rig=fit.RigPriors(**session.rig_priors()),
+        rotations_deg=[sh.rotation_deg for sh in session.mapping], seed=ctx.options["seed"],
+        angles_deg=tuple(a for a in p.report_angles_deg if a <= p.compression_angle_deg),
+        red_sets=sets["red"] if all(sets["red"]) else None,
+        blue_sets=sets["blue"] if all(sets["blue"]) else None, picture_extent_px=extents,
+        **{"systematic": fit.IMAGE_SYSTEMATIC, **ctx.options["knobs"].get("fit", {})})
     block = dict(post.block)
     cameras, notes = _centres_for_other_stages(post, geos)
     if notes and isinstance(block.get("images"), list):

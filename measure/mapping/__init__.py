@@ -49,7 +49,6 @@ __getattr__, __dir__, __all__ = _lazy.attach(
             "lateral_color",
             "signed_theta",
             "synthetic_edge_sets",
-            "with_lateral_color",
         ],
         "points": [
             "EquidistantFit",

@@ -82,7 +82,7 @@ __all__ = ["ALPHA_BOUNDS", "CENTRE_PRIOR_PX", "IMAGE_SYSTEMATIC", "LOG_NOISE_PRI
            "MATCH_TOLERANCE_SQUARES", "MAX_RMS_SQUARES", "MIN_TAU_MULTIPLE", "OUTLIER_FRACTION",
            "OUTLIER_WIDTH_SQUARES", "MappingPosterior", "RigPriors", "SyntheticEdgeSet",
            "edge_positions_px", "fit_mapping", "index_edges", "lateral_color", "signed_theta",
-           "synthetic_edge_sets", "with_lateral_color"]
+           "synthetic_edge_sets"]
 
 CENTRE_PRIOR_PX = 10.0             # s_c ~ N(0, 10²): the origin is near the image centre
 #: The pupil's walk is kept where the Laplace evidence favours it by more than this
@@ -354,8 +354,6 @@ def fit_mapping(edge_sets: Sequence[Any], *, pixel_pitch_mm: float, table_radius
                  phases_rad=[float(v) for v in med["ph"]], s_c_px=[float(v) for v in med["sc"]],
                  seed=seed, acceptance=acc, centre_prior_px=centre_prior_px,
                  reach_cmp_deg=reach[1], reach_tol_deg=reach[2], n_walkers=n_walkers,
-                 lateral=dict(angles_deg=tuple(angles_deg), seed=seed, n_steps=n_steps,
-                              n_burn=n_burn, max_steps=max_steps),
                  fit_seconds=time.perf_counter() - t0)
     post = MappingPosterior(param_names=dr.names, samples=dr.samples, converged=converged,
                             tau=float(tau), n_steps=int(total), cameras=tuple(cameras),
@@ -363,16 +361,6 @@ def fit_mapping(edge_sets: Sequence[Any], *, pixel_pitch_mm: float, table_radius
                             setup=setup)
     # 6. lateral colour
     if red_sets is not None and blue_sets is not None:
-        post = with_lateral_color(post, red_sets, blue_sets)
+        post = add_lateral_color(post, list(red_sets), list(blue_sets), angles_deg=angles_deg,
+                                 seed=seed, n_steps=n_steps, n_burn=n_burn, max_steps=max_steps)
     return post
-
-
-def with_lateral_color(post: MappingPosterior, red_sets: Sequence[Any],
-                       blue_sets: Sequence[Any]) -> MappingPosterior:
-    """``post`` (a green posterior fitted without colour edges) with the lateral colour of
-    the same images' red and blue edges: what :func:`fit_mapping` returns when given them,
-    with the same options (kept in ``post.setup["lateral"]``).
-
-    The pipeline fits the colour edges while the green posterior samples, and adds them
-    here once both are done."""
-    return add_lateral_color(post, list(red_sets), list(blue_sets), **post.setup["lateral"])
