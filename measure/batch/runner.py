@@ -15,6 +15,7 @@ import os
 import re
 import shutil
 import sys
+import time
 import tomllib
 import uuid
 from collections.abc import Iterable, Sequence
@@ -157,8 +158,9 @@ def collect(client, plan, options: dict[str, Any], progress: Progress) -> list[d
     """
     from distributed import wait
 
-    from measure.batch.tasks import run_session
+    from measure.batch.tasks import row_from_outputs, run_session
 
+    since_s = time.time()
     futures = {}
     for i, (folder, name, out_dir) in enumerate(plan):
         fut = client.submit(run_session, str(folder), str(out_dir), name=name, options=options,
@@ -185,8 +187,11 @@ def collect(client, plan, options: dict[str, Any], progress: Progress) -> list[d
             rows[futures[fut]] = _row_of(fut, plan[futures[fut]])
         client.cancel([f for f in pending if rows[futures[f]] is None])
         for i, r in enumerate(rows):
-            if r is None:
-                rows[i] = _stub_row(*plan[i], "interrupted", "interrupted before it finished")
+            if r is None:  # finished where the client has not heard it yet, or interrupted
+                folder, name, out_dir = plan[i]
+                rows[i] = (row_from_outputs(str(folder), str(out_dir), name=name,
+                                            since_s=since_s)
+                           or _stub_row(*plan[i], "interrupted", "interrupted before it finished"))
         raise _Interrupted(rows) from None
     return rows
 

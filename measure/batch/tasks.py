@@ -12,6 +12,8 @@ function (the tests and ``batch.html`` use it alone).
 
 from __future__ import annotations
 
+import contextlib
+import json
 import math
 import os
 import socket
@@ -75,6 +77,38 @@ def row_from_results(results: dict) -> dict[str, Any]:
     stages = results.get("stages") or {}
     row["stages"] = "; ".join(f"{k}: {v}" for k, v in stages.items())
     row["run_time_s"] = float((results.get("timings_s") or {}).get("total", math.nan))
+    return row
+
+
+def row_from_outputs(session_dir: str, out_dir: str, *, name: str,
+                     since_s: float) -> dict[str, Any] | None:
+    """The row of a session whose run finished but whose task's row never reached the
+    client, read from the ``results.json`` it wrote; None where it wrote none after
+    ``since_s`` (epoch seconds: the batch's start).
+
+    A Ctrl-C can come between a worker's end of a task and the client's hearing of it
+    (measured: a finished session's row came out "interrupted" under load), and a worker
+    the same SIGINT stops takes the row with it. ``measure.run`` writes results.json
+    last, atomically, so a fresh one means the run ended. ``error`` is then the first
+    failed stage's status; ``worker`` is unknown (empty), ``task_time_s`` NaN.
+    """
+    path = Path(out_dir) / "results.json"
+    try:
+        if path.stat().st_mtime < since_s:
+            return None
+        doc = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    row: dict[str, Any] = {"name": name, "lens_model": None, "serial": None,
+                           "f_number": math.nan, "session_dir": session_dir,
+                           "out_dir": out_dir, "worker": ""}
+    with contextlib.suppress(Exception):  # the manifest was read when the batch began
+        row.update(_identity(Path(session_dir)))
+    row.update(row_from_results(doc))
+    failed = [str(v) for v in (doc.get("stages") or {}).values()
+              if str(v).startswith("failed")]
+    row.update(status="failed" if failed else "ok", exit_code=1 if failed else 0,
+               error=failed[0] if failed else "", task_time_s=math.nan)
     return row
 
 

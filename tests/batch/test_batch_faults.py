@@ -101,10 +101,11 @@ def _sigint_as_at_a_terminal():
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=False, reason="a race left: under xdist (loaded) the session that "
-                   "had finished was reported 'interrupted' (its outputs whole), the worker's "
-                   "report of it not yet taken when the SIGINT came; the lost signal itself is "
-                   "fixed (_sigint_as_at_a_terminal)")
+@pytest.mark.xfail(strict=False, reason="watched: under xdist (loaded) the session that had "
+                   "finished was once reported 'interrupted', the worker's report of it not "
+                   "yet heard; such rows are now read from the results.json the run wrote "
+                   "(batch.tasks.row_from_outputs; 3 of 3 under load since), to be made "
+                   "strict once whole slow sets have passed with it")
 def test_ctrl_c_keeps_every_finished_session_whole(two_units, bad_session, sessions_dir,
                                                   plain_run, tmp_path):
     """One worker, three sessions: Ctrl-C (SIGINT to the whole process group, as a terminal
