@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import contextlib
 import glob
-import math
 import os
 import re
 import shutil
@@ -137,9 +136,9 @@ class Progress:
 
 
 def _stub_row(folder: Path, name: str, out_dir: Path, status: str, error: str) -> dict:
-    return {"name": name, "lens_model": None, "serial": None, "f_number": math.nan,
-            "status": status, "exit_code": 1, "error": error, "session_dir": str(folder),
-            "out_dir": str(out_dir)}
+    from measure.batch.tasks import blank_row
+
+    return blank_row(str(folder), str(out_dir), name=name, status=status, error=error)
 
 
 def _running(client) -> int:

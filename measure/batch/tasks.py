@@ -80,6 +80,14 @@ def row_from_results(results: dict) -> dict[str, Any]:
     return row
 
 
+def blank_row(session_dir: str, out_dir: str, *, name: str, **fields) -> dict[str, Any]:
+    """A row before anything is known of its session: no identity, an error unless
+    ``fields`` say otherwise."""
+    return {"name": name, "lens_model": None, "serial": None, "f_number": math.nan,
+            "status": "error", "exit_code": 1, "error": "", "session_dir": session_dir,
+            "out_dir": out_dir, **fields}
+
+
 def row_from_outputs(session_dir: str, out_dir: str, *, name: str,
                      since_s: float) -> dict[str, Any] | None:
     """The row of a session whose run finished but whose task's row never reached the
@@ -99,9 +107,7 @@ def row_from_outputs(session_dir: str, out_dir: str, *, name: str,
         doc = json.loads(path.read_text())
     except (OSError, ValueError):
         return None
-    row: dict[str, Any] = {"name": name, "lens_model": None, "serial": None,
-                           "f_number": math.nan, "session_dir": session_dir,
-                           "out_dir": out_dir, "worker": ""}
+    row = blank_row(session_dir, out_dir, name=name, worker="")
     with contextlib.suppress(Exception):  # the manifest was read when the batch began
         row.update(_identity(Path(session_dir)))
     row.update(row_from_results(doc))
@@ -152,10 +158,8 @@ def run_session(session_dir: str, out_dir: str, *, name: str,
     from measure.errors import MeasureError
 
     t0 = time.perf_counter()
-    row: dict[str, Any] = {"name": name, "lens_model": None, "serial": None,
-                           "f_number": math.nan, "status": "error", "exit_code": 1,
-                           "error": "", "session_dir": session_dir, "out_dir": out_dir,
-                           "worker": f"{socket.gethostname()}:{os.getpid()}"}
+    row = blank_row(session_dir, out_dir, name=name,
+                    worker=f"{socket.gethostname()}:{os.getpid()}")
     try:
         row.update(_identity(Path(session_dir)))
         import measure
