@@ -240,7 +240,10 @@ def _camera_entries(cameras, shots) -> list[dict]:
 MIN_TAPE_HALFHEIGHT = 3.0  # plane pixels across half the tape, at least, for the edge fits
 
 
-def _fit_tape(ctx, session, curve) -> MappingOutcome:
+def _fit_tape(ctx, session, curve, *, read_walls_ahead: bool = False) -> MappingOutcome:
+    """The tape's edges on every mapping picture and the mapping posterior from them
+    (``read_walls_ahead``: the wall pictures start decoding as the posterior is sampled,
+    :func:`_read_walls_ahead`)."""
     ctx.warm.wait("mapping")
     from measure.mapping import edges as edg
     from measure.mapping import geometry
@@ -300,6 +303,8 @@ def _fit_tape(ctx, session, curve) -> MappingOutcome:
     ctx.warm.wait("posterior")
     from measure.mapping import posterior as fit
 
+    if read_walls_ahead:
+        _read_walls_ahead(ctx)
     post = fit.fit_mapping(
         sets["green"], pixel_pitch_mm=session.pixel_pitch_mm,
         table_radius_mm=p.table_diameter_m * 500.0, square_deg=p.square_deg,
@@ -405,7 +410,7 @@ def _mapping_stage(ctx) -> tuple[str, MappingOutcome | None]:
         hit, out = ctx.cache.load("mapping", key)
         if not hit:
             ctx.warm_figures()
-            out = _fit_tape(ctx, s, ctx.response)
+            out = _fit_tape(ctx, s, ctx.response, read_walls_ahead=True)
             out = dataclasses.replace(out, frame_px=ctx.images.frame_size_px)
             ctx.cache.store("mapping", key, out)
         return ("cached" if hit else "ran"), out
@@ -509,12 +514,35 @@ def _reused_mapping(ctx, src: Path) -> tuple[str, MappingOutcome]:
     return "ran", out
 
 
-def _wall_loader(ctx, shot):
-    """A callable giving the linear green plane of one wall picture (decoded, not kept)."""
+def _wall_loader(ctx, k: int, shot):
+    """A callable giving the linear green plane of wall picture k (decoded, not kept):
+    as read ahead (:func:`_read_walls_ahead`), else decoded here."""
     def load():
-        img = ctx.images.read(shot, ("green",))
+        ahead = ctx.walls_ahead
+        img = ahead.take(k) if ahead is not None else None
+        if img is None:
+            img = ctx.images.read(shot, ("green",))
         return _linear_plane(img, "green", ctx.response, per_second=True)
     return load
+
+
+#: the decoded wall pictures held ahead of the illumination stage, at most (bytes): all
+#: 18 of a 2000×1312 JPEG session (2.6 MB each), ten of a 24 MP DNG's green planes
+WALL_READ_AHEAD_BYTES = 256 * 2**20
+
+
+def _read_walls_ahead(ctx) -> None:
+    """Start decoding the wall pictures in the background, in the order the illumination
+    stage bins them, when that stage will compute.
+
+    Started as the mapping posterior is sampled: the sampler is one GIL-bound thread, so
+    the other core is idle, and the decoders release the GIL. At most
+    :data:`WALL_READ_AHEAD_BYTES` are held until the stage takes them; the stage closes
+    the read-ahead when it ends (:func:`_illumination_step`)."""
+    s = ctx.session
+    if ctx.walls_ahead is None and s.illumination and _will_compute(ctx, "illumination"):
+        ctx.walls_ahead = ctx.images.read_ahead(s.illumination, ("green",),
+                                                budget_bytes=WALL_READ_AHEAD_BYTES)
 
 
 def _illumination_stage(ctx) -> tuple[str, Any]:
@@ -541,7 +569,7 @@ def _illumination_stage(ctx) -> tuple[str, Any]:
         # streamed: each wall picture is decoded, linearised, binned and released in the
         # fit (two at a time), never all held (no other stage reads them)
         prof = ill.fit_illumination(
-            [_wall_loader(ctx, sh) for sh in s.illumination],
+            [_wall_loader(ctx, k, sh) for k, sh in enumerate(s.illumination)],
             [math.radians(sh.rotation_deg) for sh in s.illumination], cam,
             angles_deg=tuple(s.protocol.report_angles_deg), allow_uncorrected=opts[0],
             seed=opts[1], **{"systematic": 0.0 if all(is_raw(sh.path) for sh in s.illumination)
@@ -568,6 +596,7 @@ class _Context:
     figure_memo: dict | None = None
     warm: _Warmup = field(default_factory=lambda: _Warmup(()))
     early: dict = field(default_factory=dict)   # label → (shots, channels, Future)
+    walls_ahead: Any = None                     # the wall pictures' ReadAhead, if started
 
     def prefetch_figures(self, results: dict) -> None:
         """Submit the response and mapping figures to the pool now (see
@@ -935,6 +964,14 @@ def _mapping_step(ctx, ledger: _Ledger):
 
 
 def _illumination_step(ctx, ledger: _Ledger):
+    try:
+        return _illumination_outcome(ctx, ledger)
+    finally:              # the wall pictures read ahead and not taken are dropped
+        if ctx.walls_ahead is not None:
+            ctx.walls_ahead.close()
+
+
+def _illumination_outcome(ctx, ledger: _Ledger):
     s = ctx.session
     if _needs_failed_response(ledger, s.illumination):
         ledger.stages["illumination"] = "skipped: needs the camera response, which failed"

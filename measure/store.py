@@ -116,11 +116,20 @@ class ImageStore:
             self._check_size(img)
         return img
 
+    def read_ahead(self, shots: Sequence, channels: tuple[str, ...], *,
+                   budget_bytes: int) -> ReadAhead:
+        """Start decoding ``shots`` (with these planes, not kept) in order on one
+        background thread, at most ``budget_bytes`` of them held until taken
+        (:class:`ReadAhead`)."""
+        return ReadAhead(self, shots, channels, budget_bytes=budget_bytes)
+
     def _held(self, path: Path, channels: tuple[str, ...]):
         """The image decoded with at least these planes, or None (never decoded twice for a
         subset: the report's thumbnail takes the mapping stage's decode)."""
         want = set(channels)
-        for (p, chs), img in self._decoded.items():
+        with self._lock:        # a read-ahead thread may look while a load holds an image
+            decoded = list(self._decoded.items())
+        for (p, chs), img in decoded:
             if p == path and want <= set(chs):
                 return img
         return None
@@ -133,6 +142,94 @@ class ImageStore:
             raise ImageError(f"{img.file}: {size[0]}×{size[1]} px, but {self._size[2]} is "
                              f"{self._size[0]}×{self._size[1]} px (every image of a session "
                              "must have the same size)")
+
+
+def _nbytes(img) -> int:
+    """The bytes of an image's planes (data and masks)."""
+    planes = getattr(img, "planes", {}) or {}
+    return sum(getattr(p.data, "nbytes", 0) + getattr(p.valid, "nbytes", 0)
+               for p in {id(p): p for p in planes.values()}.values())
+
+
+class ReadAhead:
+    """Decodes a stage's pictures ahead of it, in order, on one background thread.
+
+    A stage that streams its pictures (the illumination: each decoded, binned and
+    released) waits for each decode in turn. Started while an earlier stage keeps a core
+    idle (the mapping's sampler runs on one thread, and its edge fits hold the GIL part of
+    the time), the decodes (which release the GIL) are done by the time the stage asks.
+    At most ``budget_bytes`` of decoded pictures are held (and one more picture): the
+    thread waits while that much is waiting to be taken, so the memory stays bounded
+    whatever the frame size.
+
+    :meth:`take` gives picture k: as decoded here (waiting if its decode is under way),
+    or None when no decode of it was started (the caller decodes it then, so two threads
+    can consume in parallel); a decode that failed raises its error there, as the caller's
+    own decode would have. :meth:`close` stops the thread and drops what was not taken.
+    """
+
+    def __init__(self, store: ImageStore, shots: Sequence, channels: tuple[str, ...], *,
+                 budget_bytes: int):
+        self._store, self._shots, self._channels = store, list(shots), tuple(channels)
+        self._budget = int(budget_bytes)
+        self._state: dict[int, Any] = {}   # k → "decoding" | "taken" | (img, nbytes, error)
+        self._held_bytes = 0
+        self._closed = False
+        self._cond = threading.Condition()
+        self._thread = threading.Thread(target=self._run, name="measure-read-ahead",
+                                        daemon=True)
+        self._thread.start()
+
+    def _claim(self) -> int | None:
+        """The next picture nobody has claimed, once the budget allows (None: stop)."""
+        with self._cond:
+            while not self._closed and self._held_bytes >= self._budget:
+                self._cond.wait()
+            k = next((i for i in range(len(self._shots)) if i not in self._state), None)
+            if self._closed or k is None:
+                return None
+            self._state[k] = "decoding"
+            return k
+
+    def _run(self) -> None:
+        while (k := self._claim()) is not None:
+            try:
+                img, err = self._store.read(self._shots[k], self._channels), None
+            except Exception as exc:  # raised again by take(), as the caller's decode would
+                img, err = None, exc
+            with self._cond:
+                if self._closed:
+                    return
+                n = _nbytes(img) if img is not None else 0
+                self._state[k] = (img, n, err)
+                self._held_bytes += n
+                self._cond.notify_all()
+
+    def take(self, k: int):
+        """Picture k as decoded ahead (its decode's error raised), or None: decode it."""
+        with self._cond:
+            if k not in self._state:
+                self._state[k] = "taken"
+                return None
+            while self._state[k] == "decoding":
+                self._cond.wait()
+            entry, self._state[k] = self._state[k], "taken"
+            if entry == "taken":
+                return None
+            img, n, err = entry
+            self._held_bytes -= n
+            self._cond.notify_all()
+        if err is not None:
+            raise err
+        return img
+
+    def close(self) -> None:
+        """Stop decoding ahead; drop the pictures not taken."""
+        with self._cond:
+            self._closed = True
+            self._state = {k: "taken" for k in self._state}
+            self._held_bytes = 0
+            self._cond.notify_all()
 
 
 def is_raw(path: Path) -> bool:

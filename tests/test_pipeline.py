@@ -265,3 +265,28 @@ def test_early_decode_serves_the_stages_the_same_images(tmp_path):
     # asked again (or for fewer planes), the store serves what it holds: nothing decoded twice
     assert pipeline._images(ctx, s.mapping, ("green",), "mapping")[0] is got[0]
     pipeline._await_early(ctx)
+
+
+def test_wall_pictures_read_ahead_give_the_same_illumination(session_dir, tmp_path,
+                                                             monkeypatch):
+    """The wall pictures decoded ahead (while the posterior samples) are the pictures the
+    stage would decode itself: illumination.csv is byte-identical without the read-ahead."""
+    from measure.store import ReadAhead
+
+    served = []
+    take = ReadAhead.take
+
+    def spy(self, k):
+        img = take(self, k)
+        served.append(img is not None)
+        return img
+
+    monkeypatch.setattr(ReadAhead, "take", spy)
+    ahead = pipeline.run(session_dir, out=tmp_path / "ahead", use_cache=False)
+    assert ahead.exit_code == 0 and any(served)
+    monkeypatch.setattr(pipeline, "WALL_READ_AHEAD_BYTES", 0)   # the thread waits at once
+    served.clear()
+    own = pipeline.run(session_dir, out=tmp_path / "own", use_cache=False)
+    assert own.exit_code == 0 and served and not any(served)
+    assert ((tmp_path / "ahead" / "illumination.csv").read_bytes()
+            == (tmp_path / "own" / "illumination.csv").read_bytes())

@@ -138,7 +138,8 @@ def _database():
 
 
 _LOOKUP = """
-import json, sys
+import json, os, sys
+os.nice(19)   # only the cores' idle time: the run's own threads come first
 try:
     import lensfunpy
 except ImportError:

@@ -101,3 +101,80 @@ def test_a_file_hashed_already_is_not_hashed_again_when_decoded(raw_shot, monkey
     fresh = decode.read_image(raw_shot.path, channels=("green",))
     assert fresh.sha256 == digest and calls          # without it: hashed while decoding
     assert np.array_equal(fresh.planes["green"].data, img.planes["green"].data)
+
+
+# --------------------------------------------------------------------------- read-ahead
+
+
+@pytest.fixture
+def jpeg_shots(tmp_path):
+    """Five small JPEG frames of different content, and one cut short (corrupt)."""
+    import cv2
+
+    rng = np.random.default_rng(5)
+    shots = []
+    for k in range(5):
+        p = tmp_path / f"w{k}.jpg"
+        cv2.imwrite(str(p), rng.integers(0, 255, size=(48, 64, 3)).astype(np.uint8))
+        shots.append(_Shot(p.name, p))
+    bad = tmp_path / "cut.jpg"
+    bad.write_bytes(shots[0].path.read_bytes()[:200])
+    return shots, _Shot(bad.name, bad)
+
+
+def test_read_ahead_gives_each_picture_as_read_gives_it_in_any_order(jpeg_shots):
+    shots, _ = jpeg_shots
+    store = ImageStore(workers=1)
+    ahead = store.read_ahead(shots, ("green",), budget_bytes=1 << 20)
+    order = [2, 0, 4, 1, 3]
+    got = {k: ahead.take(k) for k in order}
+    ahead.close()
+    for k, img in got.items():
+        own = ImageStore(workers=1).read(shots[k], ("green",))
+        if img is None:                      # not started when asked: the caller decodes
+            img = store.read(shots[k], ("green",))
+        assert img.file == shots[k].file
+        assert np.array_equal(img.planes["green"].data, own.planes["green"].data)
+    assert ahead.take(0) is None             # taken once; after that the caller decodes
+
+
+def test_read_ahead_holds_at_most_its_budget_and_one_picture(jpeg_shots):
+    shots, _ = jpeg_shots
+    one = 48 * 64                            # a green plane's bytes (uint8, no mask)
+    store = ImageStore(workers=1)
+    ahead = store.read_ahead(shots, ("green",), budget_bytes=one)
+    import time
+
+    time.sleep(0.3)                          # the thread decodes up to its budget, then waits
+    assert ahead._held_bytes <= 2 * one
+    assert sum(1 for v in ahead._state.values() if isinstance(v, tuple)) <= 2
+    imgs = [ahead.take(k) or store.read(s, ("green",)) for k, s in enumerate(shots)]
+    assert [im.file for im in imgs] == [s.file for s in shots]
+    ahead.close()
+    assert ahead._held_bytes == 0
+
+
+def test_a_picture_that_fails_to_decode_ahead_raises_its_error_when_taken(jpeg_shots):
+    from measure.errors import ImageError
+
+    shots, bad = jpeg_shots
+    store = ImageStore(workers=1)
+    with pytest.raises(ImageError) as own:
+        ImageStore(workers=1).read(bad, ("green",))
+    ahead = store.read_ahead([bad, *shots], ("green",), budget_bytes=1 << 20)
+    ahead._thread.join(timeout=10)           # every picture decoded (or failed) ahead
+    with pytest.raises(ImageError) as taken:
+        ahead.take(0)
+    assert str(taken.value) == str(own.value)
+    assert ahead.take(1).file == shots[0].file
+    ahead.close()
+
+
+def test_a_closed_read_ahead_stops_and_drops_what_was_not_taken(jpeg_shots):
+    shots, _ = jpeg_shots
+    store = ImageStore(workers=1)
+    ahead = store.read_ahead(shots, ("green",), budget_bytes=0)   # waits at once
+    ahead.close()
+    ahead._thread.join(timeout=10)
+    assert not ahead._thread.is_alive()
+    assert all(ahead.take(k) is None for k in range(len(shots)))
