@@ -34,6 +34,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -297,70 +298,187 @@ def fit_mapping(edge_sets: Sequence[Any], *, pixel_pitch_mm: float, table_radius
               len(edge_sets))
     rotations = list(rotations_deg) if rotations_deg is not None else [None] * len(edge_sets)
     geo = Geometry(math.radians(square_deg), float(table_radius_mm), float(pupil_offset_mm))
-    notes: list[str] = []
-
-    # 1. labels: every edge to its square, images of known pan on one numbering
-    per = index_images(edge_sets, rotations, pixel_pitch_mm=pixel_pitch_mm, geo=geo,
-                       notes=notes)
-    share_known_pans(per, geo, notes)
-    lay = phase_layout(per)
-    data = _stack(per)
     rig_p = rig if rig is not None else RigPriors()
-    n_panned = len({p["pan"] for p in per if p["pan"] is not None})
-    nuis = nuisances(rig_p, pupil_offset_mm, table_radius_mm, sample_scale=n_panned >= 2)
-    if nuis.pupil_prior_mm is not None and picture_extent_px is not None:
-        data = _stack(per, extents=[picture_extent_px[p["i"]] for p in per])
-    # 2. the least-squares start, 3. the posterior, 4. the sampler
-    start = least_squares_start(per, data, lay, nuis, geo, centre_prior_px=centre_prior_px)
-    nuis, start, walk_record = _choose_walk(per, data, lay, nuis, start, geo, rig_p,
-                                            n_panned=n_panned, mode=pupil_walk,
-                                            centre_prior_px=centre_prior_px,
-                                            pupil_offset_mm=pupil_offset_mm,
-                                            systematic_mm=(float(systematic[3])
-                                                           if len(systematic) > 3 else 0.0))
-    problem = EdgeLikelihood(*data[:2], data[3], data[2], start.kept.astype(float),
-                             stray_widths(start, data, lay, nuis, geo), geo, len(per),
-                             lay.phase_map, lay.phase_off, lay.centre,
-                             centre_prior_px=centre_prior_px, nuisances=nuis)
-    x0 = start.x0.copy()
-    if not np.isfinite(problem.log_prob(x0[None])[0]):
-        x0[0] = float(np.clip(x0[0], -0.9, 0.9))
-    flat, tau, total, converged, acc = run_sampler(problem, x0, start.cov, seed=seed,
-                                                   n_walkers=n_walkers, n_burn=n_burn,
-                                                   n_steps=n_steps, max_steps=max_steps)
+    opt = _Options(seed, angles_deg, n_steps, n_burn, max_steps, n_walkers, centre_prior_px,
+                   field_reach_deg, picture_extent_px, systematic, pixel_pitch_mm,
+                   table_radius_mm, pupil_offset_mm)
+    notes: list[str] = []
+    # 1. labels: every edge to its square, images of known pan on one numbering
+    lab, nuis = _label(edge_sets, rotations, geo, rig_p, opt, notes)
+    # 2. the least-squares start (and the pupil's walk), 3. the posterior, 4. the sampler
+    nuis, start, walk_record = _start(lab, nuis, geo, rig_p, opt, mode=pupil_walk)
+    chain = _sample(lab, start, nuis, geo, opt)
     # 5. draws, edges table, quality gate, results block
-    dr, scale_draws = _draws(problem, flat, nuis, rig_p, seed=seed, systematic=systematic,
-                             pixel_pitch_mm=pixel_pitch_mm, phase_names=lay.names,
-                             table_radius_mm=table_radius_mm)
-    if not converged:
-        notes.append(str(NotConverged(tau, total)))
-        if require_converged:
-            raise NotConverged(tau, total)
-    cameras, images_block, edges, used, med = edges_table(per, problem, dr, start.kept)
-    n_used = int(used.sum())
-    rms = quality_gate(per, edges, med["f"], geo, n_used)
-    reach = field_reach(edges, med["sc"], med["f"], med["a"], picture_extent_px,
-                        field_reach_deg, geo.square_rad)
-    block = results_block(dr, sq=geo.square_rad, rms=rms, n_used=n_used, reach=reach,
-                          angles_deg=angles_deg, converged=converged, tau=tau, total=total,
-                          images_block=images_block, notes=notes)
-    rig_summary(block, dr, problem, rig_p, used, seed=seed, notes=notes, n_panned=n_panned,
-                scale_prior_draws=scale_draws, walk_record=walk_record)
-    setup = dict(pixel_pitch_mm=float(pixel_pitch_mm), table_radius_mm=float(table_radius_mm),
-                 square_deg=float(square_deg), pupil_offset_mm=float(med["d"]),
-                 pupil_walk_mm=float(med["w"]),
-                 square_scale=float(med["sq"] / geo.square_rad - 1.0),
-                 rotations_deg=rotations, images=[p["name"] for p in per],
-                 phases_rad=[float(v) for v in med["ph"]], s_c_px=[float(v) for v in med["sc"]],
-                 seed=seed, acceptance=acc, centre_prior_px=centre_prior_px,
-                 reach_cmp_deg=reach[1], reach_tol_deg=reach[2], n_walkers=n_walkers,
-                 fit_seconds=time.perf_counter() - t0)
-    post = MappingPosterior(param_names=dr.names, samples=dr.samples, converged=converged,
-                            tau=float(tau), n_steps=int(total), cameras=tuple(cameras),
-                            edge_columns=edges, block=block, notes=tuple(notes),
-                            setup=setup)
+    dr, scale_draws = _draws(chain.problem, chain.flat, nuis, rig_p, seed=seed,
+                             systematic=systematic, pixel_pitch_mm=pixel_pitch_mm,
+                             phase_names=lab.lay.names, table_radius_mm=table_radius_mm)
+    _check_converged(chain, notes, require=require_converged)
+    summary = _summarise(lab, chain, dr, scale_draws, start, rig_p, geo, opt,
+                         walk_record=walk_record, notes=notes)
+    post = _posterior(summary, dr, chain, geo, opt, square_deg=square_deg, rotations=rotations,
+                      per=lab.per, notes=notes, t0=t0)
     # 6. lateral colour
     if red_sets is not None and blue_sets is not None:
         post = add_lateral_color(post, list(red_sets), list(blue_sets), angles_deg=angles_deg,
                                  seed=seed, n_steps=n_steps, n_burn=n_burn, max_steps=max_steps)
     return post
+
+
+# --------------------------------------------------------------------------- the steps
+@dataclass(frozen=True)
+class _Options:
+    """The knobs of :func:`fit_mapping` that its steps share (see its parameters)."""
+
+    seed: int
+    angles_deg: Sequence[float]
+    n_steps: int
+    n_burn: int
+    max_steps: int
+    n_walkers: int | None
+    centre_prior_px: float | None
+    field_reach_deg: float | None
+    picture_extent_px: Sequence[tuple[float, float] | None] | None
+    systematic: tuple[float, ...]
+    pixel_pitch_mm: float
+    table_radius_mm: float
+    pupil_offset_mm: float
+
+    @property
+    def walk_systematic_mm(self) -> float:
+        """The pupil walk's Type-B term (mm; :data:`IMAGE_SYSTEMATIC`), 0 where not given."""
+        return float(self.systematic[3]) if len(self.systematic) > 3 else 0.0
+
+
+@dataclass(frozen=True)
+class _Labelled:
+    """Every image's edges labelled with their squares and stacked as one problem."""
+
+    per: list[dict[str, Any]]   # per image: edges, labels, pan (indexing.index_images)
+    lay: Any                    # the phases' layout (indexing.phase_layout)
+    data: tuple                 # (y, sigma, k, image) of the indexed edges (:func:`_stack`)
+    n_panned: int               # distinct known pans
+
+
+@dataclass(frozen=True)
+class _Chain:
+    """The log-posterior and emcee's flat chain (:func:`measure.mapping.sampler.run_sampler`)."""
+
+    problem: EdgeLikelihood
+    flat: np.ndarray
+    tau: float
+    total: int
+    converged: bool
+    acceptance: float
+
+
+@dataclass(frozen=True)
+class _Summary:
+    """Step 5's products at the posterior median: cameras, edges table, results block."""
+
+    cameras: list
+    edges: Any                  # table.Columns: edges.csv
+    block: dict[str, Any]
+    med: dict[str, Any]
+    reach: tuple
+
+
+def _label(edge_sets, rotations, geo: Geometry, rig_p: RigPriors, opt: _Options,
+           notes: list[str]) -> tuple[_Labelled, Any]:
+    """Step 1: every edge to its square, images of known pan on one numbering, stacked.
+
+    Also the rig's nuisances; where they sample the pupil offset and the pictures' extents
+    are given, the edges next to a picture's ends get their sigma floor. Returns (the
+    labelled edges, the nuisances).
+    """
+    per = index_images(edge_sets, rotations, pixel_pitch_mm=opt.pixel_pitch_mm, geo=geo,
+                       notes=notes)
+    share_known_pans(per, geo, notes)
+    lay = phase_layout(per)
+    data = _stack(per)
+    n_panned = len({p["pan"] for p in per if p["pan"] is not None})
+    nuis = nuisances(rig_p, opt.pupil_offset_mm, opt.table_radius_mm, sample_scale=n_panned >= 2)
+    if nuis.pupil_prior_mm is not None and opt.picture_extent_px is not None:
+        data = _stack(per, extents=[opt.picture_extent_px[p["i"]] for p in per])
+    return _Labelled(per, lay, data, n_panned), nuis
+
+
+def _start(lab: _Labelled, nuis, geo: Geometry, rig_p: RigPriors, opt: _Options, *,
+           mode: str):
+    """Step 2: the joint least-squares start, with the pupil's walk where it is kept
+    (:func:`_choose_walk`). Returns (nuisances, start, the walk's record)."""
+    start = least_squares_start(lab.per, lab.data, lab.lay, nuis, geo,
+                                centre_prior_px=opt.centre_prior_px)
+    return _choose_walk(lab.per, lab.data, lab.lay, nuis, start, geo, rig_p,
+                        n_panned=lab.n_panned, mode=mode, centre_prior_px=opt.centre_prior_px,
+                        pupil_offset_mm=opt.pupil_offset_mm,
+                        systematic_mm=opt.walk_systematic_mm)
+
+
+def _sample(lab: _Labelled, start, nuis, geo: Geometry, opt: _Options) -> _Chain:
+    """Steps 3 and 4: the log-posterior over the walkers, and emcee from the start (its
+    first parameter, α, clipped to ±0.9 where the posterior is not finite there)."""
+    data, lay = lab.data, lab.lay
+    problem = EdgeLikelihood(*data[:2], data[3], data[2], start.kept.astype(float),
+                             stray_widths(start, data, lay, nuis, geo), geo, len(lab.per),
+                             lay.phase_map, lay.phase_off, lay.centre,
+                             centre_prior_px=opt.centre_prior_px, nuisances=nuis)
+    x0 = start.x0.copy()
+    if not np.isfinite(problem.log_prob(x0[None])[0]):
+        x0[0] = float(np.clip(x0[0], -0.9, 0.9))
+    flat, tau, total, converged, acc = run_sampler(problem, x0, start.cov, seed=opt.seed,
+                                                   n_walkers=opt.n_walkers, n_burn=opt.n_burn,
+                                                   n_steps=opt.n_steps, max_steps=opt.max_steps)
+    return _Chain(problem, flat, tau, total, converged, acc)
+
+
+def _check_converged(chain: _Chain, notes: list[str], *, require: bool) -> None:
+    """A chain short of ≥ 50 τ: noted, or :class:`NotConverged` raised if ``require``."""
+    if not chain.converged:
+        notes.append(str(NotConverged(chain.tau, chain.total)))
+        if require:
+            raise NotConverged(chain.tau, chain.total)
+
+
+def _summarise(lab: _Labelled, chain: _Chain, dr, scale_draws, start, rig_p: RigPriors,
+               geo: Geometry, opt: _Options, *, walk_record, notes: list[str]) -> _Summary:
+    """Step 5: the edges table at the median, the quality gate, the field's reach, the
+    results block and the rig's estimates in it."""
+    cameras, images_block, edges, used, med = edges_table(lab.per, chain.problem, dr,
+                                                          start.kept)
+    n_used = int(used.sum())
+    rms = quality_gate(lab.per, edges, med["f"], geo, n_used)
+    reach = field_reach(edges, med["sc"], med["f"], med["a"], opt.picture_extent_px,
+                        opt.field_reach_deg, geo.square_rad)
+    block = results_block(dr, sq=geo.square_rad, rms=rms, n_used=n_used, reach=reach,
+                          angles_deg=opt.angles_deg, converged=chain.converged, tau=chain.tau,
+                          total=chain.total, images_block=images_block, notes=notes)
+    rig_summary(block, dr, chain.problem, rig_p, used, seed=opt.seed, notes=notes,
+                n_panned=lab.n_panned, scale_prior_draws=scale_draws, walk_record=walk_record)
+    return _Summary(cameras, edges, block, med, reach)
+
+
+def _posterior(summary: _Summary, dr, chain: _Chain, geo: Geometry, opt: _Options, *,
+               square_deg: float, rotations, per, notes: list[str],
+               t0: float) -> MappingPosterior:
+    """The stage's result, its ``setup`` the fit's inputs and median nuisances."""
+    setup = _setup_record(summary, chain, geo, opt, square_deg=square_deg, rotations=rotations,
+                          per=per, t0=t0)
+    return MappingPosterior(param_names=dr.names, samples=dr.samples, converged=chain.converged,
+                            tau=float(chain.tau), n_steps=int(chain.total),
+                            cameras=tuple(summary.cameras), edge_columns=summary.edges,
+                            block=summary.block, notes=tuple(notes), setup=setup)
+
+
+def _setup_record(summary: _Summary, chain: _Chain, geo: Geometry, opt: _Options, *,
+                  square_deg: float, rotations, per, t0: float) -> dict[str, Any]:
+    """The fit's inputs and median nuisances (``MappingPosterior.setup``)."""
+    med, reach = summary.med, summary.reach
+    return dict(pixel_pitch_mm=float(opt.pixel_pitch_mm),
+                table_radius_mm=float(opt.table_radius_mm), square_deg=float(square_deg),
+                pupil_offset_mm=float(med["d"]), pupil_walk_mm=float(med["w"]),
+                square_scale=float(med["sq"] / geo.square_rad - 1.0),
+                rotations_deg=rotations, images=[p["name"] for p in per],
+                phases_rad=[float(v) for v in med["ph"]], s_c_px=[float(v) for v in med["sc"]],
+                seed=opt.seed, acceptance=chain.acceptance, centre_prior_px=opt.centre_prior_px,
+                reach_cmp_deg=reach[1], reach_tol_deg=reach[2], n_walkers=opt.n_walkers,
+                fit_seconds=time.perf_counter() - t0)
