@@ -81,6 +81,7 @@ _Z95 = 1.959964
 
 
 def _validate(planes, rotations_rad, camera, angles_deg):
+    """The inputs checked at the boundary: (rotations, angles) as float arrays."""
     if isinstance(planes, np.ndarray) or not isinstance(planes, Sequence):
         raise IlluminationError("illumination: planes must be a sequence of Plane objects "
                                 "(or of callables that return one)")
@@ -252,8 +253,6 @@ def fit_illumination(planes: Sequence, rotations_rad: Sequence[float], camera, *
     measure.errors.IlluminationError: illumination: no images given
     """
     del seed  # deterministic
-    from threadpoolctl import threadpool_limits
-
     t0 = time.perf_counter()
     rot, ang = _validate(planes, rotations_rad, camera, angles_deg)
     bin_px, tile_px, sector_px = _bin_sizes(camera, bin_px, tile_px, sector_px)
@@ -265,6 +264,39 @@ def fit_illumination(planes: Sequence, rotations_rad: Sequence[float], camera, *
                            zone_deg=zone_deg, ring_px=ring_px, sector_px=sector_px)
     t_collect = time.perf_counter() - t0
     notes = _binning_notes(s, edge, len(planes))
+    sol = _solve(s, rot, camera, ang, edge, opt, notes, t0=t0, t_collect=t_collect)
+    diagnostics = _diagnostics(sol, edge, t0=t0, t_collect=t_collect)
+    return _profile(sol.est, sol.halves, sol.wall, gains(sol.fit, sol.used, len(planes)),
+                    sol.corrected, sol.reach_rad, edge, ang, opt, notes, diagnostics)
+
+
+# --------------------------------------------------------------------------- the steps
+
+
+@dataclass(frozen=True)
+class _Solved:
+    """The fit after binning (:func:`_solve`): its samples, reach, fits and estimates."""
+
+    s: Samples              # the binned samples up to the reach
+    reach_rad: float
+    reach_side: list        # each half's reach (left, right), rad
+    used: np.ndarray        # the images that have samples
+    s_fit: Samples          # the samples as fitted (the normal equations' row order)
+    fit: Fit
+    corrected: bool         # the wall was told from the lens
+    confounding: float      # the wall's confounding factor (NaN where not fitted)
+    est: dict               # :func:`_estimates`
+    halves: dict            # :func:`_halves`
+    wall: WallMap | None
+    t_fit: float            # s, the symmetric fit's time
+
+
+def _solve(s: Samples, rot, camera, ang, edge: dict, opt: _Options, notes: list[str], *,
+           t0: float, t_collect: float) -> _Solved:
+    """The steps after binning on one BLAS thread: the reach, the symmetric fit, F with its
+    intervals, the two halves, the wall."""
+    from threadpoolctl import threadpool_limits
+
     # multithreaded BLAS on a shared machine was measured up to a hundred times slower
     with threadpool_limits(limits=1, user_api="blas"):
         s, reach_rad, reach_side = _measured_reach(s, opt.min_samples_at_reach)
@@ -280,22 +312,25 @@ def fit_illumination(planes: Sequence, rotations_rad: Sequence[float], camera, *
         halves = _halves(fit, s_fit, est["grid"], reach_rad, reach_side, ang, corrected, opt,
                          notes, clusters)
         wall = wall_map(fit.design, fit.beta, s_fit) if corrected else None
-    diagnostics = {"n_blocks": [int(n) for n in s.n_blocks], "n_used": int(s.theta.size),
-                   "residual_scale": float(fit.scale), "n_params": int(fit.design.n_params),
-                   "wall_confounding": confounding,
-                   "reach_left_deg": math.degrees(reach_side[0]),
-                   "reach_right_deg": math.degrees(reach_side[1]),
-                   "downweighted_fraction": float(np.mean(fit.weights < 0.5 * s_fit.weight)),
-                   **edge, "time_collect_s": t_collect, "time_fit_s": t_fit,
-                   "time_total_s": time.perf_counter() - t0}
-    return _profile(est, halves, wall, gains(fit, used, len(planes)), corrected, reach_rad,
-                    edge, ang, opt, notes, diagnostics)
+    return _Solved(s, reach_rad, reach_side, used, s_fit, fit, corrected, confounding, est,
+                   halves, wall, t_fit)
 
 
-# --------------------------------------------------------------------------- the steps
+def _diagnostics(sol: _Solved, edge: dict, *, t0: float, t_collect: float) -> dict:
+    """The fit's figures for ``IlluminationProfile.diagnostics`` (the field stop's too)."""
+    s, fit = sol.s, sol.fit
+    return {"n_blocks": [int(n) for n in s.n_blocks], "n_used": int(s.theta.size),
+            "residual_scale": float(fit.scale), "n_params": int(fit.design.n_params),
+            "wall_confounding": sol.confounding,
+            "reach_left_deg": math.degrees(sol.reach_side[0]),
+            "reach_right_deg": math.degrees(sol.reach_side[1]),
+            "downweighted_fraction": float(np.mean(fit.weights < 0.5 * sol.s_fit.weight)),
+            **edge, "time_collect_s": t_collect, "time_fit_s": sol.t_fit,
+            "time_total_s": time.perf_counter() - t0}
 
 
 def _binning_notes(s: Samples, edge: dict, n_images: int) -> list[str]:
+    """The notes on the binned samples (empty images, the field stop); too few raise."""
     if s.theta.size < 100:
         raise IlluminationError(f"illumination: only {s.theta.size} usable blocks in "
                                 f"{n_images} images (all dark, saturated or outside the band)")
@@ -425,6 +460,7 @@ def _estimates(fit: Fit, s_fit: Samples, camera, reach_rad: float, reach_side, a
 
 
 def _extrapolation_note(est: dict, reach_deg: float, edge: dict) -> str:
+    """The note on the angles continued past the reach to the field stop."""
     ang_ex = est["ang_ex"]
     return (f"relative illumination at {', '.join(f'{a:g}°' for a in ang_ex)} "
             f"continued {max(ang_ex) - reach_deg:.2f}° past the measured reach "
