@@ -492,8 +492,44 @@ def fit_points(table: pd.DataFrame, *, pixel_pitch_mm: float, width_px: int | No
     StageError
         No least-squares start converged.
     """
-    from measure.mapping._emcee import emcee
+    _check_arguments(table, pixel_pitch_mm, width_px, height_px, source_file)
+    notes: list[str] = []
+    xy, dirs, ln_area = _observations(table, width_px, height_px, notes)
+    rng = np.random.default_rng(seed)
+    # -- least-squares starts, both handednesses; keep the better by robust likelihood
+    best = _best_handedness(xy, dirs, ln_area, width_px, height_px, n_rolls=n_rolls,
+                            source_file=source_file, notes=notes)
+    # -- emcee from a ball about the optimum
+    p0 = _walker_ball(best.problem, best.p_map, n_walkers, rng)
+    chain = _sample(best.problem, p0, rng, n_burn=n_burn, max_steps=max_steps,
+                    min_tau_multiple=min_tau_multiple, notes=notes)
+    return _summarise(chain.samples, best.problem, table, xy, best.mirrored, pixel_pitch_mm,
+                      chain.converged, chain.tau, chain.n_steps, best.dlnl, notes)
 
+
+@dataclass(frozen=True)
+class _Handedness:
+    """The handedness kept: its problem, robust optimum and lead in log likelihood."""
+
+    problem: _Problem
+    p_map: np.ndarray       # shape (9,): the robust optimum (:data:`PARAM_NAMES`)
+    mirrored: bool
+    dlnl: float             # its best log likelihood minus the other's (inf: no other)
+
+
+@dataclass(frozen=True)
+class _Chain:
+    """emcee's production chain, thinned and flat."""
+
+    samples: np.ndarray     # shape (n, 9)
+    tau: float              # largest integrated autocorrelation time, steps
+    n_steps: int            # production steps per walker
+    converged: bool
+
+
+def _check_arguments(table: pd.DataFrame, pixel_pitch_mm, width_px, height_px,
+                     source_file: str) -> None:
+    """:func:`fit_points`' arguments checked: one :class:`PointsError` line each."""
     if not (isinstance(pixel_pitch_mm, (int, float)) and math.isfinite(pixel_pitch_mm)
             and pixel_pitch_mm > 0):
         raise PointsError(f"pixel_pitch_mm must be a finite number > 0 (got {pixel_pitch_mm!r})")
@@ -506,7 +542,11 @@ def fit_points(table: pd.DataFrame, *, pixel_pitch_mm: float, width_px: int | No
     if len(table) < MIN_POINTS:
         raise PointsError(f"{source_file}: {len(table)} point(s); the fit needs at least "
                           f"{MIN_POINTS}")
-    notes: list[str] = []
+
+
+def _observations(table: pd.DataFrame, width_px, height_px, notes: list[str]):
+    """The points' pixels (N, 2), world directions (N, 3) and the log of the area (px²)
+    the outlier density is spread over: the frame, else the points' bounding box ×2."""
     xy = table[["x_px", "y_px"]].to_numpy(np.float64).copy()  # shape (N, 2)
     dirs = point_directions(table["azimuth_deg"].to_numpy(), table["altitude_deg"].to_numpy())
     if width_px is not None and height_px is not None:
@@ -515,9 +555,13 @@ def fit_points(table: pd.DataFrame, *, pixel_pitch_mm: float, width_px: int | No
         span = np.ptp(xy, axis=0) * 2.0 + 10.0
         ln_area = math.log(float(span[0] * span[1]))
         notes.append("no frame size given: outliers spread over the points' bounding box x2")
-    rng = np.random.default_rng(seed)
+    return xy, dirs, ln_area
 
-    # -- least-squares starts, both handednesses; keep the better by robust likelihood
+
+def _best_handedness(xy, dirs, ln_area: float, width_px, height_px, *, n_rolls: int,
+                     source_file: str, notes: list[str]) -> _Handedness:
+    """Least squares from the starts of each handedness, the noise fitted; the better kept
+    by robust likelihood (noted, with a warning where the two are within 5)."""
     f_scale = 2.0
     cands = []
     for mirrored in (False, True):
@@ -537,8 +581,13 @@ def fit_points(table: pd.DataFrame, *, pixel_pitch_mm: float, width_px: int | No
                  f"(robust log likelihood better by {dlnl:.1f} than the other)")
     if dlnl < 5:
         notes.append("the two handednesses fit almost equally well: the choice is uncertain")
+    return _Handedness(prob, p_map, mirrored, dlnl)
 
-    # -- emcee from a ball about the optimum
+
+def _walker_ball(prob: _Problem, p_map: np.ndarray, n_walkers: int,
+                 rng: np.random.Generator) -> np.ndarray:
+    """The walkers' start, shape (W, 9): a ball about the optimum (W ≥ 2·9 + 2), each
+    walker outside the support redrawn closer (up to 100 times)."""
     scales = _cov_scales(prob, p_map)
     ndim = len(PARAM_NAMES)
     n_walkers = max(int(n_walkers), 2 * ndim + 2)
@@ -550,6 +599,16 @@ def fit_points(table: pd.DataFrame, *, pixel_pitch_mm: float, width_px: int | No
             p0[i] = p_map + 0.01 * scales * rng.standard_normal(ndim)
             p0[i, 8] = min(abs(p0[i, 8]), _EPS_MAX - 1e-3)
             tries += 1
+    return p0
+
+
+def _sample(prob: _Problem, p0: np.ndarray, rng: np.random.Generator, *, n_burn: int,
+            max_steps: int, min_tau_multiple: float, notes: list[str]) -> _Chain:
+    """emcee from ``p0``: burn-in, then production in chunks until ``min_tau_multiple``
+    autocorrelation times or ``max_steps`` (noted where not converged); thinned by τ/2."""
+    from measure.mapping._emcee import emcee
+
+    n_walkers, ndim = p0.shape
     # differential-evolution moves (emcee's suggested mixture): τ ≈ 30 steps here against
     # ≈ 100 for the default stretch move on the same posterior (f, α and centre correlate)
     moves = [(emcee.moves.DEMove(), 0.8), (emcee.moves.DESnookerMove(), 0.2)]
@@ -578,13 +637,12 @@ def fit_points(table: pd.DataFrame, *, pixel_pitch_mm: float, width_px: int | No
                      f"need {min_tau_multiple:g})")
     thin = max(1, int(tau / 2)) if np.isfinite(tau) else 1
     samples = sampler.get_chain(thin=thin, flat=True)  # shape (n, 9)
-
-    return _summarise(samples, prob, table, xy, mirrored, pixel_pitch_mm, converged, tau,
-                      n_steps, dlnl, notes)
+    return _Chain(samples, tau, n_steps, converged)
 
 
 def _summarise(samples, prob, table, xy, mirrored, pitch, converged, tau, n_steps, dlnl,
                notes) -> PointsPosterior:
+    """The result: ``points.csv`` at the median, the results block, the camera."""
     med = np.median(samples, axis=0)
     pred, theta = project_directions(med[:_N_GEOM], prob.dirs, mirrored=mirrored)
     res = np.hypot(*(pred - xy).T)
