@@ -25,10 +25,12 @@ _MIN_WRONG_SEP_DEG = 5.0  # a wrong identification is at least this far from the
 
 
 def _sep_deg(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Angles between unit vectors, degrees."""
     return np.degrees(np.arccos(np.clip(np.sum(u * v, axis=-1), -1, 1)))
 
 
 def _altaz(d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(azimuth from north through east, altitude) of ENU unit vectors, degrees."""
     az = np.degrees(np.arctan2(d[..., 0], d[..., 1])) % 360.0
     alt = np.degrees(np.arcsin(np.clip(d[..., 2], -1, 1)))
     return az, alt
@@ -111,15 +113,48 @@ def star_field(*, n: int = 40, f_mm: float, alpha: float, pixel_pitch_mm: float,
         tilt_azimuth_deg = float(rng.uniform(0, 360))
     if roll_deg is None:
         roll_deg = float(rng.uniform(-180, 180))
-    # tilt angles (a, b) whose axis leans by tilt toward tilt_azimuth
+    params = _camera_params(f_px, alpha, width_px, height_px, tilt_deg=tilt_deg,
+                            tilt_azimuth_deg=tilt_azimuth_deg, roll_deg=roll_deg,
+                            centre_offset_px=centre_offset_px)
+    true_dirs = _visible_directions(rng, params, n, alpha=alpha, width_px=width_px,
+                                    height_px=height_px, mirrored=mirrored,
+                                    min_altitude_deg=min_altitude_deg,
+                                    max_field_deg=max_field_deg)
+    xy, theta = project_directions(params, true_dirs, mirrored=mirrored)
+    xy = xy + noise_px * rng.standard_normal(xy.shape)
+    cat, wrong = _misidentify(rng, true_dirs, n_wrong, min_altitude_deg)
+    az, alt = _altaz(cat)
+    names = [f"S{i + 1:03d}" for i in range(n)]
+    table = pd.DataFrame({"name": names, "x_px": xy[:, 0], "y_px": xy[:, 1],
+                          "azimuth_deg": az, "altitude_deg": alt})
+    truth = {"f_mm": float(f_mm), "f_px": float(f_px), "alpha": float(alpha),
+             "centre_x_px": float(params[2]), "centre_y_px": float(params[3]),
+             "tilt_deg": float(tilt_deg),
+             "tilt_azimuth_deg": float(tilt_azimuth_deg), "roll_deg": float(roll_deg),
+             "params": params, "mirrored": bool(mirrored), "noise_px": float(noise_px),
+             "wrong": sorted(names[i] for i in wrong), "theta_deg": np.degrees(theta)}
+    return table, truth
+
+
+def _camera_params(f_px: float, alpha: float, width_px: int, height_px: int, *,
+                   tilt_deg: float, tilt_azimuth_deg: float, roll_deg: float,
+                   centre_offset_px: tuple[float, float]) -> np.ndarray:
+    """The 7 geometric parameters of :func:`measure.mapping.points.project_directions`:
+    the tilt angles (a, b) whose axis leans by ``tilt_deg`` toward ``tilt_azimuth_deg``."""
     axis_world = point_directions(tilt_azimuth_deg, 90.0 - tilt_deg)
     vb = np.array([-axis_world[0], -axis_world[1], axis_world[2]])  # base frame: X=W, Y=S
     b = math.asin(float(np.clip(-vb[0], -1, 1)))
     a = math.atan2(float(vb[1]), float(vb[2]))
     cx = (width_px - 1) / 2 + float(centre_offset_px[0])
     cy = (height_px - 1) / 2 + float(centre_offset_px[1])
-    params = np.array([f_px, alpha, cx, cy, math.radians(roll_deg), a, b])
+    return np.array([f_px, alpha, cx, cy, math.radians(roll_deg), a, b])
 
+
+def _visible_directions(rng, params: np.ndarray, n: int, *, alpha: float, width_px: int,
+                        height_px: int, mirrored: bool, min_altitude_deg: float,
+                        max_field_deg: float) -> np.ndarray:
+    """``n`` sky directions, shape (n, 3), that land inside the frame and the field (on
+    the monotonic branch), drawn in batches of 4n (at most 200)."""
     kept = np.empty((0, 3))
     for _ in range(200):
         cand = _random_sky(rng, 4 * n, min_altitude_deg)
@@ -134,9 +169,14 @@ def star_field(*, n: int = 40, f_mm: float, alpha: float, pixel_pitch_mm: float,
     if len(kept) < n:
         raise PointsError("star_field: too few directions land in the frame "
                           "(frame too small for the field?)")
-    true_dirs = kept[:n]
-    xy, theta = project_directions(params, true_dirs, mirrored=mirrored)
-    xy = xy + noise_px * rng.standard_normal(xy.shape)
+    return kept[:n]
+
+
+def _misidentify(rng, true_dirs: np.ndarray, n_wrong: int, min_altitude_deg: float):
+    """The catalogue directions, shape (n, 3), ``n_wrong`` of them wrong: a swapped pair
+    (where the two are far enough apart), the others random stars at least
+    :data:`_MIN_WRONG_SEP_DEG` from the truth. Returns (directions, the wrong rows)."""
+    n = len(true_dirs)
     cat = true_dirs.copy()
     wrong = rng.choice(n, size=n_wrong, replace=False) if n_wrong else np.array([], int)
     start = 0
@@ -149,13 +189,4 @@ def star_field(*, n: int = 40, f_mm: float, alpha: float, pixel_pitch_mm: float,
             if _sep_deg(d, true_dirs[i]) >= _MIN_WRONG_SEP_DEG:
                 cat[i] = d
                 break
-    az, alt = _altaz(cat)
-    names = [f"S{i + 1:03d}" for i in range(n)]
-    table = pd.DataFrame({"name": names, "x_px": xy[:, 0], "y_px": xy[:, 1],
-                          "azimuth_deg": az, "altitude_deg": alt})
-    truth = {"f_mm": float(f_mm), "f_px": float(f_px), "alpha": float(alpha),
-             "centre_x_px": cx, "centre_y_px": cy, "tilt_deg": float(tilt_deg),
-             "tilt_azimuth_deg": float(tilt_azimuth_deg), "roll_deg": float(roll_deg),
-             "params": params, "mirrored": bool(mirrored), "noise_px": float(noise_px),
-             "wrong": sorted(names[i] for i in wrong), "theta_deg": np.degrees(theta)}
-    return table, truth
+    return cat, wrong
