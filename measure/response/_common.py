@@ -61,6 +61,9 @@ class MethodFit:
         Its final weight (1 / variance in ln exposure).
     iterations : int
         Reweighting iterations run.
+    step_ln : float
+        How far the last reweighting round moved the curve g(Z) − g(hi_code): the largest
+        change over the fitted codes, ln exposure (NaN where the method does not say).
     """
 
     g: Callable[[np.ndarray], np.ndarray]
@@ -71,3 +74,4 @@ class MethodFit:
     obs_residual: np.ndarray
     obs_weight: np.ndarray
     iterations: int
+    step_ln: float = float("nan")

@@ -151,6 +151,7 @@ class _Design:
     free_sel: np.ndarray    # the valid observations in free frames …
     free_at: np.ndarray     # … and their (free time k)·M + pixel
     count_u: np.ndarray     # (U,) valid observations a distinct code
+    A_u: np.ndarray         # (U, nd) the spline columns at u: g(u) = A_u · d (c0 = 0)
 
     def per_obs(self, table: np.ndarray) -> np.ndarray:
         """A per-code table (U,) at every valid observation."""
@@ -234,7 +235,7 @@ def _design(samples: Samples, log_t, free, n_segments) -> _Design:
     return _Design(codes, valid, zc, u, s_u, inv, cell, Xc, b, knots, T, pen, lb, ub, fidx, nd,
                    K, s_lo, s_hi, vflat, vrow, inv_v, dA, cell.ravel()[vflat],
                    at4.ravel(), np.ascontiguousarray(N_u[inv_v].T), np.empty((4, vflat.size)),
-                   b[vcol], free_sel, free_at, np.bincount(inv_v, minlength=u.size))
+                   b[vcol], free_sel, free_at, np.bincount(inv_v, minlength=u.size), A)
 
 
 def _pixel_sums(d: _Design, x_v: np.ndarray) -> np.ndarray:
@@ -358,10 +359,36 @@ def _free_time_se(d: _Design, sol, R, wv, r, n_pixels) -> np.ndarray:
     return se
 
 
+def _curve_u(d: _Design, sol: np.ndarray) -> np.ndarray:
+    """g(u) − g(top distinct code) at the distinct codes: the curve as published (its
+    offset removed), from the solution's increments."""
+    g_u = d.A_u @ sol[:d.nd]
+    return g_u - g_u[-1]
+
+
 def fit(samples: Samples, log_t: np.ndarray, free: np.ndarray, *, n_segments: int | None = None,
-        smoothing: float = 1e-4, n_iter: int = 3, huber: float = 3.0,
+        smoothing: float = 1e-4, max_iter: int = 3, tol_ln: float = 0.0, huber: float = 3.0,
         debias: bool = False) -> MethodFit:
     """Fit g(Z) = ln E·t and the free log exposure times.
+
+    The noise-aware weights depend on the curve (1 / (g'² σ_Z²)) and the curve on the
+    weights; the fit alternates them ``max_iter`` rounds after the hat-weighted solve, or
+    until a round moves g(Z) − g(hi) by less than ``tol_ln`` at every fitted code. The
+    default, three rounds and no tolerance, is an early-stopped iteration, NOT its fixed
+    point, kept because no rule measured was at least as accurate everywhere:
+
+    - converged, the s28 bench session's red and blue curves are far closer to the truth
+      (codes 5–95 %: red 8.6 → 1.5 % rms, blue 5.0 → 1.8 %; their hat solve leaves the toe
+      flat, g' = 0 at the monotonicity bound, so the first rounds put the toe at the 30×
+      weight cap and need ~10 rounds to leave it); on bench_response's brackets every
+      channel within 0.01 pp or better (blue up to 0.25 pp);
+    - but on the canon-s3 real bracket (4 frames 6–10× apart) the green curve drifts for
+      ~20 rounds and its self-consistency gets worse (worst pair 9.4 → 31.7 %, shape
+      32.7 → 67.7 %, OpenCV's 44 %), and the fixed point is not unique: on a dark synthetic
+      bracket (read noise 40 e⁻) red converges to 2.3 % rms from the hat start and to
+      4.2 % from green's converged weights, both to 1e-6.
+
+    ``iterations`` and ``step_ln`` of the result say how far the last round moved.
 
     Parameters
     ----------
@@ -378,8 +405,11 @@ def fit(samples: Samples, log_t: np.ndarray, free: np.ndarray, *, n_segments: in
     smoothing : float
         Weight of the second-difference penalty on the spline coefficients, relative to the
         mean data weight per coefficient.
-    n_iter : int
-        Noise re-estimation iterations after the first (hat-weighted) solve.
+    max_iter : int
+        Noise re-estimation rounds after the first (hat-weighted) solve, at most.
+    tol_ln : float
+        Stop once a round moves g(Z) − g(hi) by less than this at every fitted code, ln
+        exposure (0: run ``max_iter`` rounds).
     huber : float
         Residuals beyond ``huber`` σ are down-weighted (Huber).
     debias : bool
@@ -391,7 +421,6 @@ def fit(samples: Samples, log_t: np.ndarray, free: np.ndarray, *, n_segments: in
     """
     zmax, lo, hi = samples.zmax, samples.lo_code, samples.hi_code
     d = _design(samples, log_t, free, n_segments)
-    M = d.codes.shape[0]
     # hat weights first (Debevec's), in code units
     mid = 0.5 * (lo + hi)
     codes_v = d.at_valid(d.codes)
@@ -401,11 +430,15 @@ def fit(samples: Samples, log_t: np.ndarray, free: np.ndarray, *, n_segments: in
     bins = (d.per_obs(np.clip(np.searchsorted(edges, d.s_u, side="right") - 1, 0, nb - 1)),
             0.5 * (edges[:-1] + edges[1:]), nb)
     b2 = d.b_v  # the valid observations' pinned log times (less the bias once debiased)
+    sol, g_last, step = None, None, float("nan")
     it = 0
-    sol = None
-    for it in range(n_iter + 1):
+    for it in range(max_iter + 1):
         sol, R, r, spl, dgf, gp_u = _solve(d, w, b2, smoothing, zmax, start=sol)
-        if it == n_iter:
+        g_u = _curve_u(d, sol)
+        if g_last is not None:
+            step = float(np.max(np.abs(g_u - g_last)))
+        g_last = g_u
+        if it == max_iter or step < tol_ln:
             break
         new = _noise_weights(d, w, r, gp_u, bins, huber)
         if new is None:
@@ -413,9 +446,12 @@ def fit(samples: Samples, log_t: np.ndarray, free: np.ndarray, *, n_segments: in
         w, vz_u = new
         if debias:
             b2 = _debiased_rhs(d, spl, vz_u, zmax, lo, hi)
+    return _result(d, sol, R, r, w, spl, dgf, log_t, zmax, it, step)
 
-    wv = w
-    se = _free_time_se(d, sol, R, wv, r, M)
+
+def _result(d: _Design, sol, R, r, wv, spl, dgf, log_t, zmax, it, step) -> MethodFit:
+    """The MethodFit of the last solve: the times and their errors, g."""
+    se = _free_time_se(d, sol, R, wv, r, d.codes.shape[0])
     lt = log_t.astype(np.float64).copy()
     lt[d.fidx] = sol[d.nd:]
     s_lo, s_hi = d.s_lo, d.s_hi
@@ -423,5 +459,5 @@ def fit(samples: Samples, log_t: np.ndarray, free: np.ndarray, *, n_segments: in
     def g(zz, spl=spl):
         return spl(np.clip(_warp(zz, zmax), s_lo, s_hi))
 
-    return MethodFit(g=g, dg=dgf, log_t=lt, log_t_se=se, obs_codes=codes_v,
-                     obs_residual=r, obs_weight=wv, iterations=it)
+    return MethodFit(g=g, dg=dgf, log_t=lt, log_t_se=se, obs_codes=d.at_valid(d.codes),
+                     obs_residual=r, obs_weight=wv, iterations=it, step_ln=step)
