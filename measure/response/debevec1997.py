@@ -386,9 +386,10 @@ def fit(samples: Samples, log_t: np.ndarray, free: np.ndarray, *, n_segments: in
       ~20 rounds and its self-consistency gets worse (worst pair 9.4 → 31.7 %, shape
       32.7 → 67.7 %, OpenCV's 44 %), and the fixed point is not unique: on a dark synthetic
       bracket (read noise 40 e⁻) red converges to 2.3 % rms from the hat start and to
-      4.2 % from green's converged weights, both to 1e-6 (codes < 10 keep 5.9 % of the
-      weight at the one, 0.02 % at the other; a quarter of all observations sit at the
-      30× cap at both): the weight model has more than one self-consistent toe.
+      4.2 % from green's converged weights, each stationary (a round moves it < 1e-4;
+      codes < 10 keep 5.9 % of the weight at the one, 0.02 % at the other; a quarter of
+      all observations sit at the 30× cap at both): the weight model has more than one
+      self-consistent toe.
 
     ``iterations`` and ``step_ln`` of the result say how far the last round moved.
 
