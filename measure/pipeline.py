@@ -527,7 +527,7 @@ def _wall_loader(ctx, k: int, shot):
 
 
 #: the decoded wall pictures held ahead of the illumination stage, at most (bytes): all
-#: 18 of a 2000×1312 JPEG session (2.6 MB each), ten of a 24 MP DNG's green planes
+#: 18 of a 2000×1312 JPEG session (2.6 MB each), eleven of a 24 MP JPEG's (24 MB each)
 WALL_READ_AHEAD_BYTES = 256 * 2**20
 
 
@@ -536,11 +536,18 @@ def _read_walls_ahead(ctx) -> None:
     stage bins them, when that stage will compute.
 
     Started as the mapping posterior is sampled: the sampler is one GIL-bound thread, so
-    the other core is idle, and the decoders release the GIL. At most
+    the other core is idle, and OpenCV's decoders release the GIL. At most
     :data:`WALL_READ_AHEAD_BYTES` are held until the stage takes them; the stage closes
-    the read-ahead when it ends (:func:`_illumination_step`)."""
+    the read-ahead when it ends (:func:`_illumination_step`).
+
+    Raw walls are not read ahead: LibRaw's decode (through rawpy) holds the GIL much of
+    the time. A pure-Python thread ran at 0.43 of its speed beside a 24 MP DNG's decode
+    (0.68 beside a 2000×1312 JPEG's), and read ahead the 24 MP session's mapping stage took
+    7.1 s against 5.2 s for 0.5 s saved in its illumination stage. On s28 (JPEG) the
+    fresh run went 5.19 → 5.06 s (bench, fastest of alternated rounds)."""
     s = ctx.session
-    if ctx.walls_ahead is None and s.illumination and _will_compute(ctx, "illumination"):
+    if (ctx.walls_ahead is None and s.illumination and _will_compute(ctx, "illumination")
+            and not any(is_raw(sh.path) for sh in s.illumination)):
         ctx.walls_ahead = ctx.images.read_ahead(s.illumination, ("green",),
                                                 budget_bytes=WALL_READ_AHEAD_BYTES)
 

@@ -290,3 +290,26 @@ def test_wall_pictures_read_ahead_give_the_same_illumination(session_dir, tmp_pa
     assert own.exit_code == 0 and served and not any(served)
     assert ((tmp_path / "ahead" / "illumination.csv").read_bytes()
             == (tmp_path / "own" / "illumination.csv").read_bytes())
+
+
+def test_raw_wall_pictures_are_not_read_ahead(tmp_path):
+    """LibRaw's decode holds the GIL much of the time (it would slow the sampler it runs
+    beside): raw walls are decoded by the illumination stage itself."""
+    import dataclasses
+
+    from measure.cache import StageCache
+    from measure.session import load_session
+    from measure.store import ImageStore
+
+    s = load_session(Path(__file__).resolve().parents[1] / "sample_data" / "nikon-8mm-f5.6")
+    ctx = pipeline._Context(s, StageCache(tmp_path / ".cache", enabled=False), ImageStore(),
+                            {"knobs": {}})
+    pipeline._read_walls_ahead(ctx)                       # JPEG walls: read ahead
+    assert ctx.walls_ahead is not None
+    ctx.walls_ahead.close()
+    raw = [dataclasses.replace(sh, path=sh.path.with_suffix(".dng")) for sh in s.illumination]
+    ctx = pipeline._Context(dataclasses.replace(s, illumination=raw),
+                            StageCache(tmp_path / ".cache", enabled=False), ImageStore(),
+                            {"knobs": {}})
+    pipeline._read_walls_ahead(ctx)
+    assert ctx.walls_ahead is None
