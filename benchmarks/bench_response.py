@@ -5,6 +5,8 @@ Prints, side by side, on the same synthetic brackets (8 frames, 2000×1312, nomi
 
 - the rms and worst relative linearization error over codes 5–95 % of the range (the
   curve's scale removed), green channel, and the time (wall and CPU, one thread);
+- red and blue's rms error too (the three-channel solves and OpenCV), over codes 5–95 %
+  within each channel's valid range (blue never reaches the top codes in these scenes);
 - 8-bit JPEG frames (sRGB-like response with a shoulder, q95) and 16-bit film-scan frames
   (S-curve; OpenCV cannot take 16-bit);
 
@@ -58,10 +60,28 @@ def _timed(fn):
     return out, time.perf_counter() - w0, time.process_time() - c0
 
 
+def channel_rms(exposure, truth, codes, bits, valid_range=None) -> float:
+    """Relative rms linearisation error of one channel over codes 5–95 % of the range and
+    inside ``valid_range`` (lo, hi) codes where given (NaN outside a channel's range)."""
+    zmax = 2 ** bits - 1
+    lo, hi = valid_range if valid_range is not None else (0, zmax)
+    rms, _ = linearization_error(exposure, truth, codes, bits=bits,
+                                 lo_frac=max(0.05, lo / zmax), hi_frac=min(0.95, hi / zmax))
+    return rms
+
+
+def _red_blue(curve, truth, bits) -> tuple[float, float]:
+    """(red, blue) rms error of a three-channel curve (NaN where not solved)."""
+    return tuple(channel_rms(curve.exposure[ch], truth, curve.codes, bits,
+                             curve.valid_range[ch]) if ch in curve.exposure else float("nan")
+                 for ch in ("red", "blue"))
+
+
 def synthetic(seeds):
     print("== synthetic brackets: 8 frames 2000x1312, nominal 1/2..1/250 s, true 2^-1..2^-8 s")
+    print("   rms/worst: green; red/blue rms: codes 5-95 % within each channel's valid range")
     print(f"{'bits':>4} {'seed':>4} {'method':<22} {'rms %':>7} {'worst %':>8} "
-          f"{'wall s':>7} {'cpu s':>6}  refined 1/t")
+          f"{'red %':>6} {'blue %':>6} {'wall s':>7} {'cpu s':>6}  refined 1/t")
     rows = {}
     for bits in (8, 16):
         for seed in seeds:
@@ -75,10 +95,11 @@ def synthetic(seeds):
                                                              channels=chans))
                     rms, worst = linearization_error(curve.exposure["green"], truth,
                                                      curve.codes, bits=bits)
-                    rows.setdefault((bits, label), []).append((rms, worst, wall, cpu))
+                    red, blue = _red_blue(curve, truth, bits)
+                    rows.setdefault((bits, label), []).append((rms, worst, wall, cpu, red, blue))
                     inv = " ".join(f"{1 / t:.4g}" for t in curve.exposures_refined_s)
                     print(f"{bits:>4} {seed:>4} {label:<22} {100 * rms:7.3f} {100 * worst:8.3f} "
-                          f"{wall:7.3f} {cpu:6.3f}  {inv}")
+                          f"{100 * red:6.3f} {100 * blue:6.3f} {wall:7.3f} {cpu:6.3f}  {inv}")
             if bits == 8:
                 t = np.asarray(br.exposures_nominal_s, dtype=np.float32)
                 imgs = br.bgr8()
@@ -86,16 +107,23 @@ def synthetic(seeds):
                                          cv2.createCalibrateDebevec().process(imgs, t))
                 rms, worst = linearization_error(resp[:, 0, 1].astype(np.float64), truth,
                                                  np.arange(256), bits=8)
-                rows.setdefault((bits, "opencv Debevec"), []).append((rms, worst, wall, cpu))
+                ranges = _ranges(br)
+                red, blue = (channel_rms(resp[:, 0, k].astype(np.float64), truth,
+                                         np.arange(256), 8, ranges[ch])
+                             for k, ch in ((2, "red"), (0, "blue")))
+                rows.setdefault((bits, "opencv Debevec"), []).append(
+                    (rms, worst, wall, cpu, red, blue))
                 print(f"{bits:>4} {seed:>4} {'opencv Debevec':<22} {100 * rms:7.3f} "
-                      f"{100 * worst:8.3f} {wall:7.3f} {cpu:6.3f}  (nominal times)")
+                      f"{100 * worst:8.3f} {100 * red:6.3f} {100 * blue:6.3f} {wall:7.3f} "
+                      f"{cpu:6.3f}  (nominal times)")
             else:
                 print(f"{bits:>4} {seed:>4} {'opencv Debevec':<22}     n/a  (8-bit input only)")
     print("-- mean over seeds")
     for (bits, label), v in rows.items():
         a = np.asarray(v)
         print(f"{bits:>4} {'':>4} {label:<22} {100 * a[:, 0].mean():7.3f} "
-              f"{100 * a[:, 1].mean():8.3f} {a[:, 2].mean():7.3f} {a[:, 3].mean():6.3f}")
+              f"{100 * a[:, 1].mean():8.3f} {100 * a[:, 4].mean():6.3f} "
+              f"{100 * a[:, 5].mean():6.3f} {a[:, 2].mean():7.3f} {a[:, 3].mean():6.3f}")
     ours = np.mean([r[0] for r in rows[(8, "debevec1997 (green)")]])
     ocv = np.mean([r[0] for r in rows[(8, "opencv Debevec")]])
     o16 = np.mean([r[0] for r in rows[(16, "debevec1997 (green)")]])
@@ -118,6 +146,17 @@ def synthetic(seeds):
           f"; 8-bit rms {100 * ours:.3f} % (<= 0.5 %: {'met' if ours <= 0.005 else 'NOT met'})"
           f"; OpenCV/ours {ocv / ours:.1f}x (>= 3x: {'met' if ocv >= 3 * ours else 'NOT met'})"
           f"; cpu {cpu:.3f} s (< 0.5 s: {'met' if cpu < 0.5 else 'NOT met'})")
+
+
+def _ranges(br) -> dict:
+    """Each channel's codes seen unclipped in some frame (1 … 254 of the 8-bit codes):
+    (lowest, highest), the range OpenCV's curve is graded on."""
+    out = {}
+    for ch, frames in br.frames.items():
+        z = np.concatenate([np.asarray(f).ravel() for f in frames])
+        z = z[(z >= 1) & (z <= 254)]
+        out[ch] = (int(z.min()), int(z.max()))
+    return out
 
 
 SWEEP_PIXELS = (1250, 2500, 5000, 10000, 20000, 40000, 80000)
