@@ -361,6 +361,11 @@ def print_process_figures(figs: dict[str, dict]) -> None:
         lambda f: f"{f['in_process_cold_s'] / f['in_process_floor_s']:.2f} ×")
     row("  CPU: floor / cold (user+sys)",
         lambda f: f"{f['process_floor_cpu_s']:.2f} / {f['process_cold_cpu_s']:.1f} s")
+    # no scheduling beats the cold run's CPU spread evenly over the cores: the bound a
+    # ratio target needs the CPU work itself cut below
+    cores = os.cpu_count() or 1
+    row(f"  CPU ÷ {cores} cores = × process floor",
+        lambda f: f"{f['process_cold_cpu_s'] / cores / f['process_floor_s']:.2f} ×")
     row("cached re-run, fresh process", lambda f: f"{f['process_cached_s']:.2f} s")
     row("  CPU of the cached re-run", lambda f: f"{f['process_cached_cpu_s']:.2f} s")
     row("  = % of the cold process",
