@@ -391,6 +391,21 @@ def fit(samples: Samples, log_t: np.ndarray, free: np.ndarray, *, n_segments: in
       all observations sit at the 30× cap at both): the weight model has more than one
       self-consistent toe.
 
+    Weight models without the 1/g'² feedback were tried against the truth (rms %, codes
+    5–95 %, green/red/blue; s28; dark 200×300 read noise 40 e⁻ seed 0; 2000×1312 8-bit
+    seed 0, 16-bit seed 0; today 1.38/8.55/4.98, 3.54/2.36/4.18, .333/.454/.676,
+    .187/.132/.158), none at least as accurate in every channel: (a) the ln-exposure
+    variance per warped-code bin taken from the residuals themselves (shot + read noise
+    seen in ln E·t, no division by g'), floored at quantisation through the curve's mean
+    slope: converges in 4–7 rounds; 1.04/1.10/1.41, 3.54/4.20/4.17, .319/.445/.746,
+    .186/.130/.156; (b) (a) with ``debias`` (Tweedie + Jensen, σ_Z from (a) with g'
+    floored at 0.1× its mean): 1.05/0.98/1.30, 0.97/1.64/1.68, .419/.434/.705,
+    .407/.469/.467, canon-s3 green worst pair 9.4 → 12.6 %; (c) (a) with the Jensen term
+    alone: 1.25/1.26/1.63, 2.07/2.83/2.58, .347/.423/.725, .048/.060/.099; (d) today's
+    weights with the Jensen term alone: 1.55/6.82/5.00, 2.01/1.23/2.59, .356/.432/.655,
+    .048/.056/.096. The dark bracket's red needs the Tweedie term, which costs the clean
+    brackets their accuracy (16-bit ×2); the Jensen term alone quarters the 16-bit error.
+
     ``iterations`` and ``step_ln`` of the result say how far the last round moved.
 
     Parameters
