@@ -7,9 +7,9 @@ process: ``import scipy.special`` took 0.64 s of CPU (most of it ``scipy._lib._a
 which the first scipy submodule imported pays, whichever it is), and ``scipy.optimize``
 as much again, against a run's decode floor of about 1.1 s (issue 14; measured with
 ``python -c "import time, numpy; t = time.process_time(); import scipy.special;
-print(time.process_time() - t)"``). A run now imports no scipy (as ``measure/response/
-_spline.py`` did for the response's spline). Both are tested against scipy
-(tests/test_numerics.py).
+print(time.process_time() - t)"``). A run now imports no scipy (nor does its B-splines'
+basis: ``measure/bspline.py``). They are tested against scipy (tests/test_numerics.py,
+tests/test_bspline.py).
 
 - :func:`erf`, :func:`erfc`: W. J. Cody's rational Chebyshev approximations (W. J. Cody,
   "Rational Chebyshev approximations for the error function", Math. Comp. 23 (1969)
@@ -34,6 +34,11 @@ _spline.py`` did for the response's spline). Both are tested against scipy
   the bounds) or an analytic one, and the ``soft_l1`` loss by the same scaling of the
   residuals and the Jacobian that scipy applies (B. Triggs et al., "Bundle adjustment —
   a modern synthesis", 1999, sec. 4.3). It returns what scipy's does that callers use.
+- :func:`bounded_lstsq`: linear least squares with some unknowns ≥ 0, by active sets
+  (C. L. Lawson & R. J. Hanson, *Solving Least Squares Problems*, 1974, ch. 23: NNLS with
+  the free unknowns always passive), for the response's monotone spline (in place of
+  ``scipy.optimize.lsq_linear``; its optimum is the unique one of a full-rank problem, as
+  BVLS's is).
 """
 
 from __future__ import annotations
@@ -44,7 +49,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-__all__ = ["LeastSquaresResult", "erf", "erf_and_gauss", "erfc", "erfcinv", "least_squares"]
+__all__ = ["LeastSquaresResult", "bounded_lstsq", "erf", "erf_and_gauss", "erfc", "erfcinv",
+           "least_squares"]
 
 # Cody (1969), CALERF: erf(x) = x·P(x²)/Q(x²) for |x| ≤ 0.46875
 _A = (3.16112374387056560e00, 1.13864154151050156e02, 3.77485237685302021e02,
@@ -508,3 +514,57 @@ class _State:
                     float(np.linalg.norm(step * self.d)), 1e-300)
                 self.d = d_new
         return reduction, ratio, old_cost, small
+
+
+def bounded_lstsq(A: np.ndarray, b: np.ndarray, bounded: np.ndarray,
+                  max_iter: int | None = None, start: np.ndarray | None = None) -> np.ndarray:
+    """min ‖A x − b‖ subject to x_j ≥ 0 where ``bounded[j]`` (the others free).
+
+    Active sets (Lawson & Hanson 1974, ch. 23, with the free unknowns always passive): the
+    bounded unknown whose gradient most wants to grow joins the passive set; a step that
+    would take a passive bounded unknown below zero stops there and drops it.
+
+    ``start`` (a solution of a nearby problem, e.g. the last reweighting round's): its
+    positive unknowns are tried as the passive set first; where the solution on them is
+    feasible the iterations go on from there (one least squares instead of about one per
+    unknown). The answer is the same: the final x is the least squares on the optimal
+    passive set either way, which a full-rank problem has only one of.
+    """
+    A = np.asarray(A, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    bounded = np.asarray(bounded, dtype=bool)
+    n = A.shape[1]
+    tol = 10.0 * np.finfo(float).eps * np.linalg.norm(A, 1) * max(A.shape)
+
+    def solve_on(passive):
+        z = np.zeros(n)
+        if passive.any():
+            z[passive] = np.linalg.lstsq(A[:, passive], b, rcond=None)[0]
+        return z
+
+    passive = ~bounded
+    x = None
+    if start is not None:
+        warm = ~bounded | (np.asarray(start) > 0)
+        z = solve_on(warm)
+        if np.all(z[warm & bounded] > 0):
+            passive, x = warm, z
+    if x is None:
+        x = solve_on(passive)
+    for _ in range(max_iter or 3 * n + 10):
+        w = A.T @ (b - A @ x)
+        grow = bounded & ~passive & (w > tol)
+        if not grow.any():
+            break
+        passive[int(np.argmax(np.where(grow, w, -np.inf)))] = True
+        while True:
+            z = solve_on(passive)
+            low = passive & bounded & (z <= 0)
+            if not low.any():
+                x = z
+                break
+            alpha = np.min(x[low] / (x[low] - z[low]))
+            x = x + alpha * (z - x)
+            passive &= ~(bounded & (x <= tol))
+            x[~passive] = 0.0
+    return x

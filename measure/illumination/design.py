@@ -15,131 +15,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Design", "Rows", "bspline_rows", "make_design", "spline_derivative"]
+from measure.bspline import bspline_rows, cubic_span_values, span_index
 
-
-def bspline_rows(x: np.ndarray, t: np.ndarray):
-    """Cubic B-spline basis at x: column indices and values, each shape (N, 4).
-
-    The non-zero basis functions of the clamped knot vector ``t``, x clipped to
-    [t[3], t[-4]]; the same numbers as ``scipy.interpolate.BSpline.design_matrix`` without
-    building a sparse matrix. Each knot span's four functions are cubics in the span's
-    local coordinate, their coefficients made once per call by Cox–de Boor's recursion on
-    polynomials (Piegl & Tiller's algorithm A2.2), so a point costs a Horner evaluation.
-
-    Examples
-    --------
-    >>> t = np.r_[[0.0] * 3, np.linspace(0, 1, 5), [1.0] * 3]
-    >>> idx, val = bspline_rows(np.array([0.3]), t)
-    >>> idx.tolist(), round(float(val.sum()), 12)
-    ([[1, 2, 3, 4]], 1.0)
-    """
-    j, val = _basis_by_row(x, t)
-    return j[:, None] + np.arange(4)[None, :], np.ascontiguousarray(val.T)
-
-
-def _basis_by_row(x: np.ndarray, t: np.ndarray):
-    """The first column (shape (N,)) and the values, shape (4, N), of :func:`bspline_rows`."""
-    k = 3
-    t = np.asarray(t, dtype=np.float64)
-    x = np.clip(np.asarray(x, dtype=np.float64).ravel(), t[k], t[-k - 1])
-    j = _span_index(x, t) - k
-    coef, h = _span_polynomials(t)                    # (4 powers, 4 functions, n_spans)
-    s = (x - np.take(t, j + k)) / np.take(h, j)
-    val = np.empty((4, x.size))                       # Horner along N, a function a row
-    for f in range(4):                                # (1-D takes from small tables)
-        v = val[f]
-        np.take(coef[3, f], j, out=v)
-        for m in (2, 1, 0):
-            v *= s
-            v += np.take(coef[m, f], j)
-    return j, val
-
-
-def spline_derivative(t: np.ndarray, c: np.ndarray, x: np.ndarray, nu: int) -> np.ndarray:
-    """The ``nu``-th derivative (nu ≤ 3) of the cubic spline Σ c_j N_j on clamped knots
-    ``t`` at ``x`` (clipped to [t[3], t[-4]]), shape x.shape.
-
-    From each span's polynomial pieces (:func:`_span_polynomials`), differentiated in the
-    span's coordinate; at a knot the span to its right (the last span at the end), as
-    ``scipy.interpolate.BSpline(t, c, 3).derivative(nu)`` evaluates (equal to 1e-10 in the
-    tests). Here so that the intervals' PSF term needs no ``scipy.interpolate`` (whose
-    import cost a fresh process ~0.5 s of CPU with its ``scipy._lib`` share).
-    """
-    k = 3
-    t = np.asarray(t, dtype=np.float64)
-    xa = np.asarray(x, dtype=np.float64)
-    xs = np.clip(xa.ravel(), t[k], t[-k - 1])
-    j = _span_index(xs, t) - k
-    coef, h = _span_polynomials(t)                    # (4 powers, 4 functions, n_spans)
-    # the span's cubic in s = (x − t_i)/h: Σ_f c_{j+f} coef[m, f]
-    cj = np.asarray(c, dtype=np.float64)[np.arange(4)[None, :] + np.arange(h.size)[:, None]]
-    poly = np.einsum("mfs,sf->ms", coef, cj)          # (4 powers, n_spans)
-    d = np.zeros_like(poly)
-    for m in range(nu, 4):
-        d[m - nu] = poly[m] * math.factorial(m) / math.factorial(m - nu)
-    s = (xs - t[j + k]) / h[j]
-    out = d[3 - nu][j] if nu <= 3 else np.zeros(xs.size)
-    for m in range(2 - nu, -1, -1):
-        out = out * s + d[m][j]
-    return (out / h[j] ** nu).reshape(xa.shape)
-
-
-def _span_index(x: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """The span i (t_i ≤ x < t_i+1, clipped to 3 … len(t) − 5) of each clipped x.
-
-    ``np.searchsorted`` over unsorted points costs ~60 ns a point; a uniform table finer than
-    the shortest span gives each point's span up to one knot, and two comparisons settle it.
-    """
-    k = 3
-    inner = t[k:len(t) - k]
-    d = np.diff(inner)
-    n_cells = math.ceil((inner[-1] - inner[0]) / d.min()) + 1 if np.all(d > 0) else 0
-    if not 0 < n_cells <= 1 << 16:
-        return np.clip(np.searchsorted(t, x, side="right") - 1, k, len(t) - k - 2)
-    step = (inner[-1] - inner[0]) / n_cells
-    edges = inner[0] + step * np.arange(n_cells + 1)
-    table = np.clip(np.searchsorted(t, edges, side="right") - 1, k, len(t) - k - 2)
-    c = np.clip(((x - inner[0]) / step).astype(np.int64), 0, n_cells)
-    i = np.take(table, c)
-    i -= x < np.take(t, i)
-    i += x >= np.take(t, i + 1)
-    return np.clip(i, k, len(t) - k - 2)
-
-
-def _span_polynomials(t: np.ndarray):
-    """The cubic pieces of the four non-zero basis functions of every span [t_i, t_i+1),
-    i = 3 … len(t) − 5, as polynomials in s = (x − t_i)/h_i: coefficients shape
-    (4 powers, 4 functions, n_spans), and the spans' widths h (1 for an empty span)."""
-    k = 3
-    i = np.arange(k, len(t) - k - 1)
-    h = t[i + 1] - t[i]
-    h = np.where(h > 0, h, 1.0)
-
-    def lin(c0):                                      # c0 + (±h)·s as (n_spans, 2)
-        return c0[:, None], h[:, None]
-
-    n = [np.zeros((i.size, k + 1)) for _ in range(k + 1)]   # n[r][:, power]
-    n[0][:, 0] = 1.0
-    for j in range(1, k + 1):
-        saved = np.zeros((i.size, k + 1))
-        for r in range(j):
-            den = (t[i + r + 1] - t[i + 1 - j + r])[:, None]
-            temp = n[r] / den
-            a_right, b_right = lin(t[i + r + 1] - t[i])       # right_{r+1} = a − h·s
-            a_left, b_left = lin(t[i] - t[i + 1 - j + r])     # left_{j−r} = a + h·s
-            n[r] = saved + a_right * temp - b_right * _shift(temp)
-            saved = a_left * temp + b_left * _shift(temp)
-        n[j] = saved
-    coef = np.stack([np.stack([n[r][:, m] for r in range(k + 1)]) for m in range(k + 1)])
-    return coef, h
-
-
-def _shift(p: np.ndarray) -> np.ndarray:
-    """s·p(s) for polynomial coefficients p, shape (n, 4) (the cubic term is never set)."""
-    out = np.zeros_like(p)
-    out[:, 1:] = p[:, :-1]
-    return out
+__all__ = ["Design", "Rows", "bspline_rows", "make_design"]
 
 
 def _knots(lo: float, hi: float, spacing: float) -> np.ndarray:
@@ -258,8 +136,8 @@ class Design:
     def wall_rows(self, psi: np.ndarray, elev: np.ndarray):
         """The wall part: the 16 columns' offsets from a row's cell (within the w block),
         the values (N, 16; a transposed view of a (16, N) array) and each row's cell."""
-        jp, vp = _basis_by_row(psi, self.t_psi)
-        je, ve = _basis_by_row(elev, self.t_e)
+        jp, vp = cubic_span_values(psi, self.t_psi)
+        je, ve = cubic_span_values(elev, self.t_e)
         n_e = len(self.t_e) - 4
         cell = jp * n_e + je
         offsets = (np.arange(4)[:, None] * n_e + np.arange(4)[None, :]).ravel()
@@ -273,10 +151,10 @@ class Design:
         order :class:`measure.illumination.solve.Normal` works in: rows given in it need
         no gathers there); two stable counting sorts."""
         k = 3
-        jp = _span_index(np.clip(s.psi, self.t_psi[k], self.t_psi[-k - 1]), self.t_psi)
-        je = _span_index(np.clip(s.elev, self.t_e[k], self.t_e[-k - 1]), self.t_e)
+        jp = span_index(np.clip(s.psi, self.t_psi[k], self.t_psi[-k - 1]), self.t_psi)
+        je = span_index(np.clip(s.elev, self.t_e[k], self.t_e[-k - 1]), self.t_e)
         cell = (jp - k) * (len(self.t_e) - 4) + (je - k)
-        span = _span_index(np.clip(s.theta, self.t_f[k], self.t_f[-k - 1]), self.t_f)
+        span = span_index(np.clip(s.theta, self.t_f[k], self.t_f[-k - 1]), self.t_f)
         by_span = np.argsort(span.astype(np.int16), kind="stable")
         key = cell[by_span]
         key = key.astype(np.int16) if key.max() < np.iinfo(np.int16).max else key

@@ -21,7 +21,7 @@ import math
 
 import numpy as np
 
-from measure.illumination.design import spline_derivative
+from measure.bspline import spline_derivative
 from measure.illumination.solve import Fit
 from measure.model import radius, radius_derivative
 

@@ -10,7 +10,8 @@ What this implementation adds to the paper's recipe (each for a measured reason,
   white) instead of one unknown per code: 16-bit codes cost no more than 8-bit ones and the
   curve is smooth without a large smoothness term that bends it;
 - monotonic by construction: the spline coefficients are cumulative sums of non-negative
-  increments (a bounded least-squares problem, solved by active sets: ``_spline``);
+  increments (a bounded least-squares problem, solved by active sets:
+  ``measure.numerics.bounded_lstsq``);
 - the pixel radiances ln E_i are eliminated exactly (weighted centring per pixel), so the
   solve is a small dense problem in the spline and the free exposure times only;
 - noise-aware weights: 1 / variance of g(Z), i.e. 1 / (g'(Z)² σ_Z²(Z)), with the code noise
@@ -25,8 +26,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from measure.bspline import Spline, basis, local_basis
+from measure.numerics import bounded_lstsq
 from measure.response._common import MethodFit, Samples
-from measure.response._spline import Spline, _local, basis, bounded_lstsq
 
 NAME = "debevec1997"
 
@@ -204,7 +206,7 @@ def _design(samples: Samples, log_t, free, n_segments) -> _Design:
     vrow, vcol = np.nonzero(valid)  # the valid observations, row-major: pixel and frame
     vflat = vrow * P + vcol
     # the (code, frame) cells that occur (8-bit: ≤ 256·P; deeper codes: ≤ the observations)
-    knot_i, N_u = _local(np.ascontiguousarray(s_u), knots, 3, 0)  # B's 4 non-zeros a code
+    knot_i, N_u = local_basis(np.ascontiguousarray(s_u), knots, 3, 0)  # B's 4 non-zeros a code
     cell_key = inv * P + np.arange(P)
     present = np.flatnonzero(np.bincount(cell_key.ravel(), minlength=u.size * P))
     index = np.zeros(u.size * P, dtype=np.int64)

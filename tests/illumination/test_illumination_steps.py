@@ -228,7 +228,7 @@ def test_cholesky_solves_as_scipys():
 @pytest.mark.parametrize("nu", [1, 2, 3])
 def test_spline_derivative_is_scipys(nu):
     """The falloff spline's derivatives (the PSF term) as scipy's BSpline evaluates them."""
-    from measure.illumination.design import spline_derivative
+    from measure.bspline import spline_derivative
 
     t = falloff_knots(math.radians(90.3), math.radians(4), math.radians(0.25), math.radians(6))
     c = np.random.default_rng(nu).normal(size=len(t) - 4)

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from measure.response._spline import Spline, basis, bounded_lstsq
+from measure.bspline import Spline, basis
+from measure.numerics import bounded_lstsq
 
 
 @pytest.mark.parametrize("n_segments", [1, 8, 10])
