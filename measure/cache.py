@@ -16,6 +16,7 @@ import contextlib
 import dataclasses
 import hashlib
 import json
+import os
 import pickle
 from pathlib import Path
 
@@ -178,11 +179,18 @@ def run_key(cache: StageCache, session, options: dict, sha256) -> str | None:
     """
     if session.reuse_response is not None or session.reuse_mapping is not None:
         return None
-    hashes = []
+    named = []
     for f in dataclasses.fields(session):
         value = getattr(session, f.name)
         for item in value if isinstance(value, tuple) else (value,):
             for p in (item, getattr(item, "path", None), getattr(item, "image_path", None)):
                 if isinstance(p, Path) and p.is_file():
-                    hashes.append((f.name, sha256(p)))
+                    named.append((f.name, p))
+    # hashlib releases the GIL: on two threads the files hash in about half the time (the
+    # most of a cached re-run after its imports)
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max_workers=min(2, os.cpu_count() or 1)) as pool:
+        digests = list(pool.map(sha256, [p for _, p in named]))
+    hashes = [(name, d) for (name, _), d in zip(named, digests, strict=True)]
     return cache.key("run", repr(session), repr(sorted(options.items())), hashes)
